@@ -1,0 +1,174 @@
+"""The `pdem` command: run, validate, info."""
+import argparse
+import json
+import os
+import sys
+import time
+from importlib import resources
+
+from . import __version__
+from .errors import SceneError
+
+EXIT_BAD_INPUT = 2
+
+
+def _default_scene_text():
+    return resources.files("pdem").joinpath("default_scene.toml").read_text()
+
+
+def _load(args, extra=()):
+    from .scene import load_scene
+    overrides = list(args.set or []) + list(extra)
+    if getattr(args, "scene", None):
+        return load_scene(args.scene, overrides)
+    return load_scene(text=_default_scene_text(), overrides=overrides)
+
+
+def _check_output_path(scene):
+    path = scene.output.file
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise SceneError("output.file", path, f"folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise SceneError("output.file", path, f"folder {folder} is not writable")
+    if os.path.isdir(path):
+        raise SceneError("output.file", path, "is a folder; name a file")
+
+
+class _Progress:
+    """tqdm bar on a terminal; on a log file a line every 10 %."""
+
+    def __init__(self, total):
+        self.total, self.t0, self.next_report = total, time.perf_counter(), 0.1
+        self.bar = None
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, mininterval=0.5)
+        self.done = 0
+
+    def __call__(self, done):
+        if self.bar is not None:
+            self.bar.update(done - self.done)
+        elif done >= self.next_report * self.total:
+            rate = done / max(time.perf_counter() - self.t0, 1e-9)
+            print(f"  step {done}/{self.total}  {rate:,.0f} steps/s", file=sys.stderr, flush=True)
+            self.next_report += 0.1
+        self.done = done
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def cmd_run(args):
+    from decomposition import make_domain
+    from .output import ResultsWriter
+    from .simulation import Simulation
+    extra = []
+    if args.steps is not None:
+        extra.append(f"integration.steps={args.steps}")
+    if args.out is not None:
+        extra.append(f"output.file={json.dumps(args.out)}")
+    domain = make_domain()
+    scene = _load(args, extra)
+    _check_output_path(scene)
+    d = scene.derived
+    steps = scene.integration.steps
+    if domain.is_root:
+        print(f"pdem {__version__}: {d.n_particles} particles, {scene.box.boundary} box "
+              f"{' x '.join(f'{v:.4g}' for v in d.box)} m, dt = {d.dt:.4g} s, {steps} steps", flush=True)
+    t_setup = time.perf_counter()
+    sim = Simulation(scene, domain)
+    writer = ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size) if domain.is_root else None
+    progress = _Progress(steps) if (domain.is_root and steps >= 1000) else None
+    t_run = time.perf_counter()
+    ok = False
+    try:
+        sim.run(steps, writer, progress)
+        ok = True
+    finally:
+        if progress:
+            progress.close()
+        if writer is not None:
+            writer.add_group("run", {}, {"wall_seconds": time.perf_counter() - t_run,
+                                         **{f"seconds_{k}": v for k, v in sim.timers.items()}})
+            writer.close(success=ok)
+    wall = time.perf_counter() - t_run
+    if domain.is_root:
+        last = sim.sample()
+        rate = d.n_particles * steps / max(wall, 1e-9)
+        print(f"done: {steps} steps in {wall:.2f} s ({rate:.3g} particle-steps/s; setup {t_run - t_setup:.2f} s), "
+              f"{sim.nlist.builds} neighbour builds")
+        print(f"  strain {last['strain']:.4g}, contacts {int(last['n_contacts'])}, coordination "
+              f"{last['coordination']:.3f}, pressure {last['pressure']:.4g} Pa, "
+              f"fluctuation KE {last['kinetic_energy']:.4g} J")
+        print(f"  wrote {os.path.abspath(scene.output.file)} and {os.path.splitext(scene.output.file)[0]}.xdmf")
+    return 0
+
+
+def cmd_validate(args):
+    scene = _load(args)
+    d = scene.derived
+    print(f"{args.scene}: ok ({d.n_particles} particles, {scene.box.boundary}, dt = {d.dt:.4g} s)")
+    return 0
+
+
+def cmd_info(args):
+    from .derive import info_dict
+    scene = _load(args)
+    info = info_dict(scene)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(scene.toml_text())
+    print("# derived")
+    for key, value in info.items():
+        if key != "groups":
+            print(f"{key:>16} = {value}")
+    print("# dimensionless groups")
+    for key, value in info["groups"].items():
+        print(f"{key:>16} = {value}")
+    return 0
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="pdem", description="Discrete element simulation of granular flows.")
+    parser.add_argument("--version", action="version", version=f"pdem {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    set_help = "override a scene key, value parsed as TOML, e.g. --set contact.friction=0.3"
+    run = sub.add_parser("run", help="run a scene (the embedded default scene without SCENE)")
+    run.add_argument("scene", nargs="?", help="scene file (TOML)")
+    run.add_argument("--steps", type=int, help="number of steps (integration.steps)")
+    run.add_argument("--out", help="results file (output.file)")
+    run.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help=set_help)
+    run.set_defaults(func=cmd_run)
+    val = sub.add_parser("validate", help="check a scene file")
+    val.add_argument("scene")
+    val.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help=set_help)
+    val.set_defaults(func=cmd_validate)
+    info = sub.add_parser("info", help="print a scene with its derived quantities and groups")
+    info.add_argument("scene", nargs="?")
+    info.add_argument("--json", action="store_true", help="one JSON object")
+    info.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help=set_help)
+    info.set_defaults(func=cmd_info)
+    return parser
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    from decomposition import UnsupportedRankCount
+    try:
+        return args.func(args)
+    except SceneError as err:
+        print(f"pdem: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except UnsupportedRankCount as err:
+        print(f"pdem: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("pdem: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,248 @@
+"""Linear spring-dashpot contacts with a tangential history spring and Coulomb limit.
+
+`contact_force` is the law (scalars in, force out); `pair_forces` and `wall_forces`
+are the loops. History (the tangential spring u, 3 values per pair) lives in an
+array aligned with the neighbour list and is carried across rebuilds by global
+id pairs (`collect_history` / `restore_history`).
+
+Conventions: n points from j to i, u is the displacement of i relative to j at
+the contact, the force returned acts on i. The contact stress accumulates
+r_ij (x) f_ij, compressive positive.
+"""
+import math
+
+import numpy as np
+
+from .box import minimum_image
+from .jit import inline, kernel
+
+
+@inline
+def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
+                  k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k):
+    """Force on i for overlap delta along n; dv = v_i - v_j at the centres,
+    w = r_i omega_i + r_j omega_j. Updates the history hist[k]; returns (f, |f_n|, sliding)."""
+    eta_n = zeta2 * math.sqrt(k_n * meff)
+    vn = dvx * nx + dvy * ny + dvz * nz
+    fn = k_n * delta - eta_n * vn
+    if fn < 0.0:
+        fn = 0.0  # no attraction
+    # tangential slip velocity at the contact point: dv - vn n - w x n
+    vtx = dvx - vn * nx - (wy * nz - wz * ny)
+    vty = dvy - vn * ny - (wz * nx - wx * nz)
+    vtz = dvz - vn * nz - (wx * ny - wy * nx)
+    # rotate the spring into the current tangent plane, keeping its length
+    ux, uy, uz = hist[k, 0], hist[k, 1], hist[k, 2]
+    un = ux * nx + uy * ny + uz * nz
+    if un != 0.0:
+        before = ux * ux + uy * uy + uz * uz
+        ux -= un * nx
+        uy -= un * ny
+        uz -= un * nz
+        after = ux * ux + uy * uy + uz * uz
+        if after > 0.0:
+            scale = math.sqrt(before / after)
+            ux *= scale
+            uy *= scale
+            uz *= scale
+    ux += vtx * dt
+    uy += vty * dt
+    uz += vtz * dt
+    eta_t = eta_t_ratio * eta_n
+    ftx = -k_t * ux - eta_t * vtx
+    fty = -k_t * uy - eta_t * vty
+    ftz = -k_t * uz - eta_t * vtz
+    ft2 = ftx * ftx + fty * fty + ftz * ftz
+    limit = mu * fn
+    sliding = False
+    if ft2 > limit * limit:
+        sliding = True
+        if ft2 > 0.0:
+            scale = limit / math.sqrt(ft2)
+            ftx *= scale
+            fty *= scale
+            ftz *= scale
+        if k_t > 0.0:  # the spring stretched so that it alone would give the limited force
+            ux = -(ftx + eta_t * vtx) / k_t
+            uy = -(fty + eta_t * vty) / k_t
+            uz = -(ftz + eta_t * vtz) / k_t
+    hist[k, 0] = ux
+    hist[k, 1] = uy
+    hist[k, 2] = uz
+    return fn * nx + ftx, fn * ny + fty, fn * nz + ftz, ftx, fty, ftz, fn, sliding
+
+
+@kernel
+def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, hist, force, torque,
+                box, periodic_y, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
+                stress, with_stress):
+    """Adds pair forces and torques (force, torque zeroed by the caller); returns the
+    number of touching pairs. Contacts that opened get their history cleared."""
+    n = nbr_start.shape[0] - 1
+    contacts = 0
+    for i in range(n):
+        xi, yi, zi = x[i, 0], x[i, 1], x[i, 2]
+        ri, mi = radius[i], mass[i]
+        fxi = fyi = fzi = 0.0
+        txi = tyi = tzi = 0.0
+        for k in range(nbr_start[i], nbr_start[i + 1]):
+            j = nbr_j[k]
+            dx, dy, dz, nimg = minimum_image(xi - x[j, 0], yi - x[j, 1], zi - x[j, 2],
+                                             box, periodic_y, offset)
+            r2 = dx * dx + dy * dy + dz * dz
+            rsum = ri + radius[j]
+            if r2 >= rsum * rsum:
+                if hist[k, 0] != 0.0 or hist[k, 1] != 0.0 or hist[k, 2] != 0.0:
+                    hist[k, 0] = 0.0
+                    hist[k, 1] = 0.0
+                    hist[k, 2] = 0.0
+                continue
+            contacts += 1
+            r = math.sqrt(r2)
+            inv = 1.0 / r
+            nx, ny, nz = dx * inv, dy * inv, dz * inv
+            rj = radius[j]
+            mj = mass[j]
+            fx, fy, fz, ftx, fty, ftz, _, _ = contact_force(
+                nx, ny, nz, rsum - r,
+                v[i, 0] - v[j, 0] - nimg * vshift, v[i, 1] - v[j, 1], v[i, 2] - v[j, 2],
+                ri * omega[i, 0] + rj * omega[j, 0], ri * omega[i, 1] + rj * omega[j, 1],
+                ri * omega[i, 2] + rj * omega[j, 2],
+                mi * mj / (mi + mj), k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k)
+            fxi += fx
+            fyi += fy
+            fzi += fz
+            force[j, 0] -= fx
+            force[j, 1] -= fy
+            force[j, 2] -= fz
+            # torque = (-r n) x f_t on both spheres
+            cx = ny * ftz - nz * fty
+            cy = nz * ftx - nx * ftz
+            cz = nx * fty - ny * ftx
+            txi -= ri * cx
+            tyi -= ri * cy
+            tzi -= ri * cz
+            torque[j, 0] -= rj * cx
+            torque[j, 1] -= rj * cy
+            torque[j, 2] -= rj * cz
+            if with_stress:
+                stress[0, 0] += dx * fx
+                stress[0, 1] += dx * fy
+                stress[0, 2] += dx * fz
+                stress[1, 0] += dy * fx
+                stress[1, 1] += dy * fy
+                stress[1, 2] += dy * fz
+                stress[2, 0] += dz * fx
+                stress[2, 1] += dz * fy
+                stress[2, 2] += dz * fz
+        force[i, 0] += fxi
+        force[i, 1] += fyi
+        force[i, 2] += fzi
+        torque[i, 0] += txi
+        torque[i, 1] += tyi
+        torque[i, 2] += tzi
+    return contacts
+
+
+@kernel
+def wall_forces(x, v, omega, radius, mass, n_owned, wall_hist, force, torque, height, wall_speed,
+                k_n, zeta2, k_t, eta_t_ratio, mu, dt, wall_force, stress, with_stress):
+    """Flat walls y = 0 (moving at -U along x) and y = H (+U), infinite mass, same law.
+    wall_hist[i, w] is the spring of particle i on wall w; wall_force[w] receives the
+    force the particles exert on wall w. Returns the number of wall contacts."""
+    contacts = 0
+    for i in range(n_owned):
+        ri = radius[i]
+        for w in range(2):
+            if w == 0:
+                gap = x[i, 1]
+                ny = 1.0          # n points from the wall into the particle
+                uw = -wall_speed
+            else:
+                gap = height - x[i, 1]
+                ny = -1.0
+                uw = wall_speed
+            delta = ri - gap
+            if delta <= 0.0:
+                if wall_hist[i, w, 0] != 0.0 or wall_hist[i, w, 1] != 0.0 or wall_hist[i, w, 2] != 0.0:
+                    wall_hist[i, w, 0] = 0.0
+                    wall_hist[i, w, 1] = 0.0
+                    wall_hist[i, w, 2] = 0.0
+                continue
+            contacts += 1
+            hist = wall_hist[i]
+            fx, fy, fz, ftx, fty, ftz, _, _ = contact_force(
+                0.0, ny, 0.0, delta, v[i, 0] - uw, v[i, 1], v[i, 2],
+                ri * omega[i, 0], ri * omega[i, 1], ri * omega[i, 2],
+                mass[i], k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, w)
+            force[i, 0] += fx
+            force[i, 1] += fy
+            force[i, 2] += fz
+            # torque (-r n) x f_t with n = (0, ny, 0)
+            torque[i, 0] -= ri * (ny * ftz)
+            torque[i, 2] -= ri * (-ny * ftx)
+            wall_force[w, 0] -= fx
+            wall_force[w, 1] -= fy
+            wall_force[w, 2] -= fz
+            if with_stress:  # branch vector from the contact point on the wall to the centre
+                stress[1, 0] += gap * ny * fx
+                stress[1, 1] += gap * ny * fy
+                stress[1, 2] += gap * ny * fz
+    return contacts
+
+
+@kernel
+def collect_history(nbr_start, nbr_j, hist, ids):
+    """Touching pairs' springs as (id_i, id_j, u) for the next rebuild."""
+    n = nbr_start.shape[0] - 1
+    count = 0
+    for k in range(nbr_start[n]):
+        if hist[k, 0] != 0.0 or hist[k, 1] != 0.0 or hist[k, 2] != 0.0:
+            count += 1
+    id_a = np.empty(count, dtype=np.int64)
+    id_b = np.empty(count, dtype=np.int64)
+    u = np.empty((count, 3))
+    m = 0
+    for i in range(n):
+        for k in range(nbr_start[i], nbr_start[i + 1]):
+            if hist[k, 0] != 0.0 or hist[k, 1] != 0.0 or hist[k, 2] != 0.0:
+                id_a[m] = ids[i]
+                id_b[m] = ids[nbr_j[k]]
+                u[m, 0] = hist[k, 0]
+                u[m, 1] = hist[k, 1]
+                u[m, 2] = hist[k, 2]
+                m += 1
+    return id_a, id_b, u
+
+
+@kernel
+def restore_history(id_a, id_b, u, ids, nbr_start, nbr_j, hist):
+    """Put each saved spring back on its pair in the new list (either orientation:
+    u of (j, i) is -u of (i, j)). Returns how many pairs were not found."""
+    order = np.argsort(ids)
+    sorted_ids = ids[order]
+    lost = 0
+    for m in range(id_a.shape[0]):
+        found = False
+        for flip in range(2):
+            a = id_a[m] if flip == 0 else id_b[m]
+            b = id_b[m] if flip == 0 else id_a[m]
+            p = np.searchsorted(sorted_ids, a)
+            if p >= sorted_ids.shape[0] or sorted_ids[p] != a:
+                continue
+            i = order[p]
+            if i >= nbr_start.shape[0] - 1:
+                continue
+            sign = 1.0 if flip == 0 else -1.0
+            for k in range(nbr_start[i], nbr_start[i + 1]):
+                if ids[nbr_j[k]] == b:
+                    hist[k, 0] = sign * u[m, 0]
+                    hist[k, 1] = sign * u[m, 1]
+                    hist[k, 2] = sign * u[m, 2]
+                    found = True
+                    break
+            if found:
+                break
+        if not found:
+            lost += 1
+    return lost

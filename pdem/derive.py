@@ -1,0 +1,209 @@
+"""Quantities derived from a validated scene: sizes, counts, contact parameters, dt, groups."""
+import math
+import os
+from types import SimpleNamespace
+
+import numpy as np
+
+from . import contact_law
+from .errors import InputFileError, SceneError
+from .particles import read_state_file
+
+
+def _size_moments(p):
+    """(mean d, mean d^3, smallest d, largest d) of the requested size distribution."""
+    kind = p.size_distribution
+    def need(*keys):
+        for k in keys:
+            if getattr(p, k) is None:
+                raise SceneError(f"particles.{k}", None, f"required with size_distribution = {kind!r}")
+    def refuse(*keys):
+        for k in keys:
+            if getattr(p, k) is not None:
+                raise SceneError(f"particles.{k}", getattr(p, k), f"not used with size_distribution = {kind!r}; remove it")
+    if kind == "monodisperse":
+        need("diameter")
+        refuse("min_diameter", "max_diameter", "lognormal_sigma", "diameters", "number_fractions")
+        d = p.diameter
+        return d, d ** 3, d, d
+    if kind == "uniform":
+        need("min_diameter", "max_diameter")
+        refuse("diameter", "lognormal_sigma", "diameters", "number_fractions")
+        a, b = p.min_diameter, p.max_diameter
+        if b < a:
+            raise SceneError("particles.max_diameter", b, f"must be >= min_diameter = {a}")
+        return 0.5 * (a + b), (b ** 4 - a ** 4) / (4 * (b - a)) if b > a else a ** 3, a, b
+    if kind == "lognormal":
+        need("diameter", "lognormal_sigma")
+        refuse("min_diameter", "max_diameter", "diameters", "number_fractions")
+        d, s = p.diameter, p.lognormal_sigma
+        return d * math.exp(0.5 * s * s), d ** 3 * math.exp(4.5 * s * s), d * math.exp(-3 * s), d * math.exp(3 * s)
+    need("diameters", "number_fractions")
+    refuse("diameter", "min_diameter", "max_diameter", "lognormal_sigma")
+    ds, fs = np.array(p.diameters), np.array(p.number_fractions)
+    if len(ds) != len(fs):
+        raise SceneError("particles.number_fractions", p.number_fractions, f"needs one entry per diameter ({len(ds)})")
+    fs = fs / fs.sum()
+    return float(fs @ ds), float(fs @ ds ** 3), float(ds.min()), float(ds.max())
+
+
+def derive(scene):
+    p, b, s, c, it = scene.particles, scene.box, scene.shear, scene.contact, scene.integration
+    d = SimpleNamespace()
+
+    # --- particle sizes and the start-state file
+    if p.arrangement == "file":
+        if p.file is None:
+            raise SceneError("particles.file", None, "required with arrangement = 'file'")
+        for key in ("diameter", "min_diameter", "max_diameter", "lognormal_sigma", "diameters", "number_fractions", "count", "volume_fraction"):
+            if getattr(p, key) is not None:
+                raise SceneError(f"particles.{key}", getattr(p, key), "comes from particles.file; remove it")
+        if p.size_distribution != "monodisperse":
+            raise SceneError("particles.size_distribution", p.size_distribution, "comes from particles.file; remove it")
+        path = p.file if os.path.isabs(p.file) else os.path.join(scene.source_dir, p.file)
+        try:
+            state = read_state_file(path)
+        except InputFileError as err:
+            raise SceneError("particles.file", p.file, str(err).split(": ", 1)[-1]) from None
+        scene.initial_state = state
+        diam = 2 * state.radius
+        d.mean_diameter, mean_d3 = float(diam.mean()), float(np.mean(diam ** 3))
+        d.min_diameter, d.max_diameter = float(diam.min()), float(diam.max())
+        if p.density is None and state.density is None:
+            raise SceneError("particles.density", None, "required: the particle file gives no density")
+        d.density = p.density if p.density is not None else float(np.mean(state.density))
+    else:
+        if p.file is not None:
+            raise SceneError("particles.file", p.file, "only used with arrangement = 'file'")
+        d.mean_diameter, mean_d3, d.min_diameter, d.max_diameter = _size_moments(p)
+        if p.density is None:
+            raise SceneError("particles.density", None, "required: particle density rho_p in kg/m^3")
+        d.density = p.density
+
+    # --- box
+    if (b.size is None) == (b.size_in_diameters is None):
+        file_box = scene.initial_state.box if scene.initial_state is not None else None
+        if b.size is None and b.size_in_diameters is None and file_box is not None:
+            d.box = [float(v) for v in file_box]
+        else:
+            raise SceneError("box.size", b.size, "give exactly one of box.size [m] or box.size_in_diameters")
+    else:
+        d.box = b.size if b.size is not None else [v * d.mean_diameter for v in b.size_in_diameters]
+    volume = d.box[0] * d.box[1] * d.box[2]
+
+    # --- count and volume fraction
+    mean_volume = math.pi / 6.0 * mean_d3
+    if p.arrangement == "file":
+        d.n_particles = len(scene.initial_state.radius)
+        d.volume_fraction = d.n_particles * mean_volume / volume
+    else:
+        if (p.count is None) == (p.volume_fraction is None):
+            raise SceneError("particles.count", p.count, "give exactly one of particles.count or particles.volume_fraction")
+        if p.count is not None:
+            d.n_particles = p.count
+        else:
+            d.n_particles = max(1, int(round(p.volume_fraction * volume / mean_volume)))
+        d.volume_fraction = d.n_particles * mean_volume / volume
+        if d.volume_fraction > 0.64:
+            raise SceneError("particles.count", d.n_particles, f"gives volume fraction {d.volume_fraction:.3f}; at most 0.64 can be packed")
+
+    # --- shear rate, stiffness and gdot* (any two give the third)
+    walls = b.boundary == "walls"
+    rate = s.rate
+    if s.wall_velocity is not None:
+        if not walls:
+            raise SceneError("shear.wall_velocity", s.wall_velocity, "only used with box.boundary = 'walls'")
+        if rate is not None:
+            raise SceneError("shear.wall_velocity", s.wall_velocity, "give shear.rate or shear.wall_velocity, not both")
+        rate = 2.0 * s.wall_velocity / d.box[1]
+    if b.boundary == "periodic" and (rate or 0.0) != 0.0:
+        raise SceneError("shear.rate", rate, "a periodic box is not sheared; use box.boundary = 'lees_edwards' or 'walls'")
+    dens, dm = d.density, d.mean_diameter
+    given = [rate is not None, c.stiffness is not None, s.gdot_star is not None]
+    if sum(given) == 3:
+        raise SceneError("shear.gdot_star", s.gdot_star, "over-determined: give two of shear.rate, contact.stiffness, shear.gdot_star")
+    if c.stiffness is None:
+        if s.gdot_star is None or rate is None or rate == 0.0:
+            raise SceneError("contact.stiffness", None, "required, or give shear.rate and shear.gdot_star to derive it")
+        k_n = dens * rate ** 2 * dm ** 3 / s.gdot_star ** 2
+    else:
+        k_n = c.stiffness
+        if rate is None:
+            if s.gdot_star is not None:
+                rate = s.gdot_star * math.sqrt(k_n / dens) / dm ** 1.5
+            else:
+                rate = 0.0
+    d.shear_rate = rate
+    d.wall_velocity = 0.5 * rate * d.box[1] if walls else 0.0
+    d.gdot_star = rate * dm ** 1.5 / math.sqrt(k_n / dens)
+    d.k_n = k_n
+    d.k_t = c.tangential_stiffness_ratio * k_n
+    d.damping_ratio = contact_law.damping_ratio(c.restitution)
+    m_mean = dens * math.pi / 6.0 * dm ** 3
+    m_small = dens * math.pi / 6.0 * d.min_diameter ** 3
+    d.m_eff = 0.5 * m_mean
+    d.eta_n = contact_law.normal_damping(k_n, d.m_eff, d.damping_ratio)
+    d.eta_t = c.tangential_damping_ratio * d.eta_n
+    d.t_contact = contact_law.contact_duration(k_n, d.m_eff, d.damping_ratio)
+    d.t_contact_min = contact_law.contact_duration(k_n, 0.5 * m_small, d.damping_ratio)
+    if it.time_step is not None:
+        if it.time_step > d.t_contact_min / 5.0:
+            raise SceneError("integration.time_step", it.time_step,
+                             f"must be at most t_contact/5 = {d.t_contact_min / 5.0:.4g} s to resolve contacts")
+        d.dt = it.time_step
+    else:
+        d.dt = d.t_contact_min / it.steps_per_contact
+    d.wall_friction = c.wall_friction if c.wall_friction is not None else c.friction
+
+    # --- neighbour search and halo
+    d.skin = it.neighbour_skin * dm
+    d.cutoff = d.max_diameter + d.skin
+    d.halo_width = d.cutoff          # contacts only; later models may widen it
+    periodic_axes = (0, 2) if walls else (0, 1, 2)
+    for axis in periodic_axes:
+        if d.box[axis] < 2.0 * d.cutoff:
+            raise SceneError("box.size", d.box, f"every periodic edge must be at least 2 x (largest diameter + skin) = {2 * d.cutoff:.4g} m")
+    if walls and d.box[1] < 2.0 * d.max_diameter:
+        raise SceneError("box.size", d.box, f"the wall gap must hold at least two diameters ({2 * d.max_diameter:.4g} m)")
+    d.models = ["dem"]
+    if walls:
+        d.models.append("walls")
+    if b.boundary == "lees_edwards":
+        d.models.append("lees_edwards")
+    scene.derived = d
+    return d
+
+
+def info_dict(scene):
+    """The object `pdem info --json` prints."""
+    d = scene.derived
+    return {
+        "dt": d.dt,
+        "t_contact": d.t_contact,
+        "t_contact_min": d.t_contact_min,
+        "k_n": d.k_n,
+        "eta_n": d.eta_n,
+        "k_t": d.k_t,
+        "eta_t": d.eta_t,
+        "m_eff": d.m_eff,
+        "n_particles": d.n_particles,
+        "box": d.box,
+        "boundary": scene.box.boundary,
+        "shear_rate": d.shear_rate,
+        "wall_velocity": d.wall_velocity,
+        "mean_diameter": d.mean_diameter,
+        "density": d.density,
+        "skin": d.skin,
+        "halo_width": d.halo_width,
+        "steps": scene.integration.steps,
+        "simulated_time": scene.integration.steps * d.dt,
+        "models": d.models,
+        "groups": {
+            "phi": d.volume_fraction,
+            "gdot_star": d.gdot_star,
+            "restitution": scene.contact.restitution,
+            "friction": scene.contact.friction,
+            "box_in_diameters": [v / d.mean_diameter for v in d.box],
+            "strain": scene.integration.steps * d.dt * d.shear_rate,
+        },
+    }

@@ -1,0 +1,137 @@
+"""Half neighbour lists (CSR: row i holds partners j > i) on a cell grid with a skin.
+
+Particles are sorted by cell at every rebuild, so a cell is a contiguous index
+range and the force loop walks memory in order. A pair enters the list when its
+gap is below the skin: |x_i - x_j| < r_i + r_j + skin. The list stays valid
+until 2 max|displacement| + |change of the Lees-Edwards offset| exceeds the skin.
+"""
+import numpy as np
+
+from .box import minimum_image
+from .jit import kernel
+
+
+def cell_counts(box_lengths, cell_size):
+    return np.maximum(1, np.floor(np.asarray(box_lengths) / cell_size)).astype(np.int64)
+
+
+@kernel
+def cell_index(x, box, ncell):
+    """Linear cell index per particle, x fastest: (cz * ny + cy) * nx + cx."""
+    n = x.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        c = np.empty(3, dtype=np.int64)
+        for a in range(3):
+            k = int(np.floor(x[i, a] / box[a] * ncell[a]))
+            c[a] = min(max(k, 0), ncell[a] - 1)
+        out[i] = (c[2] * ncell[1] + c[1]) * ncell[0] + c[0]
+    return out
+
+
+@kernel
+def cell_starts(sorted_cells, n_cells):
+    start = np.zeros(n_cells + 1, dtype=np.int64)
+    for c in sorted_cells:
+        start[c + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    return start
+
+
+@kernel
+def build_half_list(x, radius, skin, cell_of, cell_start, ncell, box, periodic_y, offset,
+                    nbr_start, nbr_j):
+    """Fill nbr_start (n+1) and nbr_j; returns the number of pairs found. If that
+    exceeds len(nbr_j) the list is incomplete and the caller grows nbr_j and retries."""
+    n = x.shape[0]
+    capacity = nbr_j.shape[0]
+    nx, ny, nz = ncell[0], ncell[1], ncell[2]
+    csx = box[0] / nx
+    count = 0
+    for i in range(n):
+        nbr_start[i] = min(count, capacity)
+        c = cell_of[i]
+        cx = c % nx
+        cy = (c // nx) % ny
+        cz = c // (nx * ny)
+        xi, yi, zi, ri = x[i, 0], x[i, 1], x[i, 2], radius[i]
+        for drow in range(min(3, ny)):
+            row = cy - 1 + drow
+            x_first = cx - 1
+            x_count = min(3, nx)
+            if row < 0 or row >= ny:
+                if not periodic_y:
+                    continue
+                # across y the image is displaced by -+offset: search one more x cell
+                shift = offset / csx if row < 0 else -offset / csx
+                x_first = int(np.floor(cx + shift)) - 1
+                x_count = min(4, nx)
+                row = row % ny
+            for dplane in range(min(3, nz)):
+                plane = (cz - 1 + dplane) % nz
+                for dcol in range(x_count):
+                    col = (x_first + dcol) % nx
+                    cell = (plane * ny + row) * nx + col
+                    for j in range(max(cell_start[cell], i + 1), cell_start[cell + 1]):
+                        dx, dy, dz, _ = minimum_image(xi - x[j, 0], yi - x[j, 1], zi - x[j, 2],
+                                                      box, periodic_y, offset)
+                        reach = ri + radius[j] + skin
+                        if dx * dx + dy * dy + dz * dz < reach * reach:
+                            if count < capacity:
+                                nbr_j[count] = j
+                            count += 1
+    nbr_start[n] = min(count, capacity)
+    return count
+
+
+@kernel
+def brute_force_pairs(x, radius, skin, box, periodic_y, offset):
+    """All pairs (i < j) within r_i + r_j + skin, O(n^2): the reference for tests."""
+    n = x.shape[0]
+    out = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx, dy, dz, _ = minimum_image(x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], x[i, 2] - x[j, 2],
+                                          box, periodic_y, offset)
+            reach = radius[i] + radius[j] + skin
+            if dx * dx + dy * dy + dz * dz < reach * reach:
+                out.append((i, j))
+    return out
+
+
+class NeighbourList:
+    """Cell grid + half list. `build` returns the spatial sort order; the caller must
+    permute every per-particle array by it before using the list."""
+
+    def __init__(self, box_lengths, max_diameter, skin):
+        self.skin = float(skin)
+        self.cutoff = float(max_diameter) + self.skin
+        self.ncell = cell_counts(box_lengths, self.cutoff)
+        self.start = np.zeros(1, dtype=np.int64)
+        self.partners = np.zeros(0, dtype=np.int64)
+        self.builds = 0
+
+    @property
+    def n_pairs(self):
+        return int(self.start[-1])
+
+    def build(self, x, radius, box, periodic_y, offset):
+        cells = cell_index(x, box, self.ncell)
+        order = np.argsort(cells, kind="stable")
+        sorted_cells = cells[order]
+        xs, rs = x[order], radius[order]
+        cell_start = cell_starts(sorted_cells, int(np.prod(self.ncell)))
+        n = len(rs)
+        if len(self.start) != n + 1:
+            self.start = np.zeros(n + 1, dtype=np.int64)
+        if len(self.partners) < 8 * n:
+            self.partners = np.zeros(8 * n + 16, dtype=np.int64)
+        while True:
+            found = build_half_list(xs, rs, self.skin, sorted_cells, cell_start, self.ncell,
+                                    box, periodic_y, offset, self.start, self.partners)
+            if found <= len(self.partners):
+                break
+            self.partners = np.zeros(int(1.3 * found) + 16, dtype=np.int64)
+        self.builds += 1
+        return order

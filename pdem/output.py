@@ -1,0 +1,91 @@
+"""HDF5 results (h5py) and the XDMF file that lets ParaView open the snapshots.
+
+The file is written as `<name>.partial` and renamed when the run ends well, so a
+failed run never clobbers earlier results and a finished file is never half written.
+"""
+import os
+
+import h5py
+import numpy as np
+
+
+class ResultsWriter:
+    def __init__(self, path, scene_text, version, n_ranks, flush_every=20):
+        self.path = os.path.abspath(path)
+        self.partial = self.path + ".partial"
+        self.file = h5py.File(self.partial, "w")
+        self.file.attrs["scene"] = scene_text
+        self.file.attrs["pdem_version"] = version
+        self.file.attrs["n_ranks"] = n_ranks
+        self.series = self.file.create_group("series")
+        self.snapshots = self.file.create_group("snapshots")
+        self.snapshot_times = []
+        self.flush_every = flush_every
+        self.rows = 0
+
+    def add_group(self, name, arrays, attrs=None):
+        group = self.file.require_group(name)
+        for key, value in arrays.items():
+            group[key] = value
+        for key, value in (attrs or {}).items():
+            group.attrs[key] = value
+
+    def append_series(self, row):
+        for key, value in row.items():
+            value = np.asarray(value)
+            if key not in self.series:
+                self.series.create_dataset(key, shape=(0,) + value.shape, maxshape=(None,) + value.shape,
+                                           dtype=value.dtype if value.dtype.kind in "iu" else np.float64,
+                                           chunks=(64,) + value.shape)
+            dset = self.series[key]
+            dset.resize(self.rows + 1, axis=0)
+            dset[self.rows] = value
+        self.rows += 1
+        if self.rows % self.flush_every == 0:
+            self.file.flush()
+
+    def snapshot(self, step, time, ids, x, v, omega, radius):
+        order = np.argsort(ids)
+        group = self.snapshots.create_group(str(step))
+        group.attrs["time"] = time
+        group["id"] = ids[order]
+        group["x"] = x[order]
+        group["v"] = v[order]
+        group["omega"] = omega[order]
+        group["radius"] = radius[order]
+        self.snapshot_times.append((step, time, len(ids)))
+
+    def close(self, success=True):
+        self.file.close()
+        if success:
+            os.replace(self.partial, self.path)
+            write_xdmf(self.path, self.snapshot_times)
+
+
+def write_xdmf(h5_path, snapshots):
+    """A temporal collection of polyvertex grids over /snapshots/<step>."""
+    name = os.path.basename(h5_path)
+    grids = []
+    for step, time, n in snapshots:
+        base = f"{name}:/snapshots/{step}"
+        def item(field, dims, kind="Float", precision=8):
+            return (f'<DataItem Dimensions="{dims}" NumberType="{kind}" Precision="{precision}" '
+                    f'Format="HDF">{base}/{field}</DataItem>')
+        grids.append(f"""    <Grid Name="step {step}" GridType="Uniform">
+      <Time Value="{time!r}"/>
+      <Topology TopologyType="Polyvertex" NumberOfElements="{n}"/>
+      <Geometry GeometryType="XYZ">{item("x", f"{n} 3")}</Geometry>
+      <Attribute Name="id" AttributeType="Scalar" Center="Node">{item("id", n, "Int")}</Attribute>
+      <Attribute Name="radius" AttributeType="Scalar" Center="Node">{item("radius", n)}</Attribute>
+      <Attribute Name="velocity" AttributeType="Vector" Center="Node">{item("v", f"{n} 3")}</Attribute>
+      <Attribute Name="omega" AttributeType="Vector" Center="Node">{item("omega", f"{n} 3")}</Attribute>
+    </Grid>""")
+    text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n  <Domain>\n'
+            '   <Grid Name="particles" GridType="Collection" CollectionType="Temporal">\n'
+            + "\n".join(grids) + "\n   </Grid>\n  </Domain>\n</Xdmf>\n")
+    path = os.path.splitext(h5_path)[0] + ".xdmf"
+    tmp = path + ".partial"
+    with open(tmp, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,240 @@
+"""Scenes: TOML files validated on load into typed values plus derived quantities.
+
+Every key is declared once in SCHEMA (type, default, allowed range, meaning);
+validation, `pdem info`, and the README's scene reference all read it.
+"""
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+import tomli_w
+
+from . import contact_law
+from .errors import SceneError
+
+REQUIRED = object()
+
+
+@dataclass
+class Key:
+    kind: str                 # "float", "int", "bool", "str", "vec3", "floats"
+    default: object
+    doc: str
+    check: object = None      # callable(value) -> None or "what is allowed"
+    choices: tuple = ()
+
+
+def _range(lo=None, hi=None, lo_open=False, hi_open=False):
+    def check(v):
+        bad = ((lo is not None and (v < lo or (lo_open and v == lo)))
+               or (hi is not None and (v > hi or (hi_open and v == hi))))
+        if bad:
+            left = "(" if lo_open else "["
+            right = ")" if hi_open else "]"
+            return f"must be in {left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{right}"
+        return None
+    return check
+
+
+_positive = _range(0.0, None, lo_open=True)
+_nonneg = _range(0.0, None)
+
+SCHEMA = {
+    "particles": {
+        "arrangement": Key("str", "random", "how the start state is made: random packing, simple-cubic lattice, or read from `file`",
+                           choices=("random", "lattice", "file")),
+        "file": Key("str", None, "start state: .csv or .h5 (columns x,y,z,vx,vy,vz,radius[,id]) or a LAMMPS data file (atom style sphere); relative to the scene file"),
+        "count": Key("int", None, "number of particles (give this or volume_fraction)", _range(1, None)),
+        "volume_fraction": Key("float", None, "solid volume fraction phi (give this or count)", _range(0.0, 0.64, lo_open=True)),
+        "diameter": Key("float", None, "particle diameter [m] (monodisperse), median diameter (lognormal)", _positive),
+        "density": Key("float", None, "particle density rho_p [kg/m^3] (a LAMMPS data file may give it)", _positive),
+        "size_distribution": Key("str", "monodisperse", "particle size distribution",
+                                 choices=("monodisperse", "uniform", "lognormal", "discrete")),
+        "min_diameter": Key("float", None, "smallest diameter [m] (uniform)", _positive),
+        "max_diameter": Key("float", None, "largest diameter [m] (uniform)", _positive),
+        "lognormal_sigma": Key("float", None, "standard deviation of ln(d) (lognormal; truncated at +-3 sigma)", _range(0.0, 1.0)),
+        "diameters": Key("floats", None, "diameters [m] (discrete)"),
+        "number_fractions": Key("floats", None, "number fraction of each of `diameters` (discrete; normalised)"),
+        "seed": Key("int", 1, "random seed of the packing and the initial velocities", _range(0, 2**63 - 1)),
+        "overlap_tolerance": Key("float", 1e-3, "largest initial overlap of a random packing, as a fraction of the smaller diameter of the pair", _range(1e-6, 0.1)),
+        "velocity_fluctuation": Key("float", 0.0, "rms of random initial velocity components added to the profile [m/s]", _nonneg),
+    },
+    "box": {
+        "boundary": Key("str", "lees_edwards", "lees_edwards (shear x, gradient y, vorticity z), periodic, or walls at y=0 and y=H",
+                        choices=("lees_edwards", "periodic", "walls")),
+        "size": Key("vec3", None, "edge lengths [Lx, Ly, Lz] in m (walls: Ly = H)"),
+        "size_in_diameters": Key("vec3", None, "edge lengths in mean particle diameters, e.g. [15, 15, 15] for H/d = 15"),
+    },
+    "shear": {
+        "rate": Key("float", None, "shear rate gamma [1/s] (walls: 2U/H)", _nonneg),
+        "gdot_star": Key("float", None, "dimensionless shear rate gamma d^1.5 / sqrt(k_n/rho_p) (3.16)", _range(0.0, 1.0, lo_open=True)),
+        "wall_velocity": Key("float", None, "walls: speed U [m/s]; bottom wall moves at -U, top at +U along x", _nonneg),
+        "initial_profile": Key("bool", True, "start with the linear velocity profile vx = gamma (y - Ly/2)"),
+    },
+    "contact": {
+        "stiffness": Key("float", None, "normal spring stiffness k_n [N/m] (or derive it from shear.gdot_star)", _positive),
+        "restitution": Key("float", 0.9, "normal coefficient of restitution e", _range(contact_law.MIN_RESTITUTION, 1.0)),
+        "friction": Key("float", 0.5, "Coulomb friction coefficient mu between particles", _nonneg),
+        "wall_friction": Key("float", None, "Coulomb friction coefficient particle-wall (default: friction)", _nonneg),
+        "tangential_stiffness_ratio": Key("float", 1.0, "k_t / k_n (the dissertation uses 1; 2/7 matches normal and tangential periods)", _nonneg),
+        "tangential_damping_ratio": Key("float", 1.0, "eta_t / eta_n", _nonneg),
+    },
+    "integration": {
+        "steps": Key("int", 10000, "number of DEM steps", _range(0, None)),
+        "time_step": Key("float", None, "DEM step [s] (default t_contact / steps_per_contact)", _positive),
+        "steps_per_contact": Key("float", 64.0, "steps per contact duration of the smallest pair (Table 3.5: 64)", _range(5.0, 1e6)),
+        "neighbour_skin": Key("float", 0.1, "neighbour-list skin in mean diameters; the list is rebuilt when particles moved half of it", _range(0.0, 2.0, lo_open=True)),
+    },
+    "output": {
+        "file": Key("str", "pdem_results.h5", "HDF5 results file (an XDMF file is written beside it)"),
+        "series_interval": Key("int", 100, "steps between time-series samples", _range(1, None)),
+        "snapshot_interval": Key("int", 0, "steps between particle snapshots (0: first and last step only)", _range(0, None)),
+        "profile_bins": Key("int", 15, "bins across y of the mean x-velocity profile", _range(1, 10000)),
+    },
+    "thermal": {
+        "model": Key("str", "none", "intra-particle heat conduction model", choices=("none",)),
+    },
+    "radiation": {
+        "model": Key("str", "none", "radiative exchange model", choices=("none",)),
+    },
+}
+
+
+def _typed(key, spec, value):
+    kind = spec.kind
+    if kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SceneError(key, value, "must be a number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise SceneError(key, value, "must be finite")
+    elif kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SceneError(key, value, "must be an integer")
+    elif kind == "bool":
+        if not isinstance(value, bool):
+            raise SceneError(key, value, "must be true or false")
+    elif kind == "str":
+        if not isinstance(value, str):
+            raise SceneError(key, value, "must be a string")
+        if spec.choices and value not in spec.choices:
+            raise SceneError(key, value, "choices are: " + ", ".join(spec.choices))
+    elif kind in ("vec3", "floats"):
+        if (not isinstance(value, list) or not value
+                or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)):
+            raise SceneError(key, value, "must be a list of numbers")
+        if kind == "vec3" and len(value) != 3:
+            raise SceneError(key, value, "must be a list of three numbers [x, y, z]")
+        value = [float(v) for v in value]
+        if any(not (v > 0 and math.isfinite(v)) for v in value):
+            raise SceneError(key, value, "every entry must be positive and finite")
+    if spec.check is not None:
+        problem = spec.check(value)
+        if problem:
+            raise SceneError(key, value, problem)
+    return value
+
+
+def parse_override(text):
+    """`section.key=value` with the value parsed as TOML (a bare word is a string)."""
+    if "=" not in text:
+        raise SceneError(text, text, "--set needs section.key=value")
+    path, raw = text.split("=", 1)
+    parts = path.strip().split(".")
+    if len(parts) != 2 or not all(parts):
+        raise SceneError(path, raw, "--set needs section.key=value, e.g. contact.friction=0.3")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return parts[0], parts[1], value
+
+
+@dataclass
+class Scene:
+    """Validated scene: `raw` as given (after overrides), sections with defaults, derived values."""
+    raw: dict
+    source_dir: str
+    sections: dict = field(default_factory=dict)
+    derived: SimpleNamespace = None
+    initial_state: object = None   # pdem.particles.ParticleState read from particles.file
+
+    def __getattr__(self, name):
+        sections = self.__dict__.get("sections", {})
+        if name in sections:
+            return sections[name]
+        raise AttributeError(name)
+
+    def toml_text(self):
+        return tomli_w.dumps(self.raw)
+
+
+def load_scene(path=None, overrides=(), text=None):
+    """Read, override, validate and derive. Raises SceneError with one-line messages."""
+    if text is None:
+        try:
+            with open(path, "rb") as fh:
+                raw = tomllib.load(fh)
+        except FileNotFoundError:
+            raise SceneError("SCENE", path, "file not found") from None
+        except tomllib.TOMLDecodeError as err:
+            raise SceneError("SCENE", path, f"not valid TOML ({err})") from None
+        source_dir = os.path.dirname(os.path.abspath(path))
+    else:
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise SceneError("SCENE", "<embedded>", f"not valid TOML ({err})") from None
+        source_dir = os.getcwd()
+    for item in overrides:
+        section, key, value = parse_override(item)
+        raw.setdefault(section, {})
+        if not isinstance(raw[section], dict):
+            raise SceneError(section, raw[section], "must be a table [section]")
+        raw[section][key] = value
+    scene = Scene(raw=raw, source_dir=source_dir)
+    scene.sections = validate(raw)
+    from .derive import derive   # late import: derive needs the particle readers
+    derive(scene)
+    return scene
+
+
+def validate(raw):
+    """Types, choices and ranges of every key; unknown sections and keys are refused."""
+    for section, table in raw.items():
+        if section not in SCHEMA:
+            raise SceneError(section, "[...]", "unknown section; sections are: " + ", ".join(SCHEMA))
+        if not isinstance(table, dict):
+            raise SceneError(section, table, "must be a table [section]")
+        for key in table:
+            if key not in SCHEMA[section]:
+                raise SceneError(f"{section}.{key}", table[key],
+                                 f"unknown key; keys of [{section}] are: " + ", ".join(SCHEMA[section]))
+    sections = {}
+    for section, keys in SCHEMA.items():
+        table = raw.get(section, {})
+        values = {}
+        for key, spec in keys.items():
+            full = f"{section}.{key}"
+            if key in table:
+                values[key] = _typed(full, spec, table[key])
+            elif spec.default is REQUIRED:
+                raise SceneError(full, None, "required: " + spec.doc)
+            else:
+                values[key] = spec.default
+        sections[section] = SimpleNamespace(**values)
+    return sections
+
+
+def schema_markdown():
+    """The scene-file reference, generated from SCHEMA (README.md embeds it)."""
+    lines = []
+    for section, keys in SCHEMA.items():
+        lines.append(f"\n### [{section}]\n\n| key | type | default | meaning |\n|---|---|---|---|")
+        for key, spec in keys.items():
+            default = "required" if spec.default is REQUIRED else ("-" if spec.default is None else repr(spec.default))
+            doc = spec.doc + (f" (choices: {', '.join(spec.choices)})" if spec.choices else "")
+            lines.append(f"| `{key}` | {spec.kind} | {default} | {doc} |")
+    return "\n".join(lines) + "\n"
