@@ -7,6 +7,7 @@ import numpy as np
 
 from . import contact_law
 from .errors import InputFileError, SceneError
+from .packing import draw_diameters
 from .particles import read_state_file
 
 
@@ -64,7 +65,7 @@ def derive(scene):
         try:
             state = read_state_file(path)
         except InputFileError as err:
-            raise SceneError("particles.file", p.file, str(err).split(": ", 1)[-1]) from None
+            raise SceneError("particles.file", p.file, str(err)) from None
         scene.initial_state = state
         diam = 2 * state.radius
         d.mean_diameter, mean_d3 = float(diam.mean()), float(np.mean(diam ** 3))
@@ -99,11 +100,20 @@ def derive(scene):
     else:
         if (p.count is None) == (p.volume_fraction is None):
             raise SceneError("particles.count", p.count, "give exactly one of particles.count or particles.volume_fraction")
+        rng = np.random.default_rng([p.seed, 0])     # sizes: their own stream of the seed
         if p.count is not None:
-            d.n_particles = p.count
+            diameters = draw_diameters(p, p.count, rng)
         else:
-            d.n_particles = max(1, int(round(p.volume_fraction * volume / mean_volume)))
-        d.volume_fraction = d.n_particles * mean_volume / volume
+            # draw until the solid volume reaches the target (exact phi for any distribution)
+            guess = int(1.2 * p.volume_fraction * volume / mean_volume) + 10
+            diameters = draw_diameters(p, guess, rng)
+            solid = np.cumsum(np.pi / 6.0 * diameters ** 3)
+            n = max(1, int(np.searchsorted(solid, p.volume_fraction * volume * (1 + 1e-12), side="right")))
+            diameters = diameters[:n]
+        scene.diameters = diameters
+        d.n_particles = len(diameters)
+        d.volume_fraction = float(np.sum(np.pi / 6.0 * diameters ** 3) / volume)
+        d.min_diameter, d.max_diameter = float(diameters.min()), float(diameters.max())
         if d.volume_fraction > 0.64:
             raise SceneError("particles.count", d.n_particles, f"gives volume fraction {d.volume_fraction:.3f}; at most 0.64 can be packed")
 
@@ -163,6 +173,8 @@ def derive(scene):
     for axis in periodic_axes:
         if d.box[axis] < 2.0 * d.cutoff:
             raise SceneError("box.size", d.box, f"every periodic edge must be at least 2 x (largest diameter + skin) = {2 * d.cutoff:.4g} m")
+    if b.boundary == "lees_edwards" and d.box[1] < 3.0 * d.cutoff:
+        raise SceneError("box.size", d.box, f"a Lees-Edwards box needs Ly >= 3 x (largest diameter + skin) = {3 * d.cutoff:.4g} m")
     if walls and d.box[1] < 2.0 * d.max_diameter:
         raise SceneError("box.size", d.box, f"the wall gap must hold at least two diameters ({2 * d.max_diameter:.4g} m)")
     d.models = ["dem"]

@@ -81,35 +81,55 @@ def push_apart(x, radius, nbr_start, nbr_j, box, periodic_y, height, walls, rela
     return worst
 
 
-def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40, max_sweeps=4000):
-    """Positions for spheres of the given diameters with overlaps below `tolerance`."""
+def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
+    """Positions for spheres of the given diameters with overlaps below `tolerance`.
+
+    1. Insert at phi = 0.25 and inflate in stages, removing overlaps after each
+       (fast up to phi ~ 0.6 for monodisperse spheres).
+    2. Near random close packing that jams (phi_J ~ 0.634 for a quench), so then
+       over-inflate by 5 % and shrink back slowly while pushing (the force-biased
+       scheme of Moscinski and Bargiel), which reaches phi = 0.64.
+    """
     box = np.asarray(box_lengths, dtype=np.float64)
     n = len(diameters)
-    radius_full = 0.5 * np.asarray(diameters, dtype=np.float64)
+    radius = 0.5 * np.asarray(diameters, dtype=np.float64)
     x = rng.uniform(0.0, 1.0, (n, 3)) * box
     if walls:
-        x[:, 1] = radius_full + rng.uniform(0.0, 1.0, n) * (box[1] - 2 * radius_full)
+        x[:, 1] = radius + rng.uniform(0.0, 1.0, n) * (box[1] - 2 * radius)
     phi = np.sum(np.pi / 6 * diameters ** 3) / np.prod(box)
     start_scale = min(1.0, (0.25 / phi) ** (1.0 / 3.0))
-    scales = np.linspace(start_scale, 1.0, stages) if start_scale < 1.0 else np.array([1.0])
-    d_max = 2 * radius_full.max()
-    nlist = NeighbourList(box, d_max, 0.1 * d_max)
-    for stage, scale in enumerate(scales):
-        radius = radius_full * scale
-        stage_tol = tolerance if scale == 1.0 else max(tolerance, 0.02)
+    d_max = 2 * radius.max()
+    nlist = NeighbourList(box, 1.05 * d_max, 0.1 * d_max)
+    state = [x, radius]
+
+    def sweep(scale, count, tol, relax=0.6):
         worst = np.inf
-        for sweep in range(max_sweeps):
-            if sweep % 10 == 0:
-                order = nlist.build(x, radius, box, not walls, 0.0)
-                x, radius, radius_full = x[order], radius[order], radius_full[order]
-            worst = push_apart(x, radius, nlist.start, nlist.partners, box, not walls, box[1], walls, 0.6)
-            if worst < stage_tol:
+        for k in range(count):
+            if k % 10 == 0:
+                order = nlist.build(state[0], state[1] * scale, box, not walls, 0.0)
+                state[0], state[1] = state[0][order], state[1][order]
+            worst = push_apart(state[0], state[1] * scale, nlist.start, nlist.partners,
+                               box, not walls, box[1], walls, relax)
+            if worst < tol:
                 break
-        if worst >= stage_tol and scale == 1.0:
-            raise SceneError("particles.volume_fraction", round(float(phi), 4),
-                             f"random packing reached overlaps of {worst:.2g} d, above particles.overlap_tolerance = {tolerance}; "
-                             "lower the volume fraction or raise the tolerance")
-    return x, radius_full
+        return worst
+
+    scales = np.linspace(start_scale, 1.0, stages) if start_scale < 1.0 else np.array([1.0])
+    for scale in scales[:-1]:
+        sweep(scale, 500, max(tolerance, 1e-3))
+    worst = sweep(1.0, 2000, tolerance)
+    if worst >= tolerance:
+        sweep(1.05, 2000, 1e-3)
+        for scale in np.linspace(1.05, 1.0, 400):
+            sweep(scale, 50, 0.0)
+            worst = sweep(1.0, 1, tolerance, relax=0.0)   # measure only
+            if worst < tolerance:
+                break
+    if worst >= tolerance:
+        raise SceneError("particles.volume_fraction", round(float(phi), 4),
+                         f"random packing reached overlaps of {worst:.2g} d, above particles.overlap_tolerance = {tolerance}; "
+                         "lower the volume fraction or raise the tolerance")
+    return state[0], state[1]
 
 
 def lattice_positions(diameters, box_lengths, walls, rng):

@@ -44,7 +44,7 @@ class FileState:
 def read_state_file(path):
     ext = os.path.splitext(path)[1].lower()
     if not os.path.isfile(path):
-        raise InputFileError(f"particles.file = {path!r}: file not found")
+        raise InputFileError("file not found")
     try:
         if ext == ".csv":
             state = _read_csv(path)
@@ -55,13 +55,13 @@ def read_state_file(path):
     except InputFileError:
         raise
     except (ValueError, KeyError, IndexError, OSError) as err:
-        raise InputFileError(f"particles.file = {path!r}: cannot read it ({err})") from None
+        raise InputFileError(f"cannot read it ({err})") from None
     if len(state.radius) == 0:
-        raise InputFileError(f"particles.file = {path!r}: holds no particles")
+        raise InputFileError("holds no particles")
     if np.any(~(state.radius > 0)):
-        raise InputFileError(f"particles.file = {path!r}: every radius must be positive")
+        raise InputFileError("every radius must be positive")
     if state.ids is not None and len(np.unique(state.ids)) != len(state.ids):
-        raise InputFileError(f"particles.file = {path!r}: particle ids must be unique")
+        raise InputFileError("particle ids must be unique")
     return state
 
 

@@ -159,7 +159,8 @@ class Scene:
     source_dir: str
     sections: dict = field(default_factory=dict)
     derived: SimpleNamespace = None
-    initial_state: object = None   # pdem.particles.ParticleState read from particles.file
+    initial_state: object = None   # pdem.particles.FileState read from particles.file
+    diameters: object = None       # sizes drawn for a generated start state
 
     def __getattr__(self, name):
         sections = self.__dict__.get("sections", {})

@@ -15,7 +15,7 @@ from .contacts import collect_history, pair_forces, restore_history, wall_forces
 from .diagnostics import sample
 from .integrator import kick, kick_drift
 from .neighbours import NeighbourList
-from .packing import draw_diameters, lattice_positions, random_packing
+from .packing import lattice_positions, random_packing
 from .particles import ParticleState
 
 PHASES = ("neighbour", "force", "integrate", "diagnostics", "output")
@@ -24,7 +24,7 @@ PHASES = ("neighbour", "force", "integrate", "diagnostics", "output")
 def initial_state(scene, box):
     """Particles of the start state, inside the box, with the initial velocity profile."""
     p, d = scene.particles, scene.derived
-    rng = np.random.default_rng(p.seed)
+    rng = np.random.default_rng([p.seed, 1])    # positions and velocities (sizes: stream 0)
     walls = scene.box.boundary == "walls"
     if p.arrangement == "file":
         f = scene.initial_state
@@ -32,7 +32,7 @@ def initial_state(scene, box):
         state = ParticleState(f.x.copy(), f.v.copy(), f.radius.copy(), density, f.omega, f.ids)
         wrap_all(state.x, state.v, box.lengths, box.periodic_y, 0.0, 0.0)
         return state
-    diameters = draw_diameters(p, d.n_particles, rng)
+    diameters = scene.diameters
     if p.arrangement == "lattice":
         x = lattice_positions(diameters, d.box, walls, rng)
         radius = 0.5 * diameters

@@ -1,0 +1,87 @@
+"""Binary collisions against the analytic linear spring-dashpot and rigid-sphere results."""
+import numpy as np
+import pytest
+
+from pdem.contact_law import clipped_collision, damping_ratio
+from conftest import simulation
+
+R = 5e-4
+
+
+def _pair_tables(e, mu=0.0, **contact):
+    return {"particles": {"count": 2, "diameter": 2 * R, "density": 2500.0, "arrangement": "lattice"},
+            "box": {"boundary": "periodic", "size": [0.01, 0.01, 0.01]},
+            "contact": {"stiffness": 1000.0, "restitution": e, "friction": mu, **contact}}
+
+
+def _crossing(t, f, k):
+    """Time where f changes sign between samples k-1 and k (linear interpolation)."""
+    return t[k - 1] + (t[k] - t[k - 1]) * f[k - 1] / (f[k - 1] - f[k])
+
+
+@pytest.mark.parametrize("e", [0.5, 0.9, 1.0])
+def test_head_on_restitution_and_duration(e):
+    sim = simulation(_pair_tables(e), x=[[0.0044, 0.005, 0.005], [0.0056, 0.005, 0.005]],
+                     v=[[0.1, 0, 0], [-0.1, 0, 0]], radius=[R, R])
+    d = sim.scene.derived
+    eta = sim.zeta2 * np.sqrt(sim.k_n * sim.state.mass[0] / 2)
+    times, overlap, force = [], [], []
+    for _ in range(int((0.0002 / 0.2 + 2 * d.t_contact) / d.dt)):
+        sim.step()
+        o = np.argsort(sim.state.ids)
+        x, v = sim.state.x[o], sim.state.v[o]
+        delta = 2 * R - (x[1, 0] - x[0, 0])
+        times.append(sim.time)
+        overlap.append(delta)
+        force.append(sim.k_n * delta - eta * (v[1, 0] - v[0, 0]))  # unclipped normal force
+    t, overlap, force = map(np.array, (times, overlap, force))
+    k0 = int(np.argmax(overlap > 0))
+    k1 = k0 + int(np.argmax(force[k0:] <= 0))
+    duration = _crossing(t, force, k1) - _crossing(t, overlap, k0)
+    o = np.argsort(sim.state.ids)
+    v = sim.state.v[o]
+    measured_e = -(v[0, 0] - v[1, 0]) / 0.2
+    assert abs(measured_e - e) < 1e-3
+    assert abs(duration / d.t_contact - 1) < 0.01
+    # momentum is exchanged, never created
+    assert abs(v[0, 0] + v[1, 0]) < 1e-15
+
+
+def test_clipped_dashpot_inversion():
+    for e in (0.2, 0.5, 0.9, 0.99, 1.0):
+        assert abs(clipped_collision(damping_ratio(e))[0] - e) < 1e-12
+
+
+def _wall_impact(vt, vn, mu, e, kt_ratio, eta_ratio):
+    tables = {"particles": {"count": 1, "diameter": 2 * R, "density": 2500.0, "arrangement": "lattice"},
+              "box": {"boundary": "walls", "size": [0.01, 0.01, 0.01]},
+              "contact": {"stiffness": 1000.0, "restitution": e, "friction": mu,
+                          "tangential_stiffness_ratio": kt_ratio, "tangential_damping_ratio": eta_ratio}}
+    sim = simulation(tables, x=[[0.005, R + 1e-5, 0.005]], v=[[vt, -vn, 0.0]], radius=[R])
+    while sim.state.v[0, 1] < 0 or sim.n_wall_contacts:
+        sim.step()
+    return sim.state.v[0].copy(), sim.state.omega[0].copy()
+
+
+def test_oblique_gross_sliding_matches_rigid_sphere():
+    """Sliding throughout: the tangential impulse is mu times the normal one."""
+    e, mu, vn, vt = 0.9, 0.3, 0.1, 0.5
+    v, w = _wall_impact(vt, vn, mu, e, 2 / 7, 2 / 7)
+    assert abs(v[1] - e * vn) < 1e-3 * vn
+    assert abs(v[0] - (vt - mu * (1 + e) * vn)) < 1e-3 * vt
+    assert abs(w[2] * R - (-2.5 * mu * (1 + e) * vn)) < 1e-3 * vt
+    # angular momentum about the contact point is conserved: I w_z - m R v_x
+    assert abs(0.4 * R * w[2] - v[0] - (-vt)) < 1e-9
+
+
+def test_oblique_sticking_matches_rigid_sphere():
+    """With k_t/k_n = eta_t/eta_n = 2/7 the tangential and normal oscillations are the
+    same ODE, so a contact with (2/7) vt/vn < mu sticks and the contact point rebounds
+    with -e: v_x' = (5 - 2e)/7 v_x, R w_z' = -(5/7)(1 + e) v_x."""
+    e, mu, vn, vt = 0.9, 0.5, 0.1, 0.1
+    v, w = _wall_impact(vt, vn, mu, e, 2 / 7, 2 / 7)
+    assert abs(v[0] - (5 - 2 * e) / 7 * vt) < 2e-3 * vt
+    assert abs(R * w[2] - (-(5 / 7) * (1 + e) * vt)) < 2e-3 * vt
+    # the same impact with little friction slides instead and ends with less spin
+    v2, w2 = _wall_impact(vt, vn, 0.1, e, 2 / 7, 2 / 7)
+    assert abs(R * w2[2] - (-2.5 * 0.1 * (1 + e) * vn)) < 2e-3 * vt

@@ -1,0 +1,45 @@
+"""Cell-list half lists equal the brute-force pair sets in every box kind."""
+import numpy as np
+import pytest
+
+from pdem.neighbours import NeighbourList, brute_force_pairs
+from conftest import scene_from
+from pdem.simulation import initial_state
+from pdem.box import Box
+
+
+def _pairs(nlist, order):
+    """(i, j) pairs of the list, in the indices before the sort."""
+    out = set()
+    for i in range(len(nlist.start) - 1):
+        for k in range(nlist.start[i], nlist.start[i + 1]):
+            a, b = order[i], order[nlist.partners[k]]
+            out.add((min(a, b), max(a, b)))
+    return out
+
+
+@pytest.mark.parametrize("boundary,offset_fraction,dist", [
+    ("periodic", 0.0, "monodisperse"),
+    ("lees_edwards", 0.37, "monodisperse"),
+    ("lees_edwards", 0.93, "uniform"),
+    ("walls", 0.0, "uniform"),
+])
+def test_cell_list_equals_brute_force(boundary, offset_fraction, dist):
+    sizes = {"diameter": 1.0} if dist == "monodisperse" else {"min_diameter": 0.6, "max_diameter": 1.4,
+                                                               "size_distribution": "uniform"}
+    scene = scene_from({"particles": {"volume_fraction": 0.45, "density": 1.0, "seed": 9, **sizes},
+                        "box": {"boundary": boundary, "size_in_diameters": [9, 7, 5]},
+                        "contact": {"stiffness": 1e4}, "integration": {"neighbour_skin": 0.3}})
+    d = scene.derived
+    box = Box(d.box, boundary)
+    state = initial_state(scene, box)
+    offset = offset_fraction * d.box[0]
+    periodic_y = boundary != "walls"
+    nlist = NeighbourList(d.box, 2 * state.radius.max(), d.skin)
+    order = nlist.build(state.x, state.radius, box.lengths, periodic_y, offset)
+    listed = _pairs(nlist, order)
+    brute = set(brute_force_pairs(state.x, state.radius, d.skin, box.lengths, periodic_y, offset))
+    assert len(brute) > len(state.x)          # the test has pairs to find
+    assert listed == brute
+    # each pair once
+    assert nlist.n_pairs == len(listed)

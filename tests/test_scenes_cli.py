@@ -1,0 +1,117 @@
+"""The command line: scenes validated, bad input refused with exit 2 and the key named."""
+import json
+import os
+import subprocess
+import sys
+
+import h5py
+import pytest
+
+from conftest import ROOT, SCENES
+
+PDEM = [sys.executable, "-m", "pdem.cli"]
+
+
+def pdem(*args, cwd=None):
+    return subprocess.run(PDEM + list(args), capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+@pytest.mark.parametrize("name", ["sheared_box", "wall_shear", "two_particle_collision"])
+def test_shipped_scenes_validate(name):
+    result = pdem("validate", os.path.join(SCENES, name + ".toml"))
+    assert result.returncode == 0, result.stderr
+    assert "ok" in result.stdout
+
+
+def test_info_json_has_derived_quantities_and_groups():
+    result = pdem("info", os.path.join(SCENES, "sheared_box.toml"), "--json")
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    for key in ("dt", "t_contact", "k_n", "eta_n", "n_particles", "box", "shear_rate", "halo_width", "models", "groups"):
+        assert key in info
+    g = info["groups"]
+    assert abs(g["phi"] - 0.58) < 0.002 and g["gdot_star"] == pytest.approx(1e-3)
+    assert g["restitution"] == 0.9 and g["friction"] == 0.1
+    # k_n = rho gamma^2 d^3 / gdot*^2 (3.16) and dt = t_co / 64 (Table 3.5)
+    assert info["k_n"] == pytest.approx(2500.0 * 10.0 ** 2 * 1e-9 / 1e-6)
+    assert info["dt"] == pytest.approx(info["t_contact"] / 64)
+    assert info["box"] == pytest.approx([0.015] * 3)
+    assert "lees_edwards" in info["models"]
+
+
+def test_set_overrides_are_parsed_as_toml():
+    result = pdem("info", os.path.join(SCENES, "sheared_box.toml"), "--json",
+                  "--set", "contact.friction=0.3", "--set", "box.boundary=walls")
+    info = json.loads(result.stdout)
+    assert info["groups"]["friction"] == 0.3 and info["boundary"] == "walls"
+
+
+BAD = [
+    (["--set", "contact.frction=0.3"], "contact.frction", "unknown key"),
+    (["--set", "contact.friction='high'"], "contact.friction", "must be a number"),
+    (["--set", "contact.restitution=1.5"], "contact.restitution", "must be in"),
+    (["--set", "particles.volume_fraction=0.7"], "particles.volume_fraction", "must be in"),
+    (["--set", "box.boundary=spherical"], "box.boundary", "choices are"),
+    (["--set", "integration.steps=1.5"], "integration.steps", "must be an integer"),
+    (["--set", "thermo.model=1"], "thermo", "unknown section"),
+    (["--set", "integration.time_step=1.0"], "integration.time_step", "t_contact/5"),
+    (["--set", "shear.rate=3.0", "--set", "contact.stiffness=5.0"], "shear.gdot_star", "over-determined"),
+]
+
+
+@pytest.mark.parametrize("args,key,reason", BAD)
+def test_bad_scene_exits_2_naming_the_key_and_keeps_output(tmp_path, args, key, reason):
+    out = tmp_path / "kept.h5"
+    out.write_bytes(b"earlier results")
+    result = pdem("run", os.path.join(SCENES, "sheared_box.toml"), "--out", str(out), *args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr
+    assert key in lines[0] and reason in lines[0]
+    assert out.read_bytes() == b"earlier results"
+    assert sorted(os.listdir(tmp_path)) == ["kept.h5"]
+
+
+def test_missing_scene_and_bad_toml(tmp_path):
+    result = pdem("validate", str(tmp_path / "nothere.toml"))
+    assert result.returncode == 2 and "file not found" in result.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[contact\nfriction = 0.1\n")
+    result = pdem("validate", str(bad))
+    assert result.returncode == 2 and "not valid TOML" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_default_run_writes_results_and_xdmf(tmp_path):
+    result = pdem("run", "--steps", "300", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "done: 300 steps" in result.stdout
+    path = tmp_path / "pdem_results.h5"
+    assert path.exists() and (tmp_path / "pdem_results.xdmf").exists()
+    with h5py.File(path) as f:
+        for key in ("step", "time", "kinetic_energy", "pressure", "stress", "n_contacts", "coordination",
+                    "velocity_profile"):
+            assert key in f["series"]
+        n = f["series/step"].shape[0]
+        assert f["series/stress"].shape == (n, 3, 3)
+        assert list(f["series/step"][:]) == [0, 100, 200, 300]
+        snaps = sorted(f["snapshots"], key=int)
+        assert snaps == ["0", "300"]
+        last = f["snapshots/300"]
+        assert last["x"].shape == (len(last["id"]), 3)
+        assert sorted(last["id"][:]) == list(last["id"][:])
+        assert last.attrs["time"] == pytest.approx(f["series/time"][-1])
+        assert f.attrs["n_ranks"] == 1 and f.attrs["pdem_version"]
+        assert "steps = 300" in f.attrs["scene"]
+    xdmf = (tmp_path / "pdem_results.xdmf").read_text()
+    assert "pdem_results.h5:/snapshots/300/x" in xdmf and 'TopologyType="Polyvertex"' in xdmf
+
+
+def test_scene_attribute_reproduces_the_run(tmp_path):
+    """The stored scene text is a complete scene: running it again gives the same particles."""
+    assert pdem("run", "--steps", "200", "--out", "a.h5", cwd=tmp_path).returncode == 0
+    with h5py.File(tmp_path / "a.h5") as f:
+        (tmp_path / "again.toml").write_text(f.attrs["scene"])
+        x_a = f["snapshots/200/x"][()]
+    assert pdem("run", "again.toml", "--out", "b.h5", cwd=tmp_path).returncode == 0
+    with h5py.File(tmp_path / "b.h5") as f:
+        assert (f["snapshots/200/x"][()] == x_a).all()
