@@ -42,15 +42,36 @@ class Box:
 
 @inline
 def minimum_image(dx, dy, dz, box, periodic_y, offset):
-    """Displacement to the nearest image; ny is the y image index (velocity shift -ny*vshift)."""
-    ny = 0.0
+    """Displacement x_i - x_j to the nearest image of j, which sits at
+    x_j + (kx Lx + ky offset, ky Ly, kz Lz); returns (dx, dy, dz, kx, ky, kz).
+    ky is also the velocity image: v_j + (ky vshift, 0, 0)."""
+    ky = 0.0
     if periodic_y:
-        ny = np.rint(dy / box[1])
-        dy -= ny * box[1]
-        dx -= ny * offset
-    dx -= np.rint(dx / box[0]) * box[0]
-    dz -= np.rint(dz / box[2]) * box[2]
-    return dx, dy, dz, ny
+        ky = np.rint(dy / box[1])
+        dy -= ky * box[1]
+        dx -= ky * offset
+    kx = np.rint(dx / box[0])
+    dx -= kx * box[0]
+    kz = np.rint(dz / box[2])
+    dz -= kz * box[2]
+    return dx, dy, dz, kx, ky, kz
+
+
+def image_code(kx, ky, kz):
+    """The image (kx, ky, kz) in {-1, 0, 1}^3 as one small integer 0..26."""
+    return int(kx + 1) + 3 * int(ky + 1) + 9 * int(kz + 1)
+
+
+@inline
+def image_shifts(box, offset, table):
+    """table[code] = the displacement of image `code` (see minimum_image)."""
+    for code in range(27):
+        kx = code % 3 - 1
+        ky = (code // 3) % 3 - 1
+        kz = code // 9 - 1
+        table[code, 0] = kx * box[0] + ky * offset
+        table[code, 1] = ky * box[1]
+        table[code, 2] = kz * box[2]
 
 
 @inline

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from .box import minimum_image
+from .box import image_shifts
 from .jit import inline, kernel
 
 
@@ -73,13 +73,17 @@ def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
 
 
 @kernel
-def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, hist, force, torque,
-                box, periodic_y, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
+def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, nbr_image, hist, force, torque,
+                box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
                 stress, with_stress):
     """Adds pair forces and torques (force, torque zeroed by the caller); returns the
-    number of touching pairs. Contacts that opened get their history cleared."""
+    number of touching pairs. Contacts that opened get their history cleared.
+    Partner j is taken at its image nbr_image[k] fixed at the last rebuild (positions
+    are wrapped only then), displaced with the current Lees-Edwards offset."""
     n = nbr_start.shape[0] - 1
     contacts = 0
+    shift = np.empty((27, 3))
+    image_shifts(box, offset, shift)
     for i in range(n):
         xi, yi, zi = x[i, 0], x[i, 1], x[i, 2]
         ri, mi = radius[i], mass[i]
@@ -87,8 +91,10 @@ def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, hist, force, torque
         txi = tyi = tzi = 0.0
         for k in range(nbr_start[i], nbr_start[i + 1]):
             j = nbr_j[k]
-            dx, dy, dz, nimg = minimum_image(xi - x[j, 0], yi - x[j, 1], zi - x[j, 2],
-                                             box, periodic_y, offset)
+            code = nbr_image[k]
+            dx = xi - x[j, 0] - shift[code, 0]
+            dy = yi - x[j, 1] - shift[code, 1]
+            dz = zi - x[j, 2] - shift[code, 2]
             r2 = dx * dx + dy * dy + dz * dz
             rsum = ri + radius[j]
             if r2 >= rsum * rsum:
@@ -105,7 +111,7 @@ def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, hist, force, torque
             mj = mass[j]
             fx, fy, fz, ftx, fty, ftz, _, _ = contact_force(
                 nx, ny, nz, rsum - r,
-                v[i, 0] - v[j, 0] - nimg * vshift, v[i, 1] - v[j, 1], v[i, 2] - v[j, 2],
+                v[i, 0] - v[j, 0] - ((code // 3) % 3 - 1) * vshift, v[i, 1] - v[j, 1], v[i, 2] - v[j, 2],
                 ri * omega[i, 0] + rj * omega[j, 0], ri * omega[i, 1] + rj * omega[j, 1],
                 ri * omega[i, 2] + rj * omega[j, 2],
                 mi * mj / (mi + mj), k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k)

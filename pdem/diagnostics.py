@@ -16,7 +16,7 @@ def elastic_energy(x, radius, nbr_start, nbr_j, hist, box, periodic_y, offset, k
     for i in range(n):
         for k in range(nbr_start[i], nbr_start[i + 1]):
             j = nbr_j[k]
-            dx, dy, dz, _ = minimum_image(x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], x[i, 2] - x[j, 2],
+            dx, dy, dz, _, _, _ = minimum_image(x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], x[i, 2] - x[j, 2],
                                           box, periodic_y, offset)
             delta = radius[i] + radius[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
             if delta > 0.0:

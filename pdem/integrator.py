@@ -1,13 +1,12 @@
 """Velocity Verlet for translation and rotation (spheres: torque-free rotation is trivial)."""
-from .box import wrap_particle
 from .jit import kernel
 
 
 @kernel
-def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp,
-               box, periodic_y, offset, vshift):
-    """Half kick, full drift, wrap. Returns the largest squared displacement since
-    the last neighbour rebuild (disp accumulates it, unaffected by wrapping)."""
+def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp):
+    """Half kick and full drift. Returns the largest squared displacement since the
+    last neighbour rebuild. Positions are wrapped into the box only at rebuilds, so
+    the pair images stored in the neighbour list stay valid in between."""
     half = 0.5 * dt
     worst = 0.0
     for i in range(n_owned):
@@ -22,7 +21,6 @@ def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp,
         d2 = disp[i, 0] ** 2 + disp[i, 1] ** 2 + disp[i, 2] ** 2
         if d2 > worst:
             worst = d2
-        wrap_particle(x, v, i, box, periodic_y, offset, vshift)
     return worst
 
 

@@ -41,21 +41,24 @@ def cell_starts(sorted_cells, n_cells):
 
 @kernel
 def build_half_list(x, radius, skin, cell_of, cell_start, ncell, box, periodic_y, offset,
-                    nbr_start, nbr_j):
-    """Fill nbr_start (n+1) and nbr_j; returns the number of pairs found. If that
-    exceeds len(nbr_j) the list is incomplete and the caller grows nbr_j and retries."""
+                    nbr_start, nbr_j, nbr_image):
+    """Fill nbr_start (n+1) and nbr_j for particles sorted by cell; returns the number
+    of pairs found. If that exceeds len(nbr_j) the list is incomplete and the caller
+    grows nbr_j and retries."""
     n = x.shape[0]
     capacity = nbr_j.shape[0]
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
     csx = box[0] / nx
+    stencil = np.empty(36, dtype=np.int64)
     count = 0
-    for i in range(n):
-        nbr_start[i] = min(count, capacity)
-        c = cell_of[i]
-        cx = c % nx
-        cy = (c // nx) % ny
-        cz = c // (nx * ny)
-        xi, yi, zi, ri = x[i, 0], x[i, 1], x[i, 2], radius[i]
+    for cell in range(nx * ny * nz):
+        first, last = cell_start[cell], cell_start[cell + 1]
+        if first == last:
+            continue
+        cx = cell % nx
+        cy = (cell // nx) % ny
+        cz = cell // (nx * ny)
+        m = 0   # the cells to search, once per cell
         for drow in range(min(3, ny)):
             row = cy - 1 + drow
             x_first = cx - 1
@@ -71,16 +74,22 @@ def build_half_list(x, radius, skin, cell_of, cell_start, ncell, box, periodic_y
             for dplane in range(min(3, nz)):
                 plane = (cz - 1 + dplane) % nz
                 for dcol in range(x_count):
-                    col = (x_first + dcol) % nx
-                    cell = (plane * ny + row) * nx + col
-                    for j in range(max(cell_start[cell], i + 1), cell_start[cell + 1]):
-                        dx, dy, dz, _ = minimum_image(xi - x[j, 0], yi - x[j, 1], zi - x[j, 2],
-                                                      box, periodic_y, offset)
-                        reach = ri + radius[j] + skin
-                        if dx * dx + dy * dy + dz * dz < reach * reach:
-                            if count < capacity:
-                                nbr_j[count] = j
-                            count += 1
+                    stencil[m] = (plane * ny + row) * nx + (x_first + dcol) % nx
+                    m += 1
+        for i in range(first, last):
+            nbr_start[i] = min(count, capacity)
+            xi, yi, zi, ri = x[i, 0], x[i, 1], x[i, 2], radius[i]
+            for s in range(m):
+                other = stencil[s]
+                for j in range(max(cell_start[other], i + 1), cell_start[other + 1]):
+                    dx, dy, dz, kx, ky, kz = minimum_image(xi - x[j, 0], yi - x[j, 1], zi - x[j, 2],
+                                                           box, periodic_y, offset)
+                    reach = ri + radius[j] + skin
+                    if dx * dx + dy * dy + dz * dz < reach * reach:
+                        if count < capacity:
+                            nbr_j[count] = j
+                            nbr_image[count] = int(kx + 1.0) + 3 * int(ky + 1.0) + 9 * int(kz + 1.0)
+                        count += 1
     nbr_start[n] = min(count, capacity)
     return count
 
@@ -92,8 +101,8 @@ def brute_force_pairs(x, radius, skin, box, periodic_y, offset):
     out = []
     for i in range(n):
         for j in range(i + 1, n):
-            dx, dy, dz, _ = minimum_image(x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], x[i, 2] - x[j, 2],
-                                          box, periodic_y, offset)
+            dx, dy, dz, _, _, _ = minimum_image(x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], x[i, 2] - x[j, 2],
+                                                box, periodic_y, offset)
             reach = radius[i] + radius[j] + skin
             if dx * dx + dy * dy + dz * dz < reach * reach:
                 out.append((i, j))
@@ -110,6 +119,7 @@ class NeighbourList:
         self.ncell = cell_counts(box_lengths, self.cutoff)
         self.start = np.zeros(1, dtype=np.int64)
         self.partners = np.zeros(0, dtype=np.int64)
+        self.images = np.zeros(0, dtype=np.int8)   # image code of partner j (box.image_code)
         self.builds = 0
 
     @property
@@ -126,12 +136,16 @@ class NeighbourList:
         if len(self.start) != n + 1:
             self.start = np.zeros(n + 1, dtype=np.int64)
         if len(self.partners) < 8 * n:
-            self.partners = np.zeros(8 * n + 16, dtype=np.int64)
+            self._allocate(8 * n + 16)
         while True:
             found = build_half_list(xs, rs, self.skin, sorted_cells, cell_start, self.ncell,
-                                    box, periodic_y, offset, self.start, self.partners)
+                                    box, periodic_y, offset, self.start, self.partners, self.images)
             if found <= len(self.partners):
                 break
-            self.partners = np.zeros(int(1.3 * found) + 16, dtype=np.int64)
+            self._allocate(int(1.3 * found) + 16)
         self.builds += 1
         return order
+
+    def _allocate(self, capacity):
+        self.partners = np.zeros(capacity, dtype=np.int64)
+        self.images = np.zeros(capacity, dtype=np.int8)

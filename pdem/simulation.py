@@ -73,7 +73,7 @@ class Simulation:
         self.n_pair_contacts = self.n_wall_contacts = 0
         self.lost_history = 0
         self.timers = dict.fromkeys(PHASES, 0.0)
-        self.offset_at_build = 0.0
+        self.offset_at_build = self.build_offset = 0.0
         self.rebuild()
         self.compute_forces(with_stress=True)
 
@@ -82,6 +82,7 @@ class Simulation:
         st, box = self.state, self.box
         saved = collect_history(self.nlist.start, self.nlist.partners, self.hist, st.ids) \
             if self.hist.shape[0] else None
+        wrap_all(st.x, st.v, box.lengths, box.periodic_y, box.offset, box.vshift)
         order = self.nlist.build(st.x, st.radius, box.lengths, box.periodic_y, box.offset)
         st.permute(order)
         if self.walls:
@@ -94,6 +95,13 @@ class Simulation:
             self.lost_history += restore_history(*saved, st.ids, self.nlist.start, self.nlist.partners, self.hist)
         self.disp[:] = 0.0
         self.offset_at_build = box.strain_offset
+        self.build_offset = box.offset
+
+    @property
+    def pair_offset(self):
+        """Lees-Edwards offset seen by the pair images of the current list: the reduced
+        offset at the rebuild plus the shear since (continuous, never re-reduced)."""
+        return self.build_offset + (self.box.strain_offset - self.offset_at_build)
 
     def compute_forces(self, with_stress):
         st, box = self.state, self.box
@@ -103,8 +111,8 @@ class Simulation:
             self.contact_stress[:] = 0.0
             self.wall_force[:] = 0.0
         self.n_pair_contacts = pair_forces(
-            st.x, st.v, st.omega, st.radius, st.mass, self.nlist.start, self.nlist.partners, self.hist,
-            self.force, self.torque, box.lengths, box.periodic_y, box.offset, box.vshift,
+            st.x, st.v, st.omega, st.radius, st.mass, self.nlist.start, self.nlist.partners, self.nlist.images,
+            self.hist, self.force, self.torque, box.lengths, self.pair_offset, box.vshift,
             self.k_n, self.zeta2, self.k_t, self.eta_t_ratio, self.friction, self.dt,
             self.contact_stress, with_stress)
         if self.walls:
@@ -119,7 +127,7 @@ class Simulation:
         t0 = _time.perf_counter()
         box.advance(self.dt)
         worst2 = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned,
-                            self.dt, self.disp, box.lengths, box.periodic_y, box.offset, box.vshift)
+                            self.dt, self.disp)
         t1 = _time.perf_counter()
         if 2.0 * math.sqrt(worst2) + abs(box.strain_offset - self.offset_at_build) > self.nlist.skin:
             self.rebuild()
@@ -133,6 +141,15 @@ class Simulation:
         t["force"] += t3 - t2
         self.step_count += 1
         self.time += self.dt
+
+    def wrapped_owned(self):
+        """ids, x, v, omega, radius of the owned particles with x wrapped into the box
+        (between rebuilds positions may sit up to half a skin outside)."""
+        st, box = self.state, self.box
+        n = st.n_owned
+        x, v = st.x[:n].copy(), st.v[:n].copy()
+        wrap_all(x, v, box.lengths, box.periodic_y, box.offset, box.vshift)
+        return st.ids[:n], x, v, st.omega[:n], st.radius[:n]
 
     # --- driving
     def sample(self):
@@ -162,9 +179,7 @@ class Simulation:
         t0 = _time.perf_counter()
         writer.append_series(row)
         if snapshot:
-            st = self.state
-            n = st.n_owned
-            writer.snapshot(self.step_count, self.time, st.ids[:n], st.x[:n], st.v[:n], st.omega[:n], st.radius[:n])
+            writer.snapshot(self.step_count, self.time, *self.wrapped_owned())
         self.timers["output"] += _time.perf_counter() - t0
 
 

@@ -25,7 +25,8 @@ def test_crossing_y_shifts_x_by_offset_and_vx_by_gamma_ly():
     offset_before = sim.box.offset
     x0, v0 = sim.state.x[0].copy(), sim.state.v[0].copy()
     sim.step()
-    x1, v1 = sim.state.x[0], sim.state.v[0]
+    _, x1, v1, _, _ = sim.wrapped_owned()
+    x1, v1 = x1[0], v1[0]
     offset = sim.box.offset
     assert offset > offset_before > 0
     assert x1[1] < 0.01 * L                        # it re-entered at the bottom
@@ -37,8 +38,9 @@ def test_crossing_y_shifts_x_by_offset_and_vx_by_gamma_ly():
     sim.state.v[0, 1] = -0.5
     for _ in range(3):
         sim.step()
-    assert sim.state.x[0, 1] > 0.5 * L
-    assert abs(sim.state.v[0, 0] - v0[0]) < 1e-12
+    _, x2, v2, _, _ = sim.wrapped_owned()
+    assert x2[0, 1] > 0.5 * L
+    assert abs(v2[0, 0] - v0[0]) < 1e-12
 
 
 def test_sheared_box_develops_linear_profile_with_slope_gamma():

@@ -43,3 +43,34 @@ def test_cell_list_equals_brute_force(boundary, offset_fraction, dist):
     assert listed == brute
     # each pair once
     assert nlist.n_pairs == len(listed)
+
+
+def test_stored_images_give_the_minimum_image_after_motion():
+    """Positions are wrapped only at rebuilds; the image stored per pair, displaced with
+    the sheared offset, must equal the minimum image while the list is valid."""
+    from conftest import simulation
+    from pdem.box import image_shifts, minimum_image
+    sim = simulation({"particles": {"volume_fraction": 0.5, "diameter": 1.0, "density": 1.0, "seed": 4},
+                      "box": {"boundary": "lees_edwards", "size_in_diameters": [8, 8, 8]},
+                      "shear": {"rate": 1.0}, "contact": {"stiffness": 1e4},
+                      "integration": {"neighbour_skin": 0.5}})
+    builds = sim.nlist.builds
+    crossed = False
+    for _ in range(400):
+        sim.step()
+        crossed |= bool(np.any(sim.state.x < 0) or np.any(sim.state.x >= sim.box.lengths))
+        if sim.nlist.builds > builds:
+            break
+        last_valid = (sim.state.x.copy(), sim.pair_offset, sim.box.offset)
+    x, pair_offset, offset = last_valid
+    table = np.empty((27, 3))
+    image_shifts(sim.box.lengths, pair_offset, table)
+    nl = sim.nlist
+    for i in range(len(x)):
+        for k in range(nl.start[i], nl.start[i + 1]):
+            j = nl.partners[k]
+            via_image = x[i] - x[j] - table[nl.images[k]]
+            dx, dy, dz, *_ = minimum_image(*(x[i] - x[j]), sim.box.lengths, True, offset)
+            if np.linalg.norm(via_image) < 0.5 * sim.box.lengths[0] * 0.9:
+                assert np.allclose(via_image, (dx, dy, dz), atol=1e-9)
+    assert crossed   # some particle left the box between rebuilds

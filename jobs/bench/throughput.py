@@ -1,0 +1,140 @@
+#!/usr/bin/env python
+"""Single-process DEM throughput on the peers' benchmark scene (../shared/peers/README.md).
+
+N = 10,976 spheres d = 1, m = 1, phi = 0.55, k_n = 2e5, e = 0.9, k_t = 2/7 k_n,
+eta_t = eta_n / 2, mu = 0.5, dt = 9.940e-5, shear rate 1 (Lees-Edwards), skin 0.1 d,
+500 warm-up and 2,000 timed steps. Prints one JSON object.
+
+    python jobs/bench/throughput.py --data /tmp/peers-run/prep.data
+    python jobs/bench/throughput.py --data prep.data --lammps /path/to/lmp --deck in.shear.lammps --reps 3
+
+With --lammps the LAMMPS deck runs in the same invocation, interleaved with pdem,
+and the JSON gains the median ratio pdem / LAMMPS (the machines are noisy).
+"""
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+SCENE = """
+[particles]
+{particles}
+density = 1.909859317102744      # 6/pi: m = 1 for d = 1
+
+[box]
+boundary = "lees_edwards"
+{box}
+
+[shear]
+rate = 1.0
+initial_profile = true
+
+[contact]
+stiffness = 2.0e5
+restitution = 0.9
+friction = 0.5
+tangential_stiffness_ratio = 0.2857142857142857
+tangential_damping_ratio = 0.5
+
+[integration]
+time_step = 9.940173660e-05
+neighbour_skin = 0.1
+
+[output]
+series_interval = 1000000
+"""
+
+
+def make_scene(data, n, phi):
+    from pdem.scene import load_scene
+    if data:
+        text = SCENE.format(particles=f'arrangement = "file"\nfile = {json.dumps(os.path.abspath(data))}', box="")
+    else:  # an equivalent state made here: random packing at the same phi and box edge
+        edge = (n * 3.141592653589793 / 6 / phi) ** (1 / 3)
+        text = SCENE.format(particles=f"count = {n}\ndiameter = 1.0\nseed = 8723911",
+                            box=f"size = [{edge!r}, {edge!r}, {edge!r}]")
+    return load_scene(text=text)
+
+
+def run_pdem(scene, warmup, steps):
+    from decomposition import SerialDomain
+    from pdem.simulation import Simulation
+    t0 = time.perf_counter()
+    sim = Simulation(scene, SerialDomain())
+    sim.step()                      # compiles (or loads from cache) every kernel
+    compile_s = time.perf_counter() - t0
+    sim.run(warmup - 1)
+    builds0 = sim.nlist.builds
+    for key in sim.timers:
+        sim.timers[key] = 0.0
+    t1 = time.perf_counter()
+    sim.run(steps)
+    wall = time.perf_counter() - t1
+    n = len(sim.state)
+    return {
+        "particle_steps_per_second": n * steps / wall,
+        "wall_seconds": wall,
+        "seconds_per_phase": {k: round(v, 4) for k, v in sim.timers.items()},
+        "other_seconds": round(wall - sum(sim.timers.values()), 4),
+        "setup_and_compile_seconds": round(compile_s, 3),
+        "neighbour_builds": sim.nlist.builds - builds0,
+        "contacts_per_particle": 2 * sim.n_pair_contacts / n,
+    }
+
+
+def run_lammps(lmp, deck, data, workdir):
+    log = os.path.join(workdir, "log.bench")
+    subprocess.run([lmp, "-in", deck, "-var", "model", "hooke", "-var", "data", os.path.abspath(data),
+                    "-log", log, "-screen", "none"], check=True, cwd=workdir,
+                   env={**os.environ, "OMP_NUM_THREADS": "1"})
+    loops = re.findall(r"Loop time of ([0-9.eE+-]+) on \d+ procs for (\d+) steps with (\d+) atoms", open(log).read())
+    seconds, steps, atoms = loops[-1]
+    return int(atoms) * int(steps) / float(seconds)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", help="start state: the peers' prep.data (LAMMPS data file)")
+    parser.add_argument("--n", type=int, default=10976, help="particles when no --data is given")
+    parser.add_argument("--warmup", type=int, default=500)
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--reps", type=int, default=1, help="repetitions (median reported)")
+    parser.add_argument("--lammps", help="LAMMPS binary to run side by side")
+    parser.add_argument("--deck", help="LAMMPS deck (in.shear.lammps of the peers)")
+    args = parser.parse_args()
+    if args.lammps and not (args.deck and args.data):
+        parser.error("--lammps needs --deck and --data")
+    scene = make_scene(args.data, args.n, 0.55)
+    runs, lammps = [], []
+    with tempfile.TemporaryDirectory() as workdir:
+        for _ in range(args.reps):
+            runs.append(run_pdem(scene, args.warmup, args.steps))
+            if args.lammps:
+                lammps.append(run_lammps(args.lammps, os.path.abspath(args.deck), args.data, workdir))
+    best = sorted(runs, key=lambda r: r["particle_steps_per_second"])[len(runs) // 2]
+    out = {
+        "scene": "peers shear benchmark (Lees-Edwards, phi 0.55, hooke + history)",
+        "start_state": args.data or "random packing made by pdem",
+        "n_particles": scene.derived.n_particles,
+        "steps": args.steps,
+        "warmup_steps": args.warmup,
+        "reps": args.reps,
+        **best,
+        "particle_steps_per_second_all": [round(r["particle_steps_per_second"]) for r in runs],
+    }
+    if lammps:
+        out["lammps_particle_steps_per_second_all"] = [round(v) for v in lammps]
+        out["lammps_particle_steps_per_second"] = statistics.median(lammps)
+        out["ratio_to_lammps"] = statistics.median(
+            r["particle_steps_per_second"] / v for r, v in zip(runs, lammps))
+    json.dump(out, sys.stdout, indent=2)
+    print()
+
+
+if __name__ == "__main__":
+    main()
