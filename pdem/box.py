@@ -25,7 +25,10 @@ class Box:
 
     @property
     def offset(self):
-        return math.fmod(self.strain_offset, self.lengths[0])
+        """The image displacement reduced to [-Lx/2, Lx/2): then every pair image has
+        kx in {-1, 0, 1} (see minimum_image)."""
+        length = self.lengths[0]
+        return self.strain_offset - length * math.floor(self.strain_offset / length + 0.5)
 
     def advance(self, dt):
         self.strain_offset += self.vshift * dt

@@ -222,22 +222,44 @@ def collect_history(nbr_start, nbr_j, hist, ids):
 
 
 @kernel
+def _id_lookup(ids):
+    """index_of[id - lowest] for compact id ranges (the usual case); empty otherwise."""
+    lowest, highest = ids.min(), ids.max()
+    if highest - lowest > 4 * ids.shape[0] + 16:
+        return lowest, np.empty(0, dtype=np.int64)
+    index_of = np.full(highest - lowest + 1, -1, dtype=np.int64)
+    for i in range(ids.shape[0]):
+        index_of[ids[i] - lowest] = i
+    return lowest, index_of
+
+
+@kernel
 def restore_history(id_a, id_b, u, ids, nbr_start, nbr_j, hist):
     """Put each saved spring back on its pair in the new list (either orientation:
     u of (j, i) is -u of (i, j)). Returns how many pairs were not found."""
-    order = np.argsort(ids)
-    sorted_ids = ids[order]
+    n_rows = nbr_start.shape[0] - 1
+    lowest, index_of = _id_lookup(ids)
+    dense = index_of.shape[0] > 0
+    order = np.empty(0, dtype=np.int64)
+    sorted_ids = np.empty(0, dtype=np.int64)
+    if not dense:
+        order = np.argsort(ids)
+        sorted_ids = ids[order]
     lost = 0
     for m in range(id_a.shape[0]):
         found = False
         for flip in range(2):
             a = id_a[m] if flip == 0 else id_b[m]
             b = id_b[m] if flip == 0 else id_a[m]
-            p = np.searchsorted(sorted_ids, a)
-            if p >= sorted_ids.shape[0] or sorted_ids[p] != a:
-                continue
-            i = order[p]
-            if i >= nbr_start.shape[0] - 1:
+            i = -1
+            if dense:
+                if 0 <= a - lowest < index_of.shape[0]:
+                    i = index_of[a - lowest]
+            else:
+                p = np.searchsorted(sorted_ids, a)
+                if p < sorted_ids.shape[0] and sorted_ids[p] == a:
+                    i = order[p]
+            if i < 0 or i >= n_rows:
                 continue
             sign = 1.0 if flip == 0 else -1.0
             for k in range(nbr_start[i], nbr_start[i + 1]):

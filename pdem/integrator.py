@@ -3,10 +3,14 @@ from .jit import kernel
 
 
 @kernel
-def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp):
-    """Half kick and full drift. Returns the largest squared displacement since the
-    last neighbour rebuild. Positions are wrapped into the box only at rebuilds, so
-    the pair images stored in the neighbour list stay valid in between."""
+def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp, stream_rate, y_mid):
+    """Half kick and full drift. Positions are wrapped into the box only at rebuilds,
+    so the pair images stored in the neighbour list stay valid in between.
+
+    disp accumulates each particle's displacement relative to the streaming flow
+    vx = stream_rate (y - y_mid) since the last rebuild; returns the largest squared one.
+    Neighbours drift apart affinely by at most stream_rate |dy| dt, which the
+    rebuild check adds separately, so sheared boxes rebuild far less often."""
     half = 0.5 * dt
     worst = 0.0
     for i in range(n_owned):
@@ -18,6 +22,7 @@ def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp):
             step = dt * v[i, c]
             x[i, c] += step
             disp[i, c] += step
+        disp[i, 0] -= dt * stream_rate * (x[i, 1] - y_mid)
         d2 = disp[i, 0] ** 2 + disp[i, 1] ** 2 + disp[i, 2] ** 2
         if d2 > worst:
             worst = d2

@@ -50,6 +50,10 @@ def build_half_list(x, radius, skin, cell_of, cell_start, ncell, box, periodic_y
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
     csx = box[0] / nx
     stencil = np.empty(36, dtype=np.int64)
+    stencil_code = np.empty(36, dtype=np.int64)
+    stencil_shift = np.empty((36, 3))
+    # with enough cells every stencil cell is one image of one cell: no minimum image needed
+    direct = nx >= 4 and nz >= 3 and (ny >= 3 or not periodic_y)
     count = 0
     for cell in range(nx * ny * nz):
         first, last = cell_start[cell], cell_start[cell + 1]
@@ -61,34 +65,52 @@ def build_half_list(x, radius, skin, cell_of, cell_start, ncell, box, periodic_y
         m = 0   # the cells to search, once per cell
         for drow in range(min(3, ny)):
             row = cy - 1 + drow
+            ky = 0
             x_first = cx - 1
             x_count = min(3, nx)
             if row < 0 or row >= ny:
                 if not periodic_y:
                     continue
                 # across y the image is displaced by -+offset: search one more x cell
-                shift = offset / csx if row < 0 else -offset / csx
-                x_first = int(np.floor(cx + shift)) - 1
+                ky = -1 if row < 0 else 1
+                x_first = int(np.floor(cx - ky * offset / csx)) - 1
                 x_count = min(4, nx)
                 row = row % ny
             for dplane in range(min(3, nz)):
-                plane = (cz - 1 + dplane) % nz
+                plane_raw = cz - 1 + dplane
+                plane = plane_raw % nz
+                kz = (plane_raw - plane) // nz
                 for dcol in range(x_count):
-                    stencil[m] = (plane * ny + row) * nx + (x_first + dcol) % nx
+                    col_raw = x_first + dcol
+                    col = col_raw % nx
+                    kx = (col_raw - col) // nx
+                    stencil[m] = (plane * ny + row) * nx + col
+                    stencil_code[m] = (kx + 1) + 3 * (ky + 1) + 9 * (kz + 1)
+                    stencil_shift[m, 0] = kx * box[0] + ky * offset
+                    stencil_shift[m, 1] = ky * box[1]
+                    stencil_shift[m, 2] = kz * box[2]
                     m += 1
         for i in range(first, last):
             nbr_start[i] = min(count, capacity)
             xi, yi, zi, ri = x[i, 0], x[i, 1], x[i, 2], radius[i]
             for s in range(m):
                 other = stencil[s]
+                sx, sy, sz = stencil_shift[s, 0], stencil_shift[s, 1], stencil_shift[s, 2]
                 for j in range(max(cell_start[other], i + 1), cell_start[other + 1]):
-                    dx, dy, dz, kx, ky, kz = minimum_image(xi - x[j, 0], yi - x[j, 1], zi - x[j, 2],
-                                                           box, periodic_y, offset)
+                    if direct:
+                        dx = xi - x[j, 0] - sx
+                        dy = yi - x[j, 1] - sy
+                        dz = zi - x[j, 2] - sz
+                        code = stencil_code[s]
+                    else:
+                        dx, dy, dz, kxf, kyf, kzf = minimum_image(xi - x[j, 0], yi - x[j, 1], zi - x[j, 2],
+                                                                  box, periodic_y, offset)
+                        code = int(kxf + 1.0) + 3 * int(kyf + 1.0) + 9 * int(kzf + 1.0)
                     reach = ri + radius[j] + skin
                     if dx * dx + dy * dy + dz * dz < reach * reach:
                         if count < capacity:
                             nbr_j[count] = j
-                            nbr_image[count] = int(kx + 1.0) + 3 * int(ky + 1.0) + 9 * int(kz + 1.0)
+                            nbr_image[count] = code
                         count += 1
     nbr_start[n] = min(count, capacity)
     return count

@@ -27,10 +27,20 @@ class ParticleState:
     def __len__(self):
         return len(self.radius)
 
+    FIELDS = ("x", "v", "omega", "radius", "mass", "inertia", "ids")
+
     def permute(self, order):
-        """Reorder every per-particle array (spatial sorting on neighbour rebuilds)."""
-        for name in ("x", "v", "omega", "radius", "mass", "inertia", "ids"):
-            setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
+        """Reorder every per-particle array (spatial sorting on neighbour rebuilds),
+        through spare buffers so rebuilds allocate nothing."""
+        spare = self.__dict__.setdefault("_spare", {})
+        for name in self.FIELDS:
+            current = getattr(self, name)
+            buffer = spare.get(name)
+            if buffer is None or buffer.shape != current.shape:
+                buffer = np.empty_like(current)
+            np.take(current, order, axis=0, out=buffer)
+            spare[name] = current
+            setattr(self, name, buffer)
 
 
 class FileState:

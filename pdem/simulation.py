@@ -73,7 +73,9 @@ class Simulation:
         self.n_pair_contacts = self.n_wall_contacts = 0
         self.lost_history = 0
         self.timers = dict.fromkeys(PHASES, 0.0)
-        self.offset_at_build = self.build_offset = 0.0
+        self.offset_at_build = self.build_offset = self.time_since_build = 0.0
+        # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
+        self.stream_rate = d.shear_rate if scene.box.boundary != "periodic" else 0.0
         self.rebuild()
         self.compute_forces(with_stress=True)
 
@@ -94,8 +96,16 @@ class Simulation:
         if saved is not None:
             self.lost_history += restore_history(*saved, st.ids, self.nlist.start, self.nlist.partners, self.hist)
         self.disp[:] = 0.0
+        self.time_since_build = 0.0
         self.offset_at_build = box.strain_offset
         self.build_offset = box.offset
+
+    def rebuild_measure(self, worst_disp2):
+        """Upper bound of how much closer any two particles got since the rebuild:
+        both non-affine displacements plus the affine drift of neighbours, at most
+        stream_rate * (cutoff + skin) per unit time (LE images shear with the flow)."""
+        affine = self.stream_rate * (self.nlist.cutoff + self.nlist.skin) * self.time_since_build
+        return 2.0 * math.sqrt(worst_disp2) + affine
 
     @property
     def pair_offset(self):
@@ -127,9 +137,10 @@ class Simulation:
         t0 = _time.perf_counter()
         box.advance(self.dt)
         worst2 = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned,
-                            self.dt, self.disp)
+                            self.dt, self.disp, self.stream_rate, 0.5 * box.lengths[1])
         t1 = _time.perf_counter()
-        if 2.0 * math.sqrt(worst2) + abs(box.strain_offset - self.offset_at_build) > self.nlist.skin:
+        self.time_since_build += self.dt
+        if self.domain.max(self.rebuild_measure(worst2)) > self.nlist.skin:
             self.rebuild()
         t2 = _time.perf_counter()
         self.compute_forces(with_stress)

@@ -33,7 +33,7 @@ def test_crossing_y_shifts_x_by_offset_and_vx_by_gamma_ly():
     expected_x = (x0[0] + v0[0] * sim.dt - offset) % L
     assert abs(x1[0] - expected_x) < 1e-12 * L
     assert abs(v1[0] - (v0[0] - 10.0 * L)) < 1e-12
-    assert abs(offset - (10.0 * L * sim.time) % L) < 1e-12 * L
+    assert abs(offset - (10.0 * L * sim.time) % L) < 1e-12 * L   # small: no reduction yet
     # and back down again: the reverse shift
     sim.state.v[0, 1] = -0.5
     for _ in range(3):

@@ -74,3 +74,30 @@ def test_stored_images_give_the_minimum_image_after_motion():
             if np.linalg.norm(via_image) < 0.5 * sim.box.lengths[0] * 0.9:
                 assert np.allclose(via_image, (dx, dy, dz), atol=1e-9)
     assert crossed   # some particle left the box between rebuilds
+
+
+@pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
+def test_no_contact_is_missed_between_rebuilds(boundary):
+    """The rebuild check measures displacements relative to the shear flow; at every
+    step each touching pair (brute force) must be in the list."""
+    from conftest import simulation
+    sim = simulation({"particles": {"volume_fraction": 0.55, "diameter": 1.0, "density": 1.0, "seed": 6},
+                      "box": {"boundary": boundary, "size_in_diameters": [7, 7, 7]},
+                      "shear": {"rate": 1.0, "gdot_star": 0.05},
+                      "contact": {"friction": 0.5}})
+    checked = 0
+    for step in range(600):
+        sim.step()
+        if step % 3:
+            continue
+        _, x, _, _, radius = sim.wrapped_owned()
+        ids = sim.state.ids
+        touching = {(min(ids[i], ids[j]), max(ids[i], ids[j]))
+                    for i, j in brute_force_pairs(x, radius, 0.0, sim.box.lengths, boundary != "walls", sim.box.offset)}
+        nl = sim.nlist
+        listed = {(min(ids[i], ids[nl.partners[k]]), max(ids[i], ids[nl.partners[k]]))
+                  for i in range(len(ids)) for k in range(nl.start[i], nl.start[i + 1])}
+        assert touching <= listed
+        checked += len(touching)
+    assert checked > 1000
+    assert 2 <= sim.nlist.builds < 150     # the lists were reused, and rebuilt
