@@ -10,7 +10,9 @@ _LAUNCHER_VARIABLES = ("PMI_RANK", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MPI_LOCA
 
 
 class UnsupportedRankCount(Exception):
-    pass
+    def __init__(self, message, rank):
+        super().__init__(message)
+        self.rank = rank
 
 
 def launched_ranks():
@@ -27,5 +29,5 @@ def make_domain():
     if size > 1:
         raise UnsupportedRankCount(
             f"started on {size} ranks, but this pdem version runs on one rank only "
-            "(slab decomposition is not built yet); run without mpiexec or with -n 1")
+            "(slab decomposition is not built yet); run without mpiexec or with -n 1", rank)
     return SerialDomain()

@@ -163,7 +163,8 @@ def main(argv=None):
         print(f"pdem: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except UnsupportedRankCount as err:
-        print(f"pdem: {err}", file=sys.stderr)
+        if err.rank == 0:       # every rank stops on its own: nothing waits, nothing hangs
+            print(f"pdem: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("pdem: interrupted", file=sys.stderr)
