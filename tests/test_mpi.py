@@ -21,10 +21,11 @@ def mpirun(n, *args, cwd=None):
 
 def test_two_ranks_talk():
     code = ("from mpi4py import MPI; c = MPI.COMM_WORLD; "
-            "print(c.Get_size(), c.allreduce(c.Get_rank() + 1))")
+            "total = c.allreduce(c.Get_rank() + 1); ranks = c.gather(c.Get_rank()); "
+            "c.Get_rank() == 0 and print(c.Get_size(), total, ranks)")
     result = mpirun(2, "-c", code)
     assert result.returncode == 0, result.stderr
-    assert sorted(result.stdout.split("\n")[:2]) == ["2 3", "2 3"]
+    assert result.stdout.strip() == "2 3 [0, 1]"
 
 
 def test_two_rank_run_is_refused_cleanly(tmp_path):
