@@ -7,7 +7,7 @@ import time
 from importlib import resources
 
 from . import __version__
-from .errors import SceneError
+from .errors import RunError, SceneError
 
 EXIT_BAD_INPUT = 2
 
@@ -166,6 +166,9 @@ def main(argv=None):
         if err.rank == 0:       # every rank stops on its own: nothing waits, nothing hangs
             print(f"pdem: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except RunError as err:
+        print(f"pdem: {err}; partial results kept in <output.file>.partial", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("pdem: interrupted", file=sys.stderr)
         return 130

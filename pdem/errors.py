@@ -13,3 +13,7 @@ class SceneError(Exception):
 
 class InputFileError(Exception):
     """A particle file named by the scene cannot be read."""
+
+
+class RunError(Exception):
+    """The run cannot go on (unstable integration); the message says what to change."""

@@ -13,6 +13,7 @@ from . import __version__
 from .box import Box, wrap_all
 from .contacts import collect_history, pair_forces, restore_history, wall_forces
 from .diagnostics import sample
+from .errors import RunError
 from .integrator import kick, kick_drift
 from .neighbours import NeighbourList
 from .packing import lattice_positions, random_packing
@@ -87,6 +88,8 @@ class Simulation:
         wrap_all(st.x, st.v, box.lengths, box.periodic_y, box.offset, box.vshift)
         order = self.nlist.build(st.x, st.radius, box.lengths, box.periodic_y, box.offset)
         st.permute(order)
+        self.force = np.ascontiguousarray(self.force[order])     # valid until the next force pass
+        self.torque = np.ascontiguousarray(self.torque[order])
         if self.walls:
             self.wall_hist = np.ascontiguousarray(self.wall_hist[order])
         if self.hist.shape[0] != len(self.nlist.partners):
@@ -140,7 +143,12 @@ class Simulation:
                             self.dt, self.disp, self.stream_rate, 0.5 * box.lengths[1])
         t1 = _time.perf_counter()
         self.time_since_build += self.dt
-        if self.domain.max(self.rebuild_measure(worst2)) > self.nlist.skin:
+        measure = self.domain.max(self.rebuild_measure(worst2))
+        if not measure <= self.nlist.skin:       # NaN included
+            if not math.isfinite(measure) or self.time_since_build == self.dt:
+                raise RunError(f"unstable at step {self.step_count + 1}: particles moved more than half the "
+                               f"neighbour skin in one step; lower integration.time_step (now {self.dt:.3g} s) "
+                               "or raise integration.steps_per_contact")
             self.rebuild()
         t2 = _time.perf_counter()
         self.compute_forces(with_stress)
