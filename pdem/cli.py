@@ -80,6 +80,8 @@ def cmd_run(args):
     t_setup = time.perf_counter()
     sim = Simulation(scene, domain)
     writer = ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size) if domain.is_root else None
+    if writer is not None:
+        sim.write_initial(writer)
     progress = _Progress(steps) if (domain.is_root and steps >= 1000) else None
     t_run = time.perf_counter()
     ok = False
@@ -97,7 +99,7 @@ def cmd_run(args):
     if domain.is_root:
         last = sim.sample()
         rate = d.n_particles * steps / max(wall, 1e-9)
-        print(f"done: {steps} steps in {wall:.2f} s ({rate:.3g} particle-steps/s; setup {t_run - t_setup:.2f} s), "
+        print(f"done: {steps} steps in {wall:.2f} s ({rate:.3g} particle-steps/s; setup and compilation {t_run - t_setup:.2f} s), "
               f"{sim.nlist.builds} neighbour builds")
         print(f"  strain {last['strain']:.4g}, contacts {int(last['n_contacts'])}, coordination "
               f"{last['coordination']:.3f}, pressure {last['pressure']:.4g} Pa, "

@@ -10,7 +10,7 @@ import numpy as np
 
 
 class ResultsWriter:
-    def __init__(self, path, scene_text, version, n_ranks, flush_every=20):
+    def __init__(self, path, scene_text, version, n_ranks, flush_every=256):
         self.path = os.path.abspath(path)
         self.partial = self.path + ".partial"
         self.file = h5py.File(self.partial, "w")
@@ -21,7 +21,8 @@ class ResultsWriter:
         self.snapshots = self.file.create_group("snapshots")
         self.snapshot_times = []
         self.flush_every = flush_every
-        self.rows = 0
+        self.rows = 0          # rows appended (written + pending)
+        self.pending = []
 
     def add_group(self, name, arrays, attrs=None):
         group = self.file.require_group(name)
@@ -31,18 +32,27 @@ class ResultsWriter:
             group.attrs[key] = value
 
     def append_series(self, row):
-        for key, value in row.items():
-            value = np.asarray(value)
-            if key not in self.series:
-                self.series.create_dataset(key, shape=(0,) + value.shape, maxshape=(None,) + value.shape,
-                                           dtype=value.dtype if value.dtype.kind in "iu" else np.float64,
-                                           chunks=(64,) + value.shape)
-            dset = self.series[key]
-            dset.resize(self.rows + 1, axis=0)
-            dset[self.rows] = value
+        """Rows are buffered and written in blocks: one resize per block, not per row."""
+        self.pending.append(row)
         self.rows += 1
-        if self.rows % self.flush_every == 0:
-            self.file.flush()
+        if len(self.pending) >= self.flush_every:
+            self.flush()
+
+    def flush(self):
+        if not self.pending:
+            return
+        start = self.rows - len(self.pending)
+        for key in self.pending[0]:
+            block = np.asarray([row[key] for row in self.pending])
+            if key not in self.series:
+                dtype = block.dtype if block.dtype.kind in "iu" else np.float64
+                self.series.create_dataset(key, shape=(0,) + block.shape[1:], maxshape=(None,) + block.shape[1:],
+                                           dtype=dtype, chunks=(256,) + block.shape[1:])
+            dset = self.series[key]
+            dset.resize(start + len(block), axis=0)
+            dset[start:] = block
+        self.pending = []
+        self.file.flush()
 
     def snapshot(self, step, time, ids, x, v, omega, radius):
         order = np.argsort(ids)
@@ -56,6 +66,7 @@ class ResultsWriter:
         self.snapshot_times.append((step, time, len(ids)))
 
     def close(self, success=True):
+        self.flush()
         self.file.close()
         if success:
             os.replace(self.partial, self.path)

@@ -78,7 +78,13 @@ class Simulation:
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
         self.stream_rate = d.shear_rate if scene.box.boundary != "periodic" else 0.0
         self.rebuild()
+        self.rebuild()          # the second one compiles the history transfer too
         self.compute_forces(with_stress=True)
+        # compile (or load) the integrator now, not inside the timed loop: dt = 0 is a no-op
+        kick_drift(self.state.x, self.state.v, self.state.omega, self.force, self.torque, self.state.mass,
+                   self.state.inertia, self.state.n_owned, 0.0, self.disp, 0.0, 0.0)
+        kick(self.state.v, self.state.omega, self.force, self.torque, self.state.mass, self.state.inertia,
+             self.state.n_owned, 0.0)
 
     # --- phases
     def rebuild(self):
@@ -182,8 +188,8 @@ class Simulation:
         out = self.scene.output
         series_every, snap_every = out.series_interval, out.snapshot_interval
         first, last = self.step_count, self.step_count + steps
-        if writer is not None and first == 0:
-            self._write(writer, self.sample(), snapshot=True)
+        if writer is not None and first == 0 and writer.rows == 0:
+            self.write_initial(writer)
         for _ in range(steps):
             upcoming = self.step_count + 1
             sample_now = upcoming % series_every == 0 or upcoming == last
@@ -193,6 +199,10 @@ class Simulation:
                 self._write(writer, self.sample(), snapshot=snap)
             if progress is not None:
                 progress(self.step_count - first)
+
+    def write_initial(self, writer):
+        """The step-0 sample and snapshot (compiles the diagnostics)."""
+        self._write(writer, self.sample(), snapshot=True)
 
     def _write(self, writer, row, snapshot):
         t0 = _time.perf_counter()

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import h5py
+import numpy as np
 import pytest
 
 from conftest import ROOT, SCENES
@@ -115,3 +116,36 @@ def test_scene_attribute_reproduces_the_run(tmp_path):
     assert pdem("run", "again.toml", "--out", "b.h5", cwd=tmp_path).returncode == 0
     with h5py.File(tmp_path / "b.h5") as f:
         assert (f["snapshots/200/x"][()] == x_a).all()
+
+
+def test_two_particle_collision_scene_rebounds_with_restitution(tmp_path):
+    """End to end: the shipped scene, through `pdem run`, read back from the HDF5 file."""
+    for e in (0.5, 0.9):
+        out = tmp_path / f"c{e}.h5"
+        result = pdem("run", os.path.join(SCENES, "two_particle_collision.toml"), "--out", str(out),
+                      "--set", f"contact.restitution={e}")
+        assert result.returncode == 0, result.stderr
+        with h5py.File(out) as f:
+            last = max(f["snapshots"], key=int)
+            v0 = f["snapshots/0/v"][:, 0]
+            v1 = f[f"snapshots/{last}/v"][:, 0]
+            touching = f["series/n_contacts"][:]
+        assert touching.max() == 1 and touching[-1] == 0        # they met and parted
+        assert abs((v1[1] - v1[0]) / (v0[0] - v0[1]) - e) < 1e-3
+
+
+@pytest.mark.parametrize("gdot_star", [1e-4, 1e-1])
+def test_sheared_box_stays_bounded_at_the_extremes_of_gdot_star(tmp_path, gdot_star):
+    """Table 3.4's range: stiff (1e-4) and soft (1e-1) particles; 2000 steps stay finite,
+    with overlaps a small (stiff) or moderate (soft) fraction of d."""
+    out = tmp_path / "x.h5"
+    result = pdem("run", "--steps", "2000", "--out", str(out), "--set", f"shear.gdot_star={gdot_star}",
+                  "--set", "output.snapshot_interval=500")
+    assert result.returncode == 0, result.stderr
+    with h5py.File(out) as f:
+        ke = f["series/kinetic_energy_translational"][:]
+        assert np.all(np.isfinite(ke)) and ke.max() < 10 * ke[0]
+        elastic = f["series/elastic_energy"][:]
+        assert np.all(elastic >= 0)
+        x = f["snapshots/2000/x"][()]
+        assert np.all((x >= 0) & (x < 8e-3))
