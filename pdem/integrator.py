@@ -1,5 +1,14 @@
 """Velocity Verlet for translation and rotation (spheres: torque-free rotation is trivial)."""
-from .jit import kernel
+from .jit import inline, kernel
+
+
+@inline
+def _half_kick(v, omega, force, torque, mass, inertia, i, half):
+    a = half / mass[i]
+    b = half / inertia[i]
+    for c in range(3):
+        v[i, c] += a * force[i, c]
+        omega[i, c] += b * torque[i, c]
 
 
 @kernel
@@ -11,14 +20,10 @@ def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp, str
     vx = stream_rate (y - y_mid) since the last rebuild; returns the largest squared one.
     Neighbours drift apart affinely by at most stream_rate |dy| dt, which the
     rebuild check adds separately, so sheared boxes rebuild far less often."""
-    half = 0.5 * dt
     worst = 0.0
     for i in range(n_owned):
-        a = half / mass[i]
-        b = half / inertia[i]
+        _half_kick(v, omega, force, torque, mass, inertia, i, 0.5 * dt)
         for c in range(3):
-            v[i, c] += a * force[i, c]
-            omega[i, c] += b * torque[i, c]
             step = dt * v[i, c]
             x[i, c] += step
             disp[i, c] += step
@@ -31,10 +36,5 @@ def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp, str
 
 @kernel
 def kick(v, omega, force, torque, mass, inertia, n_owned, dt):
-    half = 0.5 * dt
     for i in range(n_owned):
-        a = half / mass[i]
-        b = half / inertia[i]
-        for c in range(3):
-            v[i, c] += a * force[i, c]
-            omega[i, c] += b * torque[i, c]
+        _half_kick(v, omega, force, torque, mass, inertia, i, 0.5 * dt)
