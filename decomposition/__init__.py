@@ -1,5 +1,7 @@
 """Everything MPI lives here. Physics and the step loop see a `domain` object:
-rank, size, and collective reductions; the serial stand-in runs without mpiexec."""
+rank, size, ownership, ghosts, migration, reductions. The serial stand-in runs
+without mpiexec; MPI is initialised only when a launcher started the process."""
+import math
 import os
 
 from .serial import SerialDomain
@@ -15,19 +17,34 @@ class UnsupportedRankCount(Exception):
         self.rank = rank
 
 
-def launched_ranks():
-    """Number of ranks this process was started with (1 without an MPI launcher)."""
+def world():
+    """(communicator or None, size, rank) of this process."""
     if not any(v in os.environ for v in _LAUNCHER_VARIABLES):
-        return 1, 0
+        return None, 1, 0
     from mpi4py import MPI
     comm = MPI.COMM_WORLD
-    return comm.Get_size(), comm.Get_rank()
+    return comm, comm.Get_size(), comm.Get_rank()
 
 
-def make_domain():
-    size, rank = launched_ranks()
-    if size > 1:
+def max_ranks(length, halo):
+    """Slabs must be at least a halo thick."""
+    return max(1, int(math.floor(length / halo * (1 + 1e-12))))
+
+
+def make_domain(scene):
+    """The domain for this process: serial on one rank, slabs on several."""
+    from pdem.box import Box
+    d = scene.derived
+    box = Box(d.box, scene.box.boundary, d.shear_rate, d.wall_velocity)
+    comm, size, rank = world()
+    if size == 1:
+        return SerialDomain(box)
+    dec = scene.decomposition
+    axis = "xyz".index(dec.axis)
+    allowed = max_ranks(d.box[axis], d.halo_width)
+    if size > allowed:
         raise UnsupportedRankCount(
-            f"started on {size} ranks, but this pdem version runs on one rank only "
-            "(slab decomposition is not built yet); run without mpiexec or with -n 1", rank)
-    return SerialDomain()
+            f"decomposition.axis = {dec.axis!r}: {size} slabs of {d.box[axis] / size:.4g} m are thinner than the "
+            f"halo ({d.halo_width:.4g} m); this scene runs on at most {allowed} ranks", rank)
+    from .slab import SlabDomain
+    return SlabDomain(comm, box, dec.axis, d.halo_width, dec.balance_interval, dec.balance_weight)

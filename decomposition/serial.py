@@ -1,11 +1,27 @@
-"""The one-rank stand-in with the interface the MPI domain will have."""
+"""The one-rank stand-in with the interface of the slab domain: no ghosts (the
+periodic images are found by the neighbour list), reductions are identities."""
 import numpy as np
+
+from pdem.neighbours import Frame
 
 
 class SerialDomain:
     rank = 0
     size = 1
     is_root = True
+    bytes_sent = 0
+    n_ghosts = 0
+    balance_interval = 0
+
+    def __init__(self, box=None):
+        self.frame = Frame.whole_box(box) if box is not None else None
+
+    def attach(self, box):
+        if self.frame is None:
+            self.frame = Frame.whole_box(box)
+
+    def owned_part(self, state):
+        return state
 
     def sum(self, value):
         """Sum over ranks of a scalar or array (identity on one rank)."""
@@ -13,6 +29,25 @@ class SerialDomain:
 
     def max(self, value):
         return value
+
+    def imbalance(self, n_owned):
+        return 1.0
+
+    def gather(self, arrays):
+        return arrays
+
+    def balance(self, state, cost):
+        pass
+
+    def migrate(self, state, extras, history):
+        state.drop_ghosts()
+        return state, extras, history
+
+    def exchange_ghosts(self, state):
+        pass
+
+    def update_ghosts(self, state):
+        pass
 
     def abort(self, code=1):
         raise SystemExit(code)

@@ -18,6 +18,7 @@ class Box:
         self.lengths = np.asarray(lengths, dtype=np.float64)
         self.boundary = boundary
         self.periodic_y = boundary != "walls"
+        self.periodic = np.array([1, int(self.periodic_y), 1], dtype=np.int64)
         self.shear_rate = shear_rate if boundary == "lees_edwards" else 0.0
         self.vshift = self.shear_rate * self.lengths[1]
         self.wall_velocity = wall_velocity if boundary == "walls" else 0.0
@@ -44,19 +45,24 @@ class Box:
 
 
 @inline
-def minimum_image(dx, dy, dz, box, periodic_y, offset):
+def minimum_image(dx, dy, dz, box, periodic, offset):
     """Displacement x_i - x_j to the nearest image of j, which sits at
     x_j + (kx Lx + ky offset, ky Ly, kz Lz); returns (dx, dy, dz, kx, ky, kz).
-    ky is also the velocity image: v_j + (ky vshift, 0, 0)."""
+    ky is also the velocity image: v_j + (ky vshift, 0, 0). `periodic` flags the
+    axes that wrap here (a rank's slab axis does not: its ghosts are images)."""
     ky = 0.0
-    if periodic_y:
+    if periodic[1]:
         ky = np.rint(dy / box[1])
         dy -= ky * box[1]
         dx -= ky * offset
-    kx = np.rint(dx / box[0])
-    dx -= kx * box[0]
-    kz = np.rint(dz / box[2])
-    dz -= kz * box[2]
+    kx = 0.0
+    if periodic[0]:
+        kx = np.rint(dx / box[0])
+        dx -= kx * box[0]
+    kz = 0.0
+    if periodic[2]:
+        kz = np.rint(dz / box[2])
+        dz -= kz * box[2]
     return dx, dy, dz, kx, ky, kz
 
 

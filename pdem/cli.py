@@ -4,6 +4,7 @@ import json
 import os
 import sys
 import time
+import traceback
 from importlib import resources
 
 from . import __version__
@@ -69,24 +70,23 @@ def cmd_run(args):
         extra.append(f"integration.steps={args.steps}")
     if args.out is not None:
         extra.append(f"output.file={json.dumps(args.out)}")
-    domain = make_domain()
     scene = _load(args, extra)
     _check_output_path(scene)
+    domain = make_domain(scene)
     d = scene.derived
     steps = scene.integration.steps
     if domain.is_root:
-        print(f"pdem {__version__}: {d.n_particles} particles, {scene.box.boundary} box "
+        print(f"pdem {__version__}: {d.n_particles} particles on {domain.size} rank(s), {scene.box.boundary} box "
               f"{' x '.join(f'{v:.4g}' for v in d.box)} m, dt = {d.dt:.4g} s, {steps} steps", flush=True)
     t_setup = time.perf_counter()
     sim = Simulation(scene, domain)
     writer = ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size) if domain.is_root else None
-    if writer is not None:
-        sim.write_initial(writer)
+    sim.write_initial(writer)
     progress = _Progress(steps) if (domain.is_root and steps >= 1000) else None
     t_run = time.perf_counter()
     ok = False
     try:
-        sim.run(steps, writer, progress)
+        sim.run(steps, writer, progress, record=True)
         ok = True
     finally:
         if progress:
@@ -96,8 +96,8 @@ def cmd_run(args):
                                          **{f"seconds_{k}": v for k, v in sim.timers.items()}})
             writer.close(success=ok)
     wall = time.perf_counter() - t_run
+    last = sim.sample()
     if domain.is_root:
-        last = sim.sample()
         rate = d.n_particles * steps / max(wall, 1e-9)
         print(f"done: {steps} steps in {wall:.2f} s ({rate:.3g} particle-steps/s; setup and compilation {t_run - t_setup:.2f} s), "
               f"{sim.nlist.builds} neighbour builds")
@@ -174,6 +174,13 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("pdem: interrupted", file=sys.stderr)
         return 130
+    except Exception:
+        from decomposition import world
+        comm, size, rank = world()
+        if size > 1:   # one rank failed: end the whole job with its message, never hang
+            print(f"pdem: rank {rank} failed:\n{traceback.format_exc()}", file=sys.stderr, flush=True)
+            comm.Abort(1)
+        raise
 
 
 if __name__ == "__main__":

@@ -73,15 +73,17 @@ def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
 
 
 @kernel
-def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, nbr_image, hist, force, torque,
+def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image, hist, force, torque,
                 box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
                 stress, with_stress):
-    """Adds pair forces and torques (force, torque zeroed by the caller); returns the
-    number of touching pairs. Contacts that opened get their history cleared.
-    Partner j is taken at its image nbr_image[k] fixed at the last rebuild (positions
-    are wrapped only then), displaced with the current Lees-Edwards offset."""
+    """Adds pair forces and torques on owned particles (force, torque zeroed by the
+    caller); returns the number of touching pairs. Contacts that opened get their
+    history cleared. Partner j is taken at its image nbr_image[k] fixed at the last
+    rebuild (positions are wrapped only then), displaced with the current
+    Lees-Edwards offset. A pair with a ghost is computed on both ranks, each
+    updating only its own particle and counting half of the pair in the sums."""
     n = nbr_start.shape[0] - 1
-    contacts = 0
+    contacts = 0.0
     shift = np.empty((27, 3))
     image_shifts(box, offset, shift)
     for i in range(n):
@@ -103,7 +105,9 @@ def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, nbr_image, hist, fo
                     hist[k, 1] = 0.0
                     hist[k, 2] = 0.0
                 continue
-            contacts += 1
+            owned = j < n_owned
+            weight = 1.0 if owned else 0.5
+            contacts += weight
             r = math.sqrt(r2)
             inv = 1.0 / r
             nx, ny, nz = dx * inv, dy * inv, dz * inv
@@ -118,9 +122,6 @@ def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, nbr_image, hist, fo
             fxi += fx
             fyi += fy
             fzi += fz
-            force[j, 0] -= fx
-            force[j, 1] -= fy
-            force[j, 2] -= fz
             # torque = (-r n) x f_t on both spheres
             cx = ny * ftz - nz * fty
             cy = nz * ftx - nx * ftz
@@ -128,19 +129,24 @@ def pair_forces(x, v, omega, radius, mass, nbr_start, nbr_j, nbr_image, hist, fo
             txi -= ri * cx
             tyi -= ri * cy
             tzi -= ri * cz
-            torque[j, 0] -= rj * cx
-            torque[j, 1] -= rj * cy
-            torque[j, 2] -= rj * cz
+            if owned:
+                force[j, 0] -= fx
+                force[j, 1] -= fy
+                force[j, 2] -= fz
+                torque[j, 0] -= rj * cx
+                torque[j, 1] -= rj * cy
+                torque[j, 2] -= rj * cz
             if with_stress:
-                stress[0, 0] += dx * fx
-                stress[0, 1] += dx * fy
-                stress[0, 2] += dx * fz
-                stress[1, 0] += dy * fx
-                stress[1, 1] += dy * fy
-                stress[1, 2] += dy * fz
-                stress[2, 0] += dz * fx
-                stress[2, 1] += dz * fy
-                stress[2, 2] += dz * fz
+                wx, wy, wz = weight * dx, weight * dy, weight * dz
+                stress[0, 0] += wx * fx
+                stress[0, 1] += wx * fy
+                stress[0, 2] += wx * fz
+                stress[1, 0] += wy * fx
+                stress[1, 1] += wy * fy
+                stress[1, 2] += wy * fz
+                stress[2, 0] += wz * fx
+                stress[2, 1] += wz * fy
+                stress[2, 2] += wz * fz
         force[i, 0] += fxi
         force[i, 1] += fyi
         force[i, 2] += fzi

@@ -177,6 +177,12 @@ def derive(scene):
         raise SceneError("box.size", d.box, f"a Lees-Edwards box needs Ly >= 3 x (largest diameter + skin) = {3 * d.cutoff:.4g} m")
     if walls and d.box[1] < 2.0 * d.max_diameter:
         raise SceneError("box.size", d.box, f"the wall gap must hold at least two diameters ({2 * d.max_diameter:.4g} m)")
+    axis = scene.decomposition.axis
+    if axis in ("x", "y") and b.boundary == "lees_edwards":
+        raise SceneError("decomposition.axis", axis, "with Lees-Edwards slabs must be along z (the images across y "
+                         "are displaced in x and must stay on the rank)")
+    from decomposition import max_ranks
+    d.max_ranks = max_ranks(d.box["xyz".index(axis)], d.halo_width)
     d.models = ["dem"]
     if walls:
         d.models.append("walls")
@@ -207,6 +213,7 @@ def info_dict(scene):
         "density": d.density,
         "skin": d.skin,
         "halo_width": d.halo_width,
+        "max_ranks": d.max_ranks,
         "steps": scene.integration.steps,
         "simulated_time": scene.integration.steps * d.dt,
         "models": d.models,

@@ -8,20 +8,22 @@ from .jit import kernel
 
 
 @kernel
-def elastic_energy(x, radius, nbr_start, nbr_j, hist, box, periodic_y, offset, k_n, k_t,
+def elastic_energy(x, radius, nbr_start, nbr_j, hist, box, periodic, offset, k_n, k_t,
                    wall_hist, height, walls, n_owned):
-    """Energy stored in normal and tangential springs (pairs and walls)."""
+    """Energy stored in normal and tangential springs (pairs and walls); a pair with
+    a ghost counts half here (its other half is on the ghost's own rank)."""
     n = nbr_start.shape[0] - 1
     energy = 0.0
     for i in range(n):
         for k in range(nbr_start[i], nbr_start[i + 1]):
             j = nbr_j[k]
             dx, dy, dz, _, _, _ = minimum_image(x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], x[i, 2] - x[j, 2],
-                                          box, periodic_y, offset)
+                                                box, periodic, offset)
             delta = radius[i] + radius[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
             if delta > 0.0:
-                energy += 0.5 * k_n * delta * delta
-                energy += 0.5 * k_t * (hist[k, 0] ** 2 + hist[k, 1] ** 2 + hist[k, 2] ** 2)
+                weight = 0.5 if j < n_owned else 0.25
+                energy += weight * k_n * delta * delta
+                energy += weight * k_t * (hist[k, 0] ** 2 + hist[k, 1] ** 2 + hist[k, 2] ** 2)
     if walls:
         for i in range(n_owned):
             for w in range(2):
@@ -64,7 +66,7 @@ def sample(sim):
     ke_fluct, ke_trans, ke_rot = domain.sum(local)
     wall_hist = sim.wall_hist if sim.walls else np.zeros((1, 2, 3))
     e_el = domain.sum(elastic_energy(st.x, st.radius, sim.nlist.start, sim.nlist.partners, sim.hist,
-                                     box.lengths, box.periodic_y, box.offset, sim.k_n, sim.k_t,
+                                     box.lengths, sim.nlist.frame.periodic, box.offset, sim.k_n, sim.k_t,
                                      wall_hist, box.lengths[1], sim.walls, n))
     volume = box.volume
     stress = domain.sum(sim.contact_stress) / volume

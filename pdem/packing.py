@@ -7,7 +7,7 @@ import numpy as np
 
 from .errors import SceneError
 from .jit import kernel
-from .neighbours import NeighbourList
+from .neighbours import Frame, NeighbourList
 
 
 def draw_diameters(p, n, rng):
@@ -99,15 +99,16 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
     phi = np.sum(np.pi / 6 * diameters ** 3) / np.prod(box)
     start_scale = min(1.0, (0.25 / phi) ** (1.0 / 3.0))
     d_max = 2 * radius.max()
-    nlist = NeighbourList(box, 1.05 * d_max, 0.1 * d_max)
+    nlist = NeighbourList(Frame(np.zeros(3), box, [1, 0 if walls else 1, 1]), 1.05 * d_max, 0.1 * d_max)
     state = [x, radius]
 
     def sweep(scale, count, tol, relax=0.6):
         worst = np.inf
         for k in range(count):
             if k % 10 == 0:
-                order = nlist.build(state[0], state[1] * scale, box, not walls, 0.0)
+                order = nlist.sort_order(state[0], n)
                 state[0], state[1] = state[0][order], state[1][order]
+                nlist.build(state[0], state[1] * scale, n, box, 0.0)
             worst = push_apart(state[0], state[1] * scale, nlist.start, nlist.partners,
                                box, not walls, box[1], walls, relax)
             if worst < tol:

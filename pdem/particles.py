@@ -27,6 +27,28 @@ class ParticleState:
     def __len__(self):
         return len(self.radius)
 
+    @classmethod
+    def from_fields(cls, fields):
+        """A state from a dict of FIELDS arrays (mass and inertia as given)."""
+        state = cls.__new__(cls)
+        for name in cls.FIELDS:
+            setattr(state, name, np.ascontiguousarray(fields[name]))
+        state.n_owned = len(state.radius)
+        return state
+
+    def fields(self, rows=slice(None)):
+        return {name: getattr(self, name)[rows] for name in self.FIELDS}
+
+    def drop_ghosts(self):
+        if len(self.radius) > self.n_owned:
+            for name in self.FIELDS:
+                setattr(self, name, np.ascontiguousarray(getattr(self, name)[:self.n_owned]))
+
+    def append_ghosts(self, fields):
+        """Ghost copies after the owned particles (the state must hold none yet)."""
+        for name in self.FIELDS:
+            setattr(self, name, np.ascontiguousarray(np.concatenate([getattr(self, name), fields[name]])))
+
     FIELDS = ("x", "v", "omega", "radius", "mass", "inertia", "ids")
 
     def permute(self, order):

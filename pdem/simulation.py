@@ -19,7 +19,7 @@ from .neighbours import NeighbourList
 from .packing import lattice_positions, random_packing
 from .particles import ParticleState
 
-PHASES = ("neighbour", "force", "integrate", "diagnostics", "output")
+PHASES = ("neighbour", "force", "integrate", "communicate", "diagnostics", "output")
 
 
 def initial_state(scene, box):
@@ -49,12 +49,18 @@ def initial_state(scene, box):
 
 
 class Simulation:
+    """One rank's share of a run: owned particles (+ ghosts after rebuilds)."""
+
     def __init__(self, scene, domain, state=None):
         d = scene.derived
         self.scene, self.domain = scene, domain
         self.box = Box(d.box, scene.box.boundary, d.shear_rate, d.wall_velocity)
+        if hasattr(domain, "attach"):
+            domain.attach(self.box)
         self.walls = scene.box.boundary == "walls"
-        self.state = state if state is not None else initial_state(scene, self.box)
+        full = state if state is not None else initial_state(scene, self.box)
+        self.n_global = len(full)
+        self.state = domain.owned_part(full)
         c = scene.contact
         self.k_n, self.k_t = d.k_n, d.k_t
         self.zeta2 = 2.0 * d.damping_ratio
@@ -62,7 +68,7 @@ class Simulation:
         self.friction, self.wall_friction = c.friction, d.wall_friction
         self.dt = d.dt
         self.step_count, self.time = 0, 0.0
-        self.nlist = NeighbourList(d.box, 2.0 * float(self.state.radius.max()), d.skin)
+        self.nlist = NeighbourList(domain.frame, d.max_diameter, d.skin)
         n = len(self.state)
         self.force = np.zeros((n, 3))
         self.torque = np.zeros((n, 3))
@@ -74,6 +80,9 @@ class Simulation:
         self.n_pair_contacts = self.n_wall_contacts = 0
         self.lost_history = 0
         self.timers = dict.fromkeys(PHASES, 0.0)
+        self.balance_every = getattr(domain, "balance_interval", 0)
+        self.initial_written = False
+        self.last_balance = 0
         self.offset_at_build = self.build_offset = self.time_since_build = 0.0
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
         self.stream_rate = d.shear_rate if scene.box.boundary != "periodic" else 0.0
@@ -88,23 +97,42 @@ class Simulation:
 
     # --- phases
     def rebuild(self):
-        st, box = self.state, self.box
-        saved = collect_history(self.nlist.start, self.nlist.partners, self.hist, st.ids) \
-            if self.hist.shape[0] else None
-        wrap_all(st.x, st.v, box.lengths, box.periodic_y, box.offset, box.vshift)
-        order = self.nlist.build(st.x, st.radius, box.lengths, box.periodic_y, box.offset)
-        st.permute(order)
-        self.force = np.ascontiguousarray(self.force[order])     # valid until the next force pass
-        self.torque = np.ascontiguousarray(self.torque[order])
+        """Wrap, (balance,) migrate, sort by cell, exchange ghosts, build the list and
+        put every contact spring back on its pair."""
+        st, box, domain = self.state, self.box, self.domain
+        n = st.n_owned
+        if self.hist.shape[0]:
+            saved = collect_history(self.nlist.start, self.nlist.partners, self.hist, st.ids)
+        else:
+            saved = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
+        wrap_all(st.x[:n], st.v[:n], box.lengths, box.periodic_y, box.offset, box.vshift)
+        t0 = _time.perf_counter()
+        if self.balance_every and self.step_count - self.last_balance >= self.balance_every:
+            self.last_balance = self.step_count
+            cost = (np.ones(n) if self.scene.decomposition.balance_weight == "count"
+                    else 1.0 + np.diff(self.nlist.start).astype(np.float64))
+            domain.balance(st, cost)
+            self.nlist.set_frame(domain.frame)
+        extras = {"force": self.force[:n], "torque": self.torque[:n], "disp": self.disp[:n]}
         if self.walls:
-            self.wall_hist = np.ascontiguousarray(self.wall_hist[order])
+            extras["wall_hist"] = self.wall_hist[:n]
+        st, extras, saved = domain.migrate(st, extras, saved)
+        order = self.nlist.sort_order(st.x, st.n_owned)
+        st.permute(order)
+        extras = {k: np.ascontiguousarray(v[order]) for k, v in extras.items()}
+        domain.exchange_ghosts(st)
+        self.timers["communicate"] += _time.perf_counter() - t0
+        self.state = st
+        self.force, self.torque = extras["force"], extras["torque"]   # valid until the next force pass
+        self.disp = np.zeros_like(extras["disp"])
+        if self.walls:
+            self.wall_hist = extras["wall_hist"]
+        self.nlist.build(st.x, st.radius, st.n_owned, box.lengths, box.offset)
         if self.hist.shape[0] != len(self.nlist.partners):
             self.hist = np.zeros((len(self.nlist.partners), 3))
         else:
             self.hist[:] = 0.0
-        if saved is not None:
-            self.lost_history += restore_history(*saved, st.ids, self.nlist.start, self.nlist.partners, self.hist)
-        self.disp[:] = 0.0
+        self.lost_history += restore_history(*saved, st.ids, self.nlist.start, self.nlist.partners, self.hist)
         self.time_since_build = 0.0
         self.offset_at_build = box.strain_offset
         self.build_offset = box.offset
@@ -130,7 +158,7 @@ class Simulation:
             self.contact_stress[:] = 0.0
             self.wall_force[:] = 0.0
         self.n_pair_contacts = pair_forces(
-            st.x, st.v, st.omega, st.radius, st.mass, self.nlist.start, self.nlist.partners, self.nlist.images,
+            st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, self.nlist.start, self.nlist.partners, self.nlist.images,
             self.hist, self.force, self.torque, box.lengths, self.pair_offset, box.vshift,
             self.k_n, self.zeta2, self.k_t, self.eta_t_ratio, self.friction, self.dt,
             self.contact_stress, with_stress)
@@ -142,7 +170,8 @@ class Simulation:
                 self.contact_stress, with_stress)
 
     def step(self, with_stress=False):
-        st, box, t = self.state, self.box, self.timers
+        box, t = self.box, self.timers
+        st = self.state
         t0 = _time.perf_counter()
         box.advance(self.dt)
         worst2 = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned,
@@ -150,20 +179,30 @@ class Simulation:
         t1 = _time.perf_counter()
         self.time_since_build += self.dt
         measure = self.domain.max(self.rebuild_measure(worst2))
-        if not measure <= self.nlist.skin:       # NaN included
+        t2 = _time.perf_counter()
+        comm_before = t["communicate"]
+        rebuilt = not measure <= self.nlist.skin  # NaN included
+        if rebuilt:
             if not math.isfinite(measure) or self.time_since_build == self.dt:
                 raise RunError(f"unstable at step {self.step_count + 1}: particles moved more than half the "
                                f"neighbour skin in one step; lower integration.time_step (now {self.dt:.3g} s) "
                                "or raise integration.steps_per_contact")
             self.rebuild()
-        t2 = _time.perf_counter()
-        self.compute_forces(with_stress)
+            st = self.state
+        else:
+            self.domain.update_ghosts(st)
         t3 = _time.perf_counter()
-        kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned, self.dt)
+        self.compute_forces(with_stress)
         t4 = _time.perf_counter()
-        t["integrate"] += (t1 - t0) + (t4 - t3)
-        t["neighbour"] += t2 - t1
-        t["force"] += t3 - t2
+        kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned, self.dt)
+        t5 = _time.perf_counter()
+        t["integrate"] += (t1 - t0) + (t5 - t4)
+        t["communicate"] += t2 - t1                       # the rebuild check's reduction
+        if rebuilt:
+            t["neighbour"] += (t3 - t2) - (t["communicate"] - comm_before - (t2 - t1))
+        else:
+            t["communicate"] += t3 - t2                   # the ghost update
+        t["force"] += t4 - t3
         self.step_count += 1
         self.time += self.dt
 
@@ -183,32 +222,39 @@ class Simulation:
         self.timers["diagnostics"] += _time.perf_counter() - t0
         return row
 
-    def run(self, steps, writer=None, progress=None):
-        """Advance `steps` steps, writing series and snapshots through `writer`."""
+    def run(self, steps, writer=None, progress=None, record=None):
+        """Advance `steps` steps. With `record` (default: when a writer is given) every
+        rank samples the series and snapshots; the root's `writer` stores them."""
+        record = writer is not None if record is None else record
         out = self.scene.output
         series_every, snap_every = out.series_interval, out.snapshot_interval
         first, last = self.step_count, self.step_count + steps
-        if writer is not None and first == 0 and writer.rows == 0:
+        if record and first == 0 and not self.initial_written:
             self.write_initial(writer)
         for _ in range(steps):
             upcoming = self.step_count + 1
             sample_now = upcoming % series_every == 0 or upcoming == last
             self.step(with_stress=sample_now)
-            if writer is not None and sample_now:
+            if record and sample_now:
                 snap = upcoming == last or (snap_every and upcoming % snap_every == 0)
-                self._write(writer, self.sample(), snapshot=snap)
+                self._write(writer, snapshot=snap)
             if progress is not None:
                 progress(self.step_count - first)
 
     def write_initial(self, writer):
-        """The step-0 sample and snapshot (compiles the diagnostics)."""
-        self._write(writer, self.sample(), snapshot=True)
+        """The step-0 sample and snapshot (compiles the diagnostics); every rank calls it."""
+        self.initial_written = True
+        self._write(writer, snapshot=True)
 
-    def _write(self, writer, row, snapshot):
+    def _write(self, writer, snapshot):
+        row = self.sample()
         t0 = _time.perf_counter()
-        writer.append_series(row)
+        if writer is not None:
+            writer.append_series(row)
         if snapshot:
-            writer.snapshot(self.step_count, self.time, *self.wrapped_owned())
+            particles = self.domain.gather(self.wrapped_owned())
+            if writer is not None:
+                writer.snapshot(self.step_count, self.time, *particles)
         self.timers["output"] += _time.perf_counter() - t0
 
 

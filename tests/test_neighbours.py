@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from pdem.neighbours import NeighbourList, brute_force_pairs
+from pdem.neighbours import Frame, NeighbourList, brute_force_pairs
 from conftest import scene_from
 from pdem.simulation import initial_state
 from pdem.box import Box
@@ -34,11 +34,12 @@ def test_cell_list_equals_brute_force(boundary, offset_fraction, dist):
     box = Box(d.box, boundary)
     state = initial_state(scene, box)
     offset = offset_fraction * d.box[0]
-    periodic_y = boundary != "walls"
-    nlist = NeighbourList(d.box, 2 * state.radius.max(), d.skin)
-    order = nlist.build(state.x, state.radius, box.lengths, periodic_y, offset)
+    offset -= d.box[0] * np.floor(offset / d.box[0] + 0.5)       # as Box.offset reduces it
+    nlist = NeighbourList(Frame.whole_box(box), 2 * state.radius.max(), d.skin)
+    order = nlist.sort_order(state.x, len(state.x))
+    nlist.build(state.x[order], state.radius[order], len(state.x), box.lengths, offset)
     listed = _pairs(nlist, order)
-    brute = set(brute_force_pairs(state.x, state.radius, d.skin, box.lengths, periodic_y, offset))
+    brute = set(brute_force_pairs(state.x, state.radius, d.skin, box.lengths, box.periodic, offset))
     assert len(brute) > len(state.x)          # the test has pairs to find
     assert listed == brute
     # each pair once
@@ -70,7 +71,7 @@ def test_stored_images_give_the_minimum_image_after_motion():
         for k in range(nl.start[i], nl.start[i + 1]):
             j = nl.partners[k]
             via_image = x[i] - x[j] - table[nl.images[k]]
-            dx, dy, dz, *_ = minimum_image(*(x[i] - x[j]), sim.box.lengths, True, offset)
+            dx, dy, dz, *_ = minimum_image(*(x[i] - x[j]), sim.box.lengths, sim.box.periodic, offset)
             if np.linalg.norm(via_image) < 0.5 * sim.box.lengths[0] * 0.9:
                 assert np.allclose(via_image, (dx, dy, dz), atol=1e-9)
     assert crossed   # some particle left the box between rebuilds
@@ -93,7 +94,7 @@ def test_no_contact_is_missed_between_rebuilds(boundary):
         _, x, _, _, radius = sim.wrapped_owned()
         ids = sim.state.ids
         touching = {(min(ids[i], ids[j]), max(ids[i], ids[j]))
-                    for i, j in brute_force_pairs(x, radius, 0.0, sim.box.lengths, boundary != "walls", sim.box.offset)}
+                    for i, j in brute_force_pairs(x, radius, 0.0, sim.box.lengths, sim.box.periodic, sim.box.offset)}
         nl = sim.nlist
         listed = {(min(ids[i], ids[nl.partners[k]]), max(ids[i], ids[nl.partners[k]]))
                   for i in range(len(ids)) for k in range(nl.start[i], nl.start[i + 1])}

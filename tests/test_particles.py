@@ -18,7 +18,7 @@ def _packing(phi, seed=1, **sizes):
 
 
 def _worst_overlap(state, box):
-    pairs = brute_force_pairs(state.x, state.radius, 0.0, box.lengths, True, 0.0)
+    pairs = brute_force_pairs(state.x, state.radius, 0.0, box.lengths, box.periodic, 0.0)
     worst = 0.0
     for i, j in pairs:
         d = state.x[i] - state.x[j]

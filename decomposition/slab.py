@@ -1,0 +1,177 @@
+"""Slab decomposition over MPI: ownership by coordinate along one axis, ghost
+(halo) copies of the particles near the slab faces, migration of owners with all
+they carry (contact springs included), load balancing, reductions, gathers.
+
+Rank r owns the particles with bounds[r] <= coordinate < bounds[r+1]. Ghosts are
+copies of the neighbours' particles within the halo of the faces, shifted by the
+box length across the periodic ends, so locally the slab axis never wraps. The
+ghost lists are fixed at each neighbour rebuild (like LAMMPS' borders); between
+rebuilds only positions, velocities and spins of the ghosts travel.
+"""
+import numpy as np
+from mpi4py import MPI
+
+from pdem.neighbours import Frame
+from pdem.particles import ParticleState
+
+_GHOST_FIELDS = 9          # x, v, omega per ghost and step
+
+
+class SlabDomain:
+    def __init__(self, comm, box, axis, halo, balance_interval=0, balance_weight="count"):
+        self.comm = comm
+        self.rank, self.size = comm.Get_rank(), comm.Get_size()
+        self.is_root = self.rank == 0
+        self.box = box
+        self.axis = "xyz".index(axis)
+        self.length = float(box.lengths[self.axis])
+        self.periodic_axis = bool(box.periodic[self.axis])
+        self.halo = float(halo)
+        self.balance_interval = balance_interval
+        self.balance_weight = balance_weight
+        self.bounds = np.linspace(0.0, self.length, self.size + 1)
+        self.bytes_sent = 0          # cumulative, for the scaling report
+        self.n_ghosts = 0
+        self._neighbours()
+        self._update_frame()
+        self._send = {}
+
+    # ----- geometry
+    def _neighbours(self):
+        r, k = self.rank, self.size
+        self.down = (r - 1) % k if (r > 0 or self.periodic_axis) else MPI.PROC_NULL
+        self.up = (r + 1) % k if (r < k - 1 or self.periodic_axis) else MPI.PROC_NULL
+
+    def _update_frame(self):
+        a, lo, hi = self.axis, self.bounds[self.rank], self.bounds[self.rank + 1]
+        origin = np.zeros(3)
+        extent = self.box.lengths.copy()
+        periodic = self.box.periodic.copy()
+        origin[a] = lo - self.halo
+        extent[a] = hi - lo + 2.0 * self.halo
+        periodic[a] = 0
+        self.frame = Frame(origin, extent, periodic)
+
+    def owner(self, coordinate):
+        return np.clip(np.searchsorted(self.bounds[1:-1], coordinate, side="right"), 0, self.size - 1)
+
+    def owned_part(self, state):
+        """This rank's share of a full state that every rank built identically."""
+        mine = self.owner(state.x[:, self.axis]) == self.rank
+        return ParticleState.from_fields(state.fields(mine))
+
+    # ----- reductions
+    def sum(self, value):
+        if np.ndim(value):
+            value = np.ascontiguousarray(value, dtype=np.float64)
+            out = np.empty_like(value)
+            self.comm.Allreduce(value, out, op=MPI.SUM)
+            return out
+        return self.comm.allreduce(value, op=MPI.SUM)
+
+    def max(self, value):
+        return self.comm.allreduce(value, op=MPI.MAX)
+
+    def imbalance(self, n_owned):
+        counts = self.comm.allgather(n_owned)
+        return max(counts) / max(np.mean(counts), 1e-300)
+
+    def gather(self, arrays):
+        """Concatenated arrays of all ranks on the root (None elsewhere)."""
+        parts = self.comm.gather(arrays, root=0)
+        if not self.is_root:
+            return None
+        return tuple(np.concatenate([p[k] for p in parts]) for k in range(len(arrays)))
+
+    def abort(self, code=1):
+        self.comm.Abort(code)
+
+    # ----- load balance
+    def balance(self, state, cost):
+        """Move the slab faces so that every slab carries the same total cost
+        (particle count or pair count), keeping each slab at least a halo thick."""
+        n = state.n_owned
+        bins = 4096
+        local, _ = np.histogram(state.x[:n, self.axis], bins=bins, range=(0.0, self.length), weights=cost)
+        total = self.sum(local.astype(np.float64))
+        cumulative = np.concatenate([[0.0], np.cumsum(total)])
+        edges = np.linspace(0.0, self.length, bins + 1)
+        targets = cumulative[-1] * np.arange(1, self.size) / self.size
+        inner = np.interp(targets, cumulative, edges)
+        bounds = np.concatenate([[0.0], inner, [self.length]])
+        for k in range(1, self.size):                 # at least a halo thick, forwards
+            bounds[k] = max(bounds[k], bounds[k - 1] + self.halo)
+        for k in range(self.size - 1, 0, -1):         # and backwards
+            bounds[k] = min(bounds[k], bounds[k + 1] - self.halo)
+        self.bounds = bounds
+        self._update_frame()
+
+    # ----- migration
+    def migrate(self, state, extras, history):
+        """Send owned particles whose coordinate left the slab to their new owner,
+        with their per-particle extras (wall springs, forces) and every contact
+        spring they take part in. Returns the new state, extras and history."""
+        state.drop_ghosts()
+        dest = self.owner(state.x[:, self.axis])
+        leaving = dest != self.rank
+        id_a, id_b, u = history
+        outgoing = [None] * self.size
+        for q in np.unique(dest[leaving]):
+            sel = dest == q
+            ids = state.ids[sel]
+            springs = np.isin(id_a, ids) | np.isin(id_b, ids)
+            outgoing[q] = (state.fields(sel), {k: v[sel] for k, v in extras.items()},
+                           (id_a[springs], id_b[springs], u[springs]))
+            self.bytes_sent += int(sel.sum()) * (17 * 8 + sum(v[sel][0].nbytes for v in extras.values())) \
+                + int(springs.sum()) * 40
+        incoming = self.comm.alltoall(outgoing)
+        keep = ~leaving
+        parts = [(state.fields(keep), {k: v[keep] for k, v in extras.items()}, history)]
+        parts += [p for p in incoming if p is not None]
+        fields = {name: np.concatenate([p[0][name] for p in parts]) for name in ParticleState.FIELDS}
+        extras = {k: np.ascontiguousarray(np.concatenate([p[1][k] for p in parts])) for k in extras}
+        history = tuple(np.concatenate([p[2][m] for p in parts]) for m in range(3))
+        return ParticleState.from_fields(fields), extras, history
+
+    # ----- ghosts
+    def exchange_ghosts(self, state):
+        """Append ghost copies of the neighbours' particles within the halo."""
+        n, a = state.n_owned, self.axis
+        c = state.x[:n, a]
+        lo, hi = self.bounds[self.rank], self.bounds[self.rank + 1]
+        plans = []
+        for dest, source, select, shift in (
+                (self.down, self.up, c < lo + self.halo, self.length if self.rank == 0 else 0.0),
+                (self.up, self.down, c >= hi - self.halo, -self.length if self.rank == self.size - 1 else 0.0)):
+            index = np.nonzero(select)[0] if dest != MPI.PROC_NULL else np.zeros(0, dtype=np.int64)
+            fields = state.fields(index)
+            fields["x"] = fields["x"].copy()
+            fields["x"][:, a] += shift
+            received = self.comm.sendrecv(fields, dest=dest, source=source)
+            self.bytes_sent += len(index) * 13 * 8
+            plans.append((dest, source, index, shift, received))
+        self._send = []
+        ghosts = [p[4] for p in plans if p[4] is not None]
+        start = n
+        for dest, source, index, shift, received in plans:
+            count = 0 if received is None else len(received["radius"])
+            self._send.append((dest, source, index, shift, np.empty((len(index), _GHOST_FIELDS)),
+                               slice(start, start + count), np.empty((count, _GHOST_FIELDS))))
+            start += count
+        if ghosts:
+            state.append_ghosts({name: np.concatenate([g[name] for g in ghosts]) for name in ParticleState.FIELDS})
+        self.n_ghosts = len(state.radius) - n
+
+    def update_ghosts(self, state):
+        """Positions, velocities and spins of the ghosts, once per step."""
+        a = self.axis
+        for dest, source, index, shift, send, slots, recv in self._send:
+            send[:, 0:3] = state.x[index]
+            send[:, a] += shift
+            send[:, 3:6] = state.v[index]
+            send[:, 6:9] = state.omega[index]
+            self.comm.Sendrecv(send, dest=dest, recvbuf=recv, source=source)
+            self.bytes_sent += send.nbytes
+            state.x[slots] = recv[:, 0:3]
+            state.v[slots] = recv[:, 3:6]
+            state.omega[slots] = recv[:, 6:9]
