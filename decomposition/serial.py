@@ -11,6 +11,7 @@ class SerialDomain:
     is_root = True
     bytes_sent = 0
     n_ghosts = 0
+    migrated = 0
     balance_interval = 0
 
     def __init__(self, box=None):

@@ -32,6 +32,7 @@ class SlabDomain:
         self.bounds = np.linspace(0.0, self.length, self.size + 1)
         self.bytes_sent = 0          # cumulative, for the scaling report
         self.n_ghosts = 0
+        self.migrated = 0            # cumulative count of particles this rank sent away
         self._neighbours()
         self._update_frame()
         self._send = {}
@@ -114,6 +115,7 @@ class SlabDomain:
         state.drop_ghosts()
         dest = self.owner(state.x[:, self.axis])
         leaving = dest != self.rank
+        self.migrated += int(leaving.sum())
         id_a, id_b, u = history
         outgoing = [None] * self.size
         for q in np.unique(dest[leaving]):

@@ -89,6 +89,10 @@ def sample(sim):
         "coordination": (2.0 * n_pp + n_pw) / max(n_total, 1.0),
         "velocity_profile": mean_v[:, 0],
         "neighbour_builds": sim.nlist.builds,
+        # the decomposition's own series (not part of the physics: they differ with the rank count)
+        "decomposition_imbalance": domain.imbalance(n),
+        "decomposition_migrations": domain.sum(float(domain.migrated)),
+        "decomposition_ghosts": domain.sum(float(domain.n_ghosts)),
     }
     if sim.walls:
         row["n_wall_contacts"] = n_pw

@@ -1,7 +1,5 @@
-"""Two-rank runs under mpiexec (the mpich wheel from PyPI, or the cluster's MPI).
-
-Until the slab decomposition lands, a multi-rank start must end every rank at once
-with one clear line and exit status 2, writing nothing; mpi4py itself must work."""
+"""MPI basics under mpiexec (the mpich wheel from PyPI, or the cluster's MPI):
+mpi4py works, a failure on one rank ends the job, one rank under mpiexec runs."""
 import os
 import shutil
 import subprocess
@@ -28,14 +26,30 @@ def test_two_ranks_talk():
     assert result.stdout.strip() == "2 3 [0, 1]"
 
 
-def test_two_rank_run_is_refused_cleanly(tmp_path):
-    result = mpirun(2, "-m", "pdem.cli", "run", "--steps", "10", cwd=tmp_path)
+FAILING_RANK = """
+import sys
+from decomposition import world
+comm, size, rank = world()
+import pdem.simulation as simulation
+if rank == 1:
+    original = simulation.Simulation.step
+    def failing(self, *args, **kwargs):
+        if self.step_count == 5:
+            raise RuntimeError("injected failure on rank 1")
+        return original(self, *args, **kwargs)
+    simulation.Simulation.step = failing
+from pdem.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_an_exception_on_one_rank_ends_the_whole_job(tmp_path):
+    """Rank 0 waits in a reduction while rank 1 fails: the job must end, not hang."""
+    result = mpirun(2, "-c", FAILING_RANK, "run", "--steps", "50", cwd=tmp_path)
     assert result.returncode != 0
-    lines = [line for line in result.stderr.splitlines() if line.startswith("pdem:")]
-    assert lines == ["pdem: started on 2 ranks, but this pdem version runs on one rank only "
-                     "(slab decomposition is not built yet); run without mpiexec or with -n 1"]
-    assert "Traceback" not in result.stderr
-    assert os.listdir(tmp_path) == []
+    assert "injected failure on rank 1" in result.stderr
+    assert "pdem: rank 1 failed" in result.stderr
+    assert not (tmp_path / "pdem_results.h5").exists()
 
 
 def test_one_rank_under_mpiexec_runs(tmp_path):

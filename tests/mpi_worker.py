@@ -1,0 +1,108 @@
+"""Checks that must run inside an MPI job: `mpiexec -n K python tests/mpi_worker.py CASE`.
+Prints one line `ok ...` on the root and exits 0, or raises (and the job aborts)."""
+import os
+import sys
+
+import numpy as np
+import tomli_w
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from decomposition import make_domain, world          # noqa: E402
+from pdem.neighbours import brute_force_pairs          # noqa: E402
+from pdem.scene import load_scene                      # noqa: E402
+from pdem.simulation import Simulation                 # noqa: E402
+
+
+def scene(boundary, n_diameters=(8, 8, 12), gdot=0.05, **particles):
+    tables = {"particles": {"volume_fraction": 0.55, "diameter": 1.0, "density": 1.0, "seed": 21,
+                            "velocity_fluctuation": 0.3, **particles},
+              "box": {"boundary": boundary, "size_in_diameters": list(n_diameters)},
+              "shear": {"rate": 1.0, "gdot_star": gdot}, "contact": {"friction": 0.5}}
+    return load_scene(text=tomli_w.dumps(tables))
+
+
+def case_ids_conserved(boundary):
+    sim = Simulation(scene(boundary), make_domain(scene(boundary)))
+    comm = sim.domain.comm
+    ids0 = np.sort(np.concatenate(comm.allgather(sim.state.ids[:sim.state.n_owned])))
+    crossed_y = 0
+    for _ in range(300):
+        y_before = sim.state.x[:sim.state.n_owned, 1].copy()
+        ids_before = sim.state.ids[:sim.state.n_owned].copy()
+        sim.step()
+        if sim.state.ids[:sim.state.n_owned].shape == ids_before.shape and np.all(sim.state.ids[:sim.state.n_owned] == ids_before):
+            y = sim.state.x[:sim.state.n_owned, 1]
+            crossed_y += int(np.sum((y_before < sim.box.lengths[1]) & (y >= sim.box.lengths[1])))
+        ids = np.sort(np.concatenate(comm.allgather(sim.state.ids[:sim.state.n_owned])))
+        assert len(ids) == len(ids0) and np.array_equal(ids, ids0), "particles lost or duplicated"
+    migrated = comm.allreduce(sim.domain.migrated)
+    crossed_y = comm.allreduce(crossed_y)
+    assert migrated > 0, "no particle crossed a slab face: the test proves nothing"
+    if boundary == "lees_edwards":
+        assert crossed_y > 0, "no particle crossed y = Ly"
+    return f"{len(ids0)} particles, {migrated} migrations, {crossed_y} crossings of y = Ly"
+
+
+def case_ghost_partners(boundary):
+    sim = Simulation(scene(boundary), make_domain(scene(boundary)))
+    for _ in range(50):
+        sim.step()
+    sim.rebuild()
+    st, nl = sim.state, sim.nlist
+    comm = sim.domain.comm
+    # this rank's pairs (by id) within the cutoff of an owned particle
+    mine = set()
+    for i in range(st.n_owned):
+        for k in range(nl.start[i], nl.start[i + 1]):
+            a, b = st.ids[i], st.ids[nl.partners[k]]
+            mine.add((min(a, b), max(a, b)))
+    owned_ids = set(st.ids[:st.n_owned].tolist())
+    all_ids = np.concatenate(comm.allgather(st.ids[:st.n_owned]))
+    _, wx, _, _, wr = sim.wrapped_owned()
+    all_x = np.concatenate(comm.allgather(wx))
+    all_r = np.concatenate(comm.allgather(wr))
+    brute = brute_force_pairs(all_x, all_r, nl.skin, sim.box.lengths, sim.box.periodic, sim.box.offset)
+    expected = {(min(all_ids[i], all_ids[j]), max(all_ids[i], all_ids[j])) for i, j in brute
+                if all_ids[i] in owned_ids or all_ids[j] in owned_ids}
+    assert mine == expected, f"rank {sim.domain.rank}: {len(mine ^ expected)} pairs differ"
+    total = comm.allreduce(len(mine))
+    return f"{total} pair entries match brute force; ghosts {comm.allreduce(sim.domain.n_ghosts)}"
+
+
+def case_balance(boundary):
+    tables = scene(boundary)
+    tables.raw.setdefault("decomposition", {}).update({"balance_interval": 1})
+    balanced = load_scene(text=tomli_w.dumps(tables.raw))
+    sim = Simulation(balanced, make_domain(balanced))
+    comm = sim.domain.comm
+    # a deliberately uneven start: move the slab faces far to one side
+    k = sim.domain.size
+    sim.domain.bounds = np.concatenate([[0.0], sim.domain.halo * np.arange(1, k) * 1.01, [sim.domain.length]])
+    sim.domain._update_frame()
+    sim.nlist.set_frame(sim.domain.frame)
+    sim.rebuild()
+    before = sim.domain.imbalance(sim.state.n_owned)
+    sim.step()
+    sim.rebuild()    # a step has passed (balance_interval = 1): this rebuild balances
+    after = sim.domain.imbalance(sim.state.n_owned)
+    assert before > 1.5 and after < 0.5 * (before + 1.0) and after < 1.2, (before, after)
+    for _ in range(30):
+        sim.step()
+    ids = np.concatenate(comm.allgather(sim.state.ids[:sim.state.n_owned]))
+    assert len(np.unique(ids)) == sim.n_global
+    return f"imbalance {before:.2f} -> {after:.3f}"
+
+
+if __name__ == "__main__":
+    case, boundary = sys.argv[1], sys.argv[2]
+    comm, size, rank = world()
+    try:
+        message = globals()["case_" + case](boundary)
+    except Exception:
+        import traceback
+        print(f"rank {rank}: {traceback.format_exc()}", file=sys.stderr, flush=True)
+        comm.Abort(1)
+        sys.exit(1)
+    if rank == 0:
+        print("ok", message)

@@ -1,0 +1,136 @@
+"""The same scene on 1 and K ranks (mpiexec, oversubscribed where K > cores): the
+answer must not depend on K. Tolerances: per-id positions and velocities 1e-9 of the
+field's largest magnitude and every series 1e-10 of its own; round-off from the
+different summation order grows over 200 steps of a dense flow to ~1e-12 here."""
+import os
+import shutil
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import ROOT, SCENES
+
+BIN = os.path.dirname(sys.executable)
+MPIEXEC = shutil.which("mpiexec", path=BIN + os.pathsep + os.environ.get("PATH", ""))
+pytestmark = pytest.mark.skipif(MPIEXEC is None, reason="no mpiexec: pip install mpich")
+WORKER = os.path.join(ROOT, "tests", "mpi_worker.py")
+
+# about 2,000 particles that move enough in 200 steps to cross slab faces
+SMALL = ["--set", "box.size_in_diameters=[12, 12, 12]", "--set", "shear.gdot_star=0.05",
+         "--set", "particles.velocity_fluctuation=0.01", "--set", "output.series_interval=20",
+         "--set", "output.snapshot_interval=100"]
+
+
+def pdem_run(ranks, scene, out, *args):
+    command = [MPIEXEC, "-n", str(ranks)] if ranks > 1 else []
+    result = subprocess.run(command + [sys.executable, "-m", "pdem.cli", "run", scene, "--out", str(out), *args],
+                            capture_output=True, text=True, timeout=600)
+    return result
+
+
+def assert_same_run(one, many):
+    with h5py.File(one) as a, h5py.File(many) as b:
+        assert a.attrs["n_ranks"] == 1 and b.attrs["n_ranks"] > 1
+        assert sorted(a["series"]) == sorted(b["series"])
+        assert sorted(a["snapshots"], key=int) == sorted(b["snapshots"], key=int)
+        for key in a["series"]:
+            if key.startswith("decomposition_") or key == "neighbour_builds":
+                continue
+            x, y = a["series"][key][()], b["series"][key][()]
+            assert x.shape == y.shape
+            scale = np.abs(x).max()
+            assert np.all(np.abs(x - y) <= 1e-10 * scale), key
+        for step in a["snapshots"]:
+            sa, sb = a["snapshots"][step], b["snapshots"][step]
+            assert np.array_equal(sa["id"][()], sb["id"][()])
+            for field in ("x", "v", "omega", "radius"):
+                x, y = sa[field][()], sb[field][()]
+                assert np.all(np.abs(x - y) <= 1e-9 * np.abs(x).max()), (step, field)
+        assert b["series/decomposition_migrations"][-1] > 0, "no particle changed rank: nothing was tested"
+
+
+@pytest.mark.parametrize("name", ["sheared_box", "wall_shear"])
+def test_one_and_two_ranks_agree(tmp_path, name):
+    scene = os.path.join(SCENES, name + ".toml")
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    for ranks, out in ((1, one), (2, two)):
+        result = pdem_run(ranks, scene, out, "--steps", "200", *SMALL)
+        assert result.returncode == 0, result.stderr
+    with h5py.File(one) as f:
+        assert 1800 < len(f["snapshots/0/id"]) < 2200
+    assert_same_run(one, two)
+
+
+@pytest.mark.parametrize("ranks", [3, 4])
+def test_three_and_four_ranks_agree_with_one(tmp_path, ranks):
+    scene = os.path.join(SCENES, "sheared_box.toml")
+    one, many = tmp_path / "one.h5", tmp_path / "many.h5"
+    for k, out in ((1, one), (ranks, many)):
+        result = pdem_run(k, scene, out, "--steps", "200", *SMALL)
+        assert result.returncode == 0, result.stderr
+    assert_same_run(one, many)
+
+
+def test_too_many_ranks_is_refused_with_the_largest_allowed(tmp_path):
+    out = tmp_path / "x.h5"
+    result = pdem_run(4, os.path.join(SCENES, "sheared_box.toml"), out, "--steps", "10",
+                      "--set", "box.size_in_diameters=[12, 12, 3]")
+    assert result.returncode != 0
+    lines = [line for line in result.stderr.splitlines() if line.startswith("pdem:")]
+    assert len(lines) == 1 and "at most 2 ranks" in lines[0] and "decomposition.axis" in lines[0]
+    assert "Traceback" not in result.stderr
+    assert os.listdir(tmp_path) == []
+
+
+def test_sliding_contact_keeps_its_spring_across_a_slab_face(tmp_path):
+    """Two spheres pressed together and sliding along x while both cross z = Lz/2
+    (the face between rank 0 and rank 1) during the contact."""
+    d = 1e-3
+    csv = tmp_path / "pair.csv"
+    z0 = 4 * d - 0.15 * d
+    csv.write_text("id,x,y,z,vx,vy,vz,radius\n"
+                   f"7,{4 * d!r},{4 * d - 0.4999 * d!r},{z0!r},0.25,0.03,6.0,{d / 2!r}\n"
+                   f"9,{4 * d!r},{4 * d + 0.4999 * d!r},{z0!r},-0.25,-0.03,6.0,{d / 2!r}\n")
+    scene = tmp_path / "pair.toml"
+    scene.write_text(f"""
+[particles]
+arrangement = "file"
+file = "pair.csv"
+density = 2500.0
+[box]
+boundary = "periodic"
+size = [0.008, 0.008, 0.008]
+[contact]
+stiffness = 1000.0
+restitution = 0.7
+friction = 0.3
+[integration]
+steps = 60
+[output]
+series_interval = 1
+snapshot_interval = 30
+""")
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    for ranks, out in ((1, one), (2, two)):
+        result = pdem_run(ranks, str(scene), out)
+        assert result.returncode == 0, result.stderr
+    with h5py.File(two) as f:
+        touching = f["series/n_contacts"][()]
+        migrations = f["series/decomposition_migrations"][()]
+        crossed = int(np.argmax(migrations > 0))
+        assert migrations[-1] == 2 and touching[crossed] == 1 and touching[crossed + 5] == 1
+        spin = f["snapshots/60/omega"][()]
+        assert np.abs(spin).max() > 1.0        # the spring turned them
+    assert_same_run(one, two)
+
+
+@pytest.mark.parametrize("case", ["ids_conserved", "ghost_partners", "balance"])
+@pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
+def test_inside_an_mpi_job(case, boundary):
+    result = subprocess.run([MPIEXEC, "-n", "2", sys.executable, WORKER, case, boundary],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.startswith("ok"), result.stdout
