@@ -63,7 +63,7 @@ class _Progress:
 
 def cmd_run(args):
     from decomposition import make_domain
-    from .output import ResultsWriter
+    from .output import RankSnapshots, ResultsWriter
     from .simulation import Simulation
     extra = []
     if args.steps is not None:
@@ -81,6 +81,8 @@ def cmd_run(args):
     t_setup = time.perf_counter()
     sim = Simulation(scene, domain)
     writer = ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size) if domain.is_root else None
+    if scene.decomposition.snapshots == "per_rank":
+        sim.rank_snapshots = RankSnapshots(scene.output.file, domain.rank)
     sim.write_initial(writer)
     progress = _Progress(steps) if (domain.is_root and steps >= 1000) else None
     t_run = time.perf_counter()
@@ -91,6 +93,8 @@ def cmd_run(args):
     finally:
         if progress:
             progress.close()
+        if sim.rank_snapshots is not None:
+            sim.rank_snapshots.close(success=ok)
         if writer is not None:
             writer.add_group("run", {}, {"wall_seconds": time.perf_counter() - t_run,
                                          **{f"seconds_{k}": v for k, v in sim.timers.items()}})
@@ -156,20 +160,27 @@ def build_parser():
     return parser
 
 
+def _rank():
+    from decomposition import world
+    return world()[2]
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     from decomposition import UnsupportedRankCount
     try:
         return args.func(args)
     except SceneError as err:
-        print(f"pdem: {err}", file=sys.stderr)
+        if _rank() == 0:      # every rank reads the same scene and stops alike
+            print(f"pdem: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except UnsupportedRankCount as err:
         if err.rank == 0:       # every rank stops on its own: nothing waits, nothing hangs
             print(f"pdem: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except RunError as err:
-        print(f"pdem: {err}; partial results kept in <output.file>.partial", file=sys.stderr)
+        if _rank() == 0:
+            print(f"pdem: {err}; partial results kept in <output.file>.partial", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("pdem: interrupted", file=sys.stderr)

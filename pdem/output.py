@@ -100,3 +100,51 @@ def write_xdmf(h5_path, snapshots):
         fh.write(text)
     os.replace(tmp, path)
     return path
+
+
+def rank_file_name(path, rank):
+    stem = os.path.splitext(os.path.abspath(path))[0]
+    return f"{stem}.rank{rank:04d}.h5"
+
+
+class RankSnapshots:
+    """per_rank snapshots: every rank writes its own particles to <stem>.rankNNNN.h5;
+    the root's results file joins them with HDF5 virtual datasets (same layout as
+    gathered snapshots, rows in rank order instead of id order)."""
+
+    def __init__(self, path, rank):
+        self.path = rank_file_name(path, rank)
+        self.partial = self.path + ".partial"
+        self.file = h5py.File(self.partial, "w")
+
+    def write(self, step, time, ids, x, v, omega, radius):
+        group = self.file.create_group(f"snapshots/{step}")
+        group.attrs["time"] = time
+        for name, value in (("id", ids), ("x", x), ("v", v), ("omega", omega), ("radius", radius)):
+            group[name] = value
+
+    def close(self, success=True):
+        self.file.close()
+        if success:
+            os.replace(self.partial, self.path)
+
+
+def add_virtual_snapshot(writer, step, time, counts, results_path):
+    """/snapshots/<step> of the results file as virtual datasets over the rank files
+    (source names relative to the results file, so the folder can be moved)."""
+    group = writer.snapshots.create_group(str(step))
+    group.attrs["time"] = time
+    total = int(np.sum(counts))
+    for name, tail, dtype in (("id", (), np.int64), ("x", (3,), np.float64), ("v", (3,), np.float64),
+                              ("omega", (3,), np.float64), ("radius", (), np.float64)):
+        layout = h5py.VirtualLayout(shape=(total,) + tail, dtype=dtype)
+        start = 0
+        for rank, count in enumerate(counts):
+            count = int(count)
+            if count:
+                source = os.path.basename(rank_file_name(results_path, rank))
+                layout[start:start + count] = h5py.VirtualSource(source, f"snapshots/{step}/{name}",
+                                                                 shape=(count,) + tail)
+            start += count
+        group.create_virtual_dataset(name, layout)
+    writer.snapshot_times.append((step, time, total))

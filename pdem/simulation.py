@@ -17,6 +17,7 @@ from .errors import RunError
 from .integrator import kick, kick_drift
 from .neighbours import NeighbourList
 from .packing import lattice_positions, random_packing
+from .output import add_virtual_snapshot
 from .particles import ParticleState
 
 PHASES = ("neighbour", "force", "integrate", "communicate", "diagnostics", "output")
@@ -82,6 +83,7 @@ class Simulation:
         self.timers = dict.fromkeys(PHASES, 0.0)
         self.balance_every = getattr(domain, "balance_interval", 0)
         self.initial_written = False
+        self.rank_snapshots = None      # output.RankSnapshots for per-rank snapshot files
         self.last_balance = 0
         self.offset_at_build = self.build_offset = self.time_since_build = 0.0
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
@@ -252,9 +254,16 @@ class Simulation:
         if writer is not None:
             writer.append_series(row)
         if snapshot:
-            particles = self.domain.gather(self.wrapped_owned())
-            if writer is not None:
-                writer.snapshot(self.step_count, self.time, *particles)
+            particles = self.wrapped_owned()
+            if self.rank_snapshots is None:
+                particles = self.domain.gather(particles)
+                if writer is not None:
+                    writer.snapshot(self.step_count, self.time, *particles)
+            else:
+                self.rank_snapshots.write(self.step_count, self.time, *particles)
+                counts = self.domain.gather((np.array([len(particles[0])]),))
+                if writer is not None:
+                    add_virtual_snapshot(writer, self.step_count, self.time, counts[0], writer.path)
         self.timers["output"] += _time.perf_counter() - t0
 
 

@@ -134,3 +134,22 @@ def test_inside_an_mpi_job(case, boundary):
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.startswith("ok"), result.stdout
+
+
+def test_per_rank_snapshot_files_join_into_the_gathered_layout(tmp_path):
+    scene = os.path.join(SCENES, "sheared_box.toml")
+    gathered, joined = tmp_path / "g.h5", tmp_path / "sub" / "j.h5"
+    joined.parent.mkdir()
+    for out, mode in ((gathered, "gathered"), (joined, "per_rank")):
+        result = pdem_run(2, scene, out, "--steps", "40", *SMALL, "--set", f"decomposition.snapshots={mode!r}")
+        assert result.returncode == 0, result.stderr
+    assert sorted(os.listdir(joined.parent)) == ["j.h5", "j.rank0000.h5", "j.rank0001.h5", "j.xdmf"]
+    moved = tmp_path / "moved"
+    shutil.move(str(joined.parent), str(moved))       # sources are relative: the folder can move
+    with h5py.File(gathered) as a, h5py.File(moved / "j.h5") as b:
+        for step in a["snapshots"]:
+            assert b["snapshots"][step]["x"].is_virtual
+            order = np.argsort(b["snapshots"][step]["id"][()])
+            for field in ("id", "x", "v", "omega", "radius"):
+                assert np.array_equal(a["snapshots"][step][field][()], b["snapshots"][step][field][()][order])
+            assert a["snapshots"][step].attrs["time"] == b["snapshots"][step].attrs["time"]
