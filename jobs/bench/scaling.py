@@ -1,0 +1,158 @@
+#!/usr/bin/env python
+"""Strong and weak scaling of the sheared box (the peers' contact law, phi = 0.55,
+Lees-Edwards, slabs along z), printed as one JSON object.
+
+    python jobs/bench/scaling.py --n 50000 --ranks 1,2
+    python jobs/bench/scaling.py --n 50000 --ranks 1,2,4,8,16 --weak     # a 16-core machine
+    python jobs/bench/scaling.py --ranks 1,2 --data prep.data --lammps LMP --deck in.shear.lammps
+
+`runs` (strong scaling, fixed N) has per rank count: ranks, n_particles,
+particle_steps_per_second, speedup, capacity_particle_steps_per_second,
+efficiency_vs_capacity, comm_fraction, ghost_fraction, bytes_sent_per_step_per_rank
+and seconds_per_phase. The capacity of K cores is measured in the same invocation:
+K concurrent one-rank runs of N/K particles each (on shared vCPUs two processes do
+not get twice the throughput of one). `weak_runs` keeps N/K fixed, stretching z.
+With --lammps the peers' LAMMPS deck runs on the same rank counts, interleaved.
+"""
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+
+def mpiexec():
+    found = shutil.which("mpiexec", path=os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""))
+    if not found:
+        sys.exit("scaling.py: no mpiexec; pip install mpich (or load your MPI)")
+    return found
+
+
+def write_state(path, n, tiles=1):
+    """A random packing of n particles (phi 0.55), tiled `tiles` times along z."""
+    from pdem.box import Box
+    from pdem.simulation import initial_state
+    from scaling_run import make_scene
+    scene = make_scene(n, 1.0, None)
+    d = scene.derived
+    state = initial_state(scene, Box(d.box, "lees_edwards", d.shear_rate))
+    import h5py
+    with h5py.File(path, "w") as f:
+        cols = {k: [] for k in ("x", "y", "z", "vx", "vy", "vz", "radius")}
+        for t in range(tiles):
+            x = state.x.copy()
+            x[:, 2] += t * d.box[2]
+            for k, c in zip("xyz", range(3)):
+                cols[k].append(x[:, c])
+                cols["v" + k].append(state.v[:, c])
+            cols["radius"].append(state.radius)
+        for k, v in cols.items():
+            f[k] = np.concatenate(v)
+    return d.box
+
+
+def pdem_worker(ranks, data, box, args, concurrent=1):
+    """Throughput of `concurrent` simultaneous runs (one JSON row each)."""
+    command = [sys.executable, os.path.join(HERE, "scaling_run.py"), "--data", data,
+               "--steps", str(args.steps), "--warmup", str(args.warmup)]
+    if ranks > 1:
+        command = [mpiexec(), "-n", str(ranks)] + command
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    if not data.endswith(".data"):
+        command += ["--box", ",".join(repr(float(v)) for v in box)]
+    procs = [subprocess.Popen(command, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for _ in range(concurrent)]
+    rows = []
+    for p in procs:
+        out, err = p.communicate()
+        if p.returncode:
+            sys.exit(f"scaling.py: worker failed:\n{err[-2000:]}")
+        rows.append(json.loads(out.strip().splitlines()[-1]))
+    return rows
+
+
+def lammps_run(lmp, lmp_mpiexec, deck, data, ranks, workdir):
+    log = os.path.join(workdir, f"log.lammps{ranks}")
+    command = [lmp, "-in", deck, "-var", "model", "hooke", "-var", "data", os.path.abspath(data),
+               "-log", log, "-screen", "none"]
+    if ranks > 1:
+        command = [lmp_mpiexec, "-n", str(ranks)] + command
+    subprocess.run(command, check=True, cwd=workdir, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    seconds, steps, atoms = re.findall(r"Loop time of ([0-9.eE+-]+) on \d+ procs for (\d+) steps with (\d+) atoms",
+                                       open(log).read())[-1]
+    return int(atoms) * int(steps) / float(seconds)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--n", type=int, default=50000, help="particles (strong scaling)")
+    parser.add_argument("--ranks", default="1,2", help="comma-separated rank counts")
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--warmup", type=int, default=200)
+    parser.add_argument("--weak", action="store_true", help="also weak scaling, n / max(ranks) particles per rank")
+    parser.add_argument("--no-capacity", action="store_true", help="skip the concurrent one-rank runs")
+    parser.add_argument("--data", help="start state (e.g. the peers' prep.data) instead of a packing")
+    parser.add_argument("--lammps", help="LAMMPS binary: run the peers' deck on the same rank counts")
+    parser.add_argument("--lammps-mpiexec", help="mpiexec matching the LAMMPS build (default: ours)")
+    parser.add_argument("--deck", help="the peers' in.shear.lammps")
+    args = parser.parse_args()
+    ranks = [int(k) for k in args.ranks.split(",")]
+    out = {"benchmark": "sheared box, peers' contact law, phi 0.55, Lees-Edwards, slabs along z",
+           "cores": os.cpu_count(), "steps": args.steps, "warmup_steps": args.warmup}
+    with tempfile.TemporaryDirectory() as work:
+        if args.data:
+            from scaling_run import make_scene
+            data, box = args.data, make_scene(0, 1.0, args.data).derived.box
+            n = make_scene(0, 1.0, args.data).derived.n_particles
+        else:
+            n = args.n
+            data = os.path.join(work, f"state{n}.h5")
+            box = write_state(data, n)
+        runs = []
+        for k in ranks:
+            row = pdem_worker(k, data, box, args)[0]
+            if k == 1 or args.no_capacity:
+                capacity = row["particle_steps_per_second"] if k == 1 else None
+            else:
+                part = os.path.join(work, f"state{n // k}.h5")
+                part_box = write_state(part, n // k)
+                capacity = sum(r["particle_steps_per_second"] for r in pdem_worker(1, part, part_box, args, concurrent=k))
+            row["capacity_particle_steps_per_second"] = capacity
+            row["efficiency_vs_capacity"] = row["particle_steps_per_second"] / capacity if capacity else None
+            runs.append(row)
+        base = runs[0]["particle_steps_per_second"] if ranks[0] == 1 else None
+        for row in runs:
+            row["speedup"] = row["particle_steps_per_second"] / base if base else None
+        out["runs"] = runs
+        if args.weak:
+            per_rank = n // max(ranks)
+            tile = os.path.join(work, f"tile{per_rank}.h5")
+            weak = []
+            for k in ranks:
+                tile_box = write_state(tile, per_rank, tiles=k)
+                tile_box = [tile_box[0], tile_box[1], tile_box[2] * k]
+                weak.append(pdem_worker(k, tile, tile_box, args)[0])
+            for row in weak:
+                row["efficiency"] = (row["particle_steps_per_second"] / row["ranks"]) / weak[0]["particle_steps_per_second"]
+            out["weak_runs"] = weak
+        if args.lammps:
+            lmp_mpiexec = args.lammps_mpiexec or mpiexec()
+            out["lammps"] = [{"ranks": k, "particle_steps_per_second":
+                              lammps_run(args.lammps, lmp_mpiexec, os.path.abspath(args.deck), data, k, work)}
+                             for k in ranks]
+            for row, peer in zip(runs, out["lammps"]):
+                row["ratio_to_lammps"] = row["particle_steps_per_second"] / peer["particle_steps_per_second"]
+    json.dump(out, sys.stdout, indent=2)
+    print()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,79 @@
+#!/usr/bin/env python
+"""One timed run of the sheared box on however many ranks mpiexec gave it; the root
+prints one JSON line. Driven by scaling.py; also usable alone:
+
+    mpiexec -n 4 python jobs/bench/scaling_run.py --n 50000 --steps 1000
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from throughput import SCENE  # noqa: E402  the peers' contact parameters
+
+
+def make_scene(n, stretch, data, box=None):
+    from pdem.scene import load_scene
+    if data:
+        size = f"size = [{box}]" if box else ""      # LAMMPS data files carry their box
+        text = SCENE.format(particles=f'arrangement = "file"\nfile = {json.dumps(os.path.abspath(data))}', box=size)
+    else:
+        edge = (n / stretch * 3.141592653589793 / 6 / 0.55) ** (1 / 3)   # phi = 0.55
+        text = SCENE.format(particles=f"count = {n}\ndiameter = 1.0\nseed = 8723911",
+                            box=f"size = [{edge!r}, {edge!r}, {edge * stretch!r}]")
+    return load_scene(text=text)
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--n", type=int, default=50000)
+    parser.add_argument("--stretch", type=float, default=1.0, help="Lz / Lx (weak scaling stretches z)")
+    parser.add_argument("--data", help="start state file instead of a packing")
+    parser.add_argument("--box", help="Lx,Ly,Lz of a --data file that has no box")
+    parser.add_argument("--warmup", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=1000)
+    args = parser.parse_args()
+
+    from decomposition import make_domain
+    from pdem.simulation import Simulation
+    scene = make_scene(args.n, args.stretch, args.data, args.box)
+    domain = make_domain(scene)
+    sim = Simulation(scene, domain)
+    sim.run(args.warmup)
+    for key in sim.timers:
+        sim.timers[key] = 0.0
+    bytes0 = domain.bytes_sent
+    builds0 = sim.nlist.builds
+    if domain.size > 1:
+        domain.comm.Barrier()
+    t0 = time.perf_counter()
+    sim.run(args.steps)
+    if domain.size > 1:
+        domain.comm.Barrier()
+    wall = time.perf_counter() - t0
+    phases = {k: domain.sum(v) / domain.size for k, v in sim.timers.items()}
+    phases_max = {k: domain.max(v) for k, v in sim.timers.items()}
+    owned = domain.sum(float(sim.state.n_owned))
+    ghosts = domain.sum(float(len(sim.state.radius) - sim.state.n_owned))
+    sent = domain.sum(float(domain.bytes_sent - bytes0))
+    if domain.is_root:
+        print(json.dumps({
+            "ranks": domain.size,
+            "n_particles": sim.n_global,
+            "steps": args.steps,
+            "wall_seconds": wall,
+            "particle_steps_per_second": sim.n_global * args.steps / wall,
+            "seconds_per_phase": phases,
+            "seconds_per_phase_max": phases_max,
+            "comm_fraction": phases["communicate"] / wall,
+            "ghost_fraction": ghosts / owned,
+            "bytes_sent_per_step_per_rank": sent / args.steps / domain.size,
+            "neighbour_builds": sim.nlist.builds - builds0,
+        }), flush=True)
+
+
+if __name__ == "__main__":
+    main()
