@@ -11,10 +11,32 @@ rebuilds only positions, velocities and spins of the ghosts travel.
 import numpy as np
 from mpi4py import MPI
 
+from pdem.jit import kernel
 from pdem.neighbours import Frame
 from pdem.particles import ParticleState
 
 _GHOST_FIELDS = 9          # x, v, omega per ghost and step
+
+
+@kernel
+def pack_ghosts(x, v, omega, index, axis, shift, out):
+    for k in range(index.shape[0]):
+        i = index[k]
+        for c in range(3):
+            out[k, c] = x[i, c]
+            out[k, 3 + c] = v[i, c]
+            out[k, 6 + c] = omega[i, c]
+        out[k, axis] += shift
+
+
+@kernel
+def unpack_ghosts(buf, first, x, v, omega):
+    for k in range(buf.shape[0]):
+        i = first + k
+        for c in range(3):
+            x[i, c] = buf[k, c]
+            v[i, c] = buf[k, 3 + c]
+            omega[i, c] = buf[k, 6 + c]
 
 
 class SlabDomain:
@@ -35,7 +57,8 @@ class SlabDomain:
         self.migrated = 0            # cumulative count of particles this rank sent away
         self._neighbours()
         self._update_frame()
-        self._send = {}
+        self._send = []
+        self._one, self._one_out = np.zeros(1), np.zeros(1)
 
     # ----- geometry
     def _neighbours(self):
@@ -71,7 +94,10 @@ class SlabDomain:
         return self.comm.allreduce(value, op=MPI.SUM)
 
     def max(self, value):
-        return self.comm.allreduce(value, op=MPI.MAX)
+        """Largest value over ranks (a float every step: the buffer form, no pickling)."""
+        self._one[0] = value
+        self.comm.Allreduce(self._one, self._one_out, op=MPI.MAX)
+        return float(self._one_out[0])
 
     def imbalance(self, n_owned):
         counts = self.comm.allgather(n_owned)
@@ -157,8 +183,8 @@ class SlabDomain:
         start = n
         for dest, source, index, shift, received in plans:
             count = 0 if received is None else len(received["radius"])
-            self._send.append((dest, source, index, shift, np.empty((len(index), _GHOST_FIELDS)),
-                               slice(start, start + count), np.empty((count, _GHOST_FIELDS))))
+            self._send.append((dest, source, np.ascontiguousarray(index, dtype=np.int64), shift,
+                               np.empty((len(index), _GHOST_FIELDS)), start, np.empty((count, _GHOST_FIELDS))))
             start += count
         if ghosts:
             state.append_ghosts({name: np.concatenate([g[name] for g in ghosts]) for name in ParticleState.FIELDS})
@@ -166,14 +192,8 @@ class SlabDomain:
 
     def update_ghosts(self, state):
         """Positions, velocities and spins of the ghosts, once per step."""
-        a = self.axis
-        for dest, source, index, shift, send, slots, recv in self._send:
-            send[:, 0:3] = state.x[index]
-            send[:, a] += shift
-            send[:, 3:6] = state.v[index]
-            send[:, 6:9] = state.omega[index]
+        for dest, source, index, shift, send, first, recv in self._send:
+            pack_ghosts(state.x, state.v, state.omega, index, self.axis, shift, send)
             self.comm.Sendrecv(send, dest=dest, recvbuf=recv, source=source)
             self.bytes_sent += send.nbytes
-            state.x[slots] = recv[:, 0:3]
-            state.v[slots] = recv[:, 3:6]
-            state.omega[slots] = recv[:, 6:9]
+            unpack_ghosts(recv, first, state.x, state.v, state.omega)

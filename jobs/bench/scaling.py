@@ -30,6 +30,9 @@ sys.path.insert(0, HERE)
 
 
 def mpiexec():
+    """The launcher: PDEM_MPIEXEC (e.g. "srun --mpi=pmix") or the mpiexec beside python."""
+    if os.environ.get("PDEM_MPIEXEC"):
+        return os.environ["PDEM_MPIEXEC"]
     found = shutil.which("mpiexec", path=os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""))
     if not found:
         sys.exit("scaling.py: no mpiexec; pip install mpich (or load your MPI)")
@@ -64,7 +67,7 @@ def pdem_worker(ranks, data, box, args, concurrent=1):
     command = [sys.executable, os.path.join(HERE, "scaling_run.py"), "--data", data,
                "--steps", str(args.steps), "--warmup", str(args.warmup)]
     if ranks > 1:
-        command = [mpiexec(), "-n", str(ranks)] + command
+        command = mpiexec().split() + ["-n", str(ranks)] + command
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     if not data.endswith(".data"):
         command += ["--box", ",".join(repr(float(v)) for v in box)]
@@ -84,7 +87,7 @@ def lammps_run(lmp, lmp_mpiexec, deck, data, ranks, workdir):
     command = [lmp, "-in", deck, "-var", "model", "hooke", "-var", "data", os.path.abspath(data),
                "-log", log, "-screen", "none"]
     if ranks > 1:
-        command = [lmp_mpiexec, "-n", str(ranks)] + command
+        command = lmp_mpiexec.split() + ["-n", str(ranks)] + command
     subprocess.run(command, check=True, cwd=workdir, env={**os.environ, "OMP_NUM_THREADS": "1"})
     seconds, steps, atoms = re.findall(r"Loop time of ([0-9.eE+-]+) on \d+ procs for (\d+) steps with (\d+) atoms",
                                        open(log).read())[-1]
