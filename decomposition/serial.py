@@ -50,5 +50,8 @@ class SerialDomain:
     def update_ghosts(self, state):
         pass
 
+    def update_ghost_values(self, values):
+        pass
+
     def abort(self, code=1):
         raise SystemExit(code)

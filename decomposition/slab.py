@@ -197,3 +197,13 @@ class SlabDomain:
             self.comm.Sendrecv(send, dest=dest, recvbuf=recv, source=source)
             self.bytes_sent += send.nbytes
             unpack_ghosts(recv, first, state.x, state.v, state.omega)
+
+    def update_ghost_values(self, values):
+        """One value per particle (e.g. surface temperatures) from owners to ghosts;
+        only models that need it call this, so a scene without them sends nothing."""
+        for dest, source, index, shift, send, first, recv in self._send:
+            out = np.ascontiguousarray(values[index])
+            into = np.empty(recv.shape[0])
+            self.comm.Sendrecv(out, dest=dest, recvbuf=into, source=source)
+            self.bytes_sent += out.nbytes
+            values[first:first + len(into)] = into

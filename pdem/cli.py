@@ -81,6 +81,9 @@ def cmd_run(args):
     t_setup = time.perf_counter()
     sim = Simulation(scene, domain)
     writer = ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size) if domain.is_root else None
+    if writer is not None and sim.thermal is not None:
+        writer.add_group("thermal", {"shell_radii": sim.thermal.shell_radii()})
+        writer.xdmf_scalars = ("T_surface", "T_vol")
     if scene.decomposition.snapshots == "per_rank":
         sim.rank_snapshots = RankSnapshots(scene.output.file, domain.rank)
     sim.write_initial(writer)

@@ -177,6 +177,8 @@ def derive(scene):
         raise SceneError("box.size", d.box, f"a Lees-Edwards box needs Ly >= 3 x (largest diameter + skin) = {3 * d.cutoff:.4g} m")
     if walls and d.box[1] < 2.0 * d.max_diameter:
         raise SceneError("box.size", d.box, f"the wall gap must hold at least two diameters ({2 * d.max_diameter:.4g} m)")
+    from thermal.setup import derive_thermal
+    d.thermal = derive_thermal(scene, d)
     axis = scene.decomposition.axis
     if axis in ("x", "y") and b.boundary == "lees_edwards":
         raise SceneError("decomposition.axis", axis, "with Lees-Edwards slabs must be along z (the images across y "
@@ -188,6 +190,8 @@ def derive(scene):
         d.models.append("walls")
     if b.boundary == "lees_edwards":
         d.models.append("lees_edwards")
+    if d.thermal is not None:
+        d.models.append(f"thermal_{scene.thermal.model}")
     scene.derived = d
     return d
 
@@ -224,5 +228,14 @@ def info_dict(scene):
             "friction": scene.contact.friction,
             "box_in_diameters": [v / d.mean_diameter for v in d.box],
             "strain": scene.integration.steps * d.dt * d.shear_rate,
+            **({"Pe": d.thermal.peclet, "Bi": d.thermal.biot,
+                "Pi1": d.thermal.peclet / d.thermal.biot if d.thermal.biot > 0 else None}
+               if d.thermal is not None else {}),
         },
+        **({"thermal": {"conductivity": d.thermal.conductivity, "heat_capacity": d.thermal.heat_capacity,
+                        "heat_transfer_coefficient": d.thermal.alpha, "fluid_temperature": d.thermal.fluid,
+                        "shells": d.thermal.shells, "coupling_interval": d.thermal.interval,
+                        "thermal_step": d.thermal.dt, "coupling_limit_estimate": d.thermal.coupling_limit,
+                        "t_conduction": d.thermal.t_conduction, "t_transfer": d.thermal.t_transfer}}
+           if d.thermal is not None else {}),
     }

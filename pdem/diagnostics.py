@@ -94,6 +94,8 @@ def sample(sim):
         "decomposition_migrations": domain.sum(float(domain.migrated)),
         "decomposition_ghosts": domain.sum(float(domain.n_ghosts)),
     }
+    if sim.thermal is not None:
+        row.update(sim.thermal.sample(sim))
     if sim.walls:
         row["n_wall_contacts"] = n_pw
         row["wall_force"] = domain.sum(sim.wall_force)

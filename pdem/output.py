@@ -20,6 +20,7 @@ class ResultsWriter:
         self.series = self.file.create_group("series")
         self.snapshots = self.file.create_group("snapshots")
         self.snapshot_times = []
+        self.xdmf_scalars = ()
         self.flush_every = flush_every
         self.rows = 0          # rows appended (written + pending)
         self.pending = []
@@ -54,27 +55,26 @@ class ResultsWriter:
         self.pending = []
         self.file.flush()
 
-    def snapshot(self, step, time, ids, x, v, omega, radius):
-        order = np.argsort(ids)
+    def snapshot(self, step, time, fields):
+        """fields: id, x, v, omega, radius (+ model fields such as T), written in id order."""
+        order = np.argsort(fields["id"])
         group = self.snapshots.create_group(str(step))
         group.attrs["time"] = time
-        group["id"] = ids[order]
-        group["x"] = x[order]
-        group["v"] = v[order]
-        group["omega"] = omega[order]
-        group["radius"] = radius[order]
-        self.snapshot_times.append((step, time, len(ids)))
+        for name, value in fields.items():
+            group[name] = value[order]
+        self.snapshot_times.append((step, time, len(order)))
 
     def close(self, success=True):
         self.flush()
         self.file.close()
         if success:
             os.replace(self.partial, self.path)
-            write_xdmf(self.path, self.snapshot_times)
+            write_xdmf(self.path, self.snapshot_times, self.xdmf_scalars)
 
 
-def write_xdmf(h5_path, snapshots):
-    """A temporal collection of polyvertex grids over /snapshots/<step>."""
+def write_xdmf(h5_path, snapshots, scalars=()):
+    """A temporal collection of polyvertex grids over /snapshots/<step>; `scalars`
+    names further per-particle fields (e.g. T_surface) to show."""
     name = os.path.basename(h5_path)
     grids = []
     for step, time, n in snapshots:
@@ -82,6 +82,8 @@ def write_xdmf(h5_path, snapshots):
         def item(field, dims, kind="Float", precision=8):
             return (f'<DataItem Dimensions="{dims}" NumberType="{kind}" Precision="{precision}" '
                     f'Format="HDF">{base}/{field}</DataItem>')
+        extra = "".join(f'\n      <Attribute Name="{s}" AttributeType="Scalar" Center="Node">{item(s, n)}</Attribute>'
+                        for s in scalars)
         grids.append(f"""    <Grid Name="step {step}" GridType="Uniform">
       <Time Value="{time!r}"/>
       <Topology TopologyType="Polyvertex" NumberOfElements="{n}"/>
@@ -89,7 +91,7 @@ def write_xdmf(h5_path, snapshots):
       <Attribute Name="id" AttributeType="Scalar" Center="Node">{item("id", n, "Int")}</Attribute>
       <Attribute Name="radius" AttributeType="Scalar" Center="Node">{item("radius", n)}</Attribute>
       <Attribute Name="velocity" AttributeType="Vector" Center="Node">{item("v", f"{n} 3")}</Attribute>
-      <Attribute Name="omega" AttributeType="Vector" Center="Node">{item("omega", f"{n} 3")}</Attribute>
+      <Attribute Name="omega" AttributeType="Vector" Center="Node">{item("omega", f"{n} 3")}</Attribute>{extra}
     </Grid>""")
     text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n  <Domain>\n'
             '   <Grid Name="particles" GridType="Collection" CollectionType="Temporal">\n'
@@ -117,10 +119,10 @@ class RankSnapshots:
         self.partial = self.path + ".partial"
         self.file = h5py.File(self.partial, "w")
 
-    def write(self, step, time, ids, x, v, omega, radius):
+    def write(self, step, time, fields):
         group = self.file.create_group(f"snapshots/{step}")
         group.attrs["time"] = time
-        for name, value in (("id", ids), ("x", x), ("v", v), ("omega", omega), ("radius", radius)):
+        for name, value in fields.items():
             group[name] = value
 
     def close(self, success=True):
@@ -129,14 +131,14 @@ class RankSnapshots:
             os.replace(self.partial, self.path)
 
 
-def add_virtual_snapshot(writer, step, time, counts, results_path):
+def add_virtual_snapshot(writer, step, time, counts, results_path, fields):
     """/snapshots/<step> of the results file as virtual datasets over the rank files
     (source names relative to the results file, so the folder can be moved)."""
     group = writer.snapshots.create_group(str(step))
     group.attrs["time"] = time
     total = int(np.sum(counts))
-    for name, tail, dtype in (("id", (), np.int64), ("x", (3,), np.float64), ("v", (3,), np.float64),
-                              ("omega", (3,), np.float64), ("radius", (), np.float64)):
+    for name, value in fields.items():
+        tail, dtype = value.shape[1:], value.dtype
         layout = h5py.VirtualLayout(shape=(total,) + tail, dtype=dtype)
         start = 0
         for rank, count in enumerate(counts):

@@ -14,13 +14,14 @@ from .box import Box, wrap_all
 from .contacts import collect_history, pair_forces, restore_history, wall_forces
 from .diagnostics import sample
 from .errors import RunError
+from thermal.model import ThermalModel
 from .integrator import kick, kick_drift
 from .neighbours import NeighbourList
 from .packing import lattice_positions, random_packing
 from .output import add_virtual_snapshot
 from .particles import ParticleState
 
-PHASES = ("neighbour", "force", "integrate", "communicate", "diagnostics", "output")
+PHASES = ("neighbour", "force", "integrate", "communicate", "thermal", "diagnostics", "output")
 
 
 def initial_state(scene, box):
@@ -84,6 +85,7 @@ class Simulation:
         self.balance_every = getattr(domain, "balance_interval", 0)
         self.initial_written = False
         self.rank_snapshots = None      # output.RankSnapshots for per-rank snapshot files
+        self.thermal = ThermalModel(scene, self.state.n_owned) if d.thermal is not None else None
         self.last_balance = 0
         self.offset_at_build = self.build_offset = self.time_since_build = 0.0
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
@@ -118,6 +120,8 @@ class Simulation:
         extras = {"force": self.force[:n], "torque": self.torque[:n], "disp": self.disp[:n]}
         if self.walls:
             extras["wall_hist"] = self.wall_hist[:n]
+        if self.thermal is not None:
+            extras.update({"thermal_" + k: v for k, v in self.thermal.carried(n).items()})
         st, extras, saved = domain.migrate(st, extras, saved)
         order = self.nlist.sort_order(st.x, st.n_owned)
         st.permute(order)
@@ -129,6 +133,8 @@ class Simulation:
         self.disp = np.zeros_like(extras["disp"])
         if self.walls:
             self.wall_hist = extras["wall_hist"]
+        if self.thermal is not None:
+            self.thermal.adopt({k[8:]: v for k, v in extras.items() if k.startswith("thermal_")}, st, domain)
         self.nlist.build(st.x, st.radius, st.n_owned, box.lengths, box.offset)
         if self.hist.shape[0] != len(self.nlist.partners):
             self.hist = np.zeros((len(self.nlist.partners), 3))
@@ -207,6 +213,10 @@ class Simulation:
         t["force"] += t4 - t3
         self.step_count += 1
         self.time += self.dt
+        if self.thermal is not None and self.step_count % self.thermal.interval == 0:
+            t6 = _time.perf_counter()
+            self.thermal.step(self)
+            t["thermal"] += _time.perf_counter() - t6
 
     def wrapped_owned(self):
         """ids, x, v, omega, radius of the owned particles with x wrapped into the box
@@ -216,6 +226,13 @@ class Simulation:
         x, v = st.x[:n].copy(), st.v[:n].copy()
         wrap_all(x, v, box.lengths, box.periodic_y, box.offset, box.vshift)
         return st.ids[:n], x, v, st.omega[:n], st.radius[:n]
+
+    def snapshot_fields(self):
+        ids, x, v, omega, radius = self.wrapped_owned()
+        fields = {"id": ids, "x": x, "v": v, "omega": omega, "radius": radius}
+        if self.thermal is not None:
+            fields.update(self.thermal.snapshot_fields(self.state))
+        return fields
 
     # --- driving
     def sample(self):
@@ -254,16 +271,16 @@ class Simulation:
         if writer is not None:
             writer.append_series(row)
         if snapshot:
-            particles = self.wrapped_owned()
+            fields = self.snapshot_fields()
             if self.rank_snapshots is None:
-                particles = self.domain.gather(particles)
+                gathered = self.domain.gather(tuple(fields.values()))
                 if writer is not None:
-                    writer.snapshot(self.step_count, self.time, *particles)
+                    writer.snapshot(self.step_count, self.time, dict(zip(fields, gathered)))
             else:
-                self.rank_snapshots.write(self.step_count, self.time, *particles)
-                counts = self.domain.gather((np.array([len(particles[0])]),))
+                self.rank_snapshots.write(self.step_count, self.time, fields)
+                counts = self.domain.gather((np.array([len(fields["id"])]),))
                 if writer is not None:
-                    add_virtual_snapshot(writer, self.step_count, self.time, counts[0], writer.path)
+                    add_virtual_snapshot(writer, self.step_count, self.time, counts[0], writer.path, fields)
         self.timers["output"] += _time.perf_counter() - t0
 
 

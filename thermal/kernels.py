@@ -1,0 +1,173 @@
+"""Heat kernels over arrays: shells solved implicitly per particle, contacts explicitly
+and pairwise. Owned particles first, ghosts after; no ranks here.
+
+Radial model: n shells of equal thickness dr = R/n, nodes at the shell centres,
+conservative finite volumes (second order in space), backward Euler in time: an
+M-matrix per particle, so temperatures obey the maximum principle for any step
+and any Biot number. The surface node has no capacity: the heat Q arriving by
+contact and the transfer to the fluid meet there, so
+    T_s = (g T_last + h T_f + Q/A) / (g + h),  g = 2 lambda/dr, h = alpha,
+and the stored energy changes by exactly dt (Q - alpha A (T_s - T_f)).
+"""
+import math
+
+import numpy as np
+
+from pdem.jit import kernel
+
+
+@kernel
+def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surface, transfer):
+    """alpha: transfer coefficient per particle."""
+    """One implicit step of every owned particle's shells (T: n x shells, in place).
+    q_ext: heat arriving at each surface [W]; returns nothing, fills T_surface and
+    transfer (heat to the fluid [W], at the new time)."""
+    shells = T.shape[1]
+    a = np.empty(shells)
+    b = np.empty(shells)
+    c = np.empty(shells)
+    d = np.empty(shells)
+    for i in range(n_owned):
+        R = radius[i]
+        area = 4.0 * math.pi * R * R
+        if shells == 1:   # lumped: uniform temperature
+            cap = rho_c[i] * (4.0 / 3.0) * math.pi * R ** 3 / dt
+            t_new = (cap * T[i, 0] + q_ext[i] + alpha[i] * area * T_f) / (cap + alpha[i] * area)
+            T[i, 0] = t_new
+            T_surface[i] = t_new
+            transfer[i] = alpha[i] * area * (t_new - T_f)
+            continue
+        dr = R / shells
+        g = 2.0 * lam / dr
+        h = alpha[i]
+        G_s = area * g * h / (g + h)
+        for k in range(shells):
+            volume = (4.0 / 3.0) * math.pi * dr ** 3 * ((k + 1.0) ** 3 - k ** 3)
+            cap = rho_c[i] * volume / dt
+            g_in = lam * 4.0 * math.pi * (k * dr) ** 2 / dr
+            g_out = lam * 4.0 * math.pi * ((k + 1.0) * dr) ** 2 / dr if k < shells - 1 else 0.0
+            a[k] = -g_in
+            c[k] = -g_out
+            b[k] = cap + g_in + g_out
+            d[k] = cap * T[i, k]
+        b[shells - 1] += G_s
+        d[shells - 1] += G_s * T_f + g / (g + h) * q_ext[i]
+        # Thomas algorithm (diagonally dominant: no pivoting)
+        for k in range(1, shells):
+            w = a[k] / b[k - 1]
+            b[k] -= w * c[k - 1]
+            d[k] -= w * d[k - 1]
+        T[i, shells - 1] = d[shells - 1] / b[shells - 1]
+        for k in range(shells - 2, -1, -1):
+            T[i, k] = (d[k] - c[k] * T[i, k + 1]) / b[k]
+        t_last = T[i, shells - 1]
+        T_surface[i] = (g * t_last + h * T_f + q_ext[i] / area) / (g + h)
+        transfer[i] = h * area * (T_surface[i] - T_f)
+
+
+@kernel
+def shell_energy(T, n_owned, radius, rho_c):
+    """Thermal energy sum rho c_p V_k T_k of the owned particles [J]."""
+    shells = T.shape[1]
+    total = 0.0
+    for i in range(n_owned):
+        dr = radius[i] / shells
+        for k in range(shells):
+            total += rho_c[i] * (4.0 / 3.0) * math.pi * dr ** 3 * ((k + 1.0) ** 3 - k ** 3) * T[i, k]
+    return total
+
+
+@kernel
+def volume_mean(T, n_owned):
+    """Volume-averaged temperature of each owned particle (equal-thickness shells)."""
+    shells = T.shape[1]
+    out = np.empty(n_owned)
+    for i in range(n_owned):
+        s = 0.0
+        for k in range(shells):
+            s += ((k + 1.0) ** 3 - k ** 3) * T[i, k]
+        out[i] = s / shells ** 3
+    return out
+
+
+@kernel
+def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom, T_top, T_surface):
+    """Particles whose centre lies within `thickness` of y = 0 or y = H are held at
+    T_bottom or T_top in every shell; returns the energy that took [J]."""
+    shells = T.shape[1]
+    added = 0.0
+    for i in range(n_owned):
+        y = x[i, 1] - height * math.floor(x[i, 1] / height)
+        if y < thickness:
+            target = T_bottom
+        elif y >= height - thickness:
+            target = T_top
+        else:
+            continue
+        dr = radius[i] / shells
+        for k in range(shells):
+            added += rho_c[i] * (4.0 / 3.0) * math.pi * dr ** 3 * ((k + 1.0) ** 3 - k ** 3) * (target - T[i, k])
+            T[i, k] = target
+        T_surface[i] = target
+    return added
+
+
+@kernel
+def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T_surface, lam, q,
+                 in_b, flux):
+    """Q_ij = 2 lambda sqrt(A_co) (T_s,j - T_s,i) into i over every touching pair,
+    A_co = pi a^2 of the geometric overlap circle; q gains it for owned particles
+    (pairwise: what one loses the other gains; a pair with a ghost is evaluated
+    bitwise alike on both ranks). flux += sum w Q_ij r_ij with w the mean of the
+    two particles' region-B weights (halved for a ghost partner)."""
+    n = nbr_start.shape[0] - 1
+    total = 0.0
+    for i in range(n):
+        for k in range(nbr_start[i], nbr_start[i + 1]):
+            j = nbr_j[k]
+            code = nbr_image[k]
+            dx = x[i, 0] - x[j, 0] - shift_table[code, 0]
+            dy = x[i, 1] - x[j, 1] - shift_table[code, 1]
+            dz = x[i, 2] - x[j, 2] - shift_table[code, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            r1 = min(radius[i], radius[j])
+            r2 = max(radius[i], radius[j])
+            if d2 >= (r1 + r2) ** 2:
+                continue
+            dist = math.sqrt(d2)
+            # overlap circle, symmetric in the pair: a^2 = prod / (4 d^2)
+            prod = (dist + r1 + r2) * (dist + r2 - r1) * (dist - r2 + r1) * (r1 + r2 - dist)
+            if dist <= r2 - r1 or prod <= 0.0:
+                a = r1           # one sphere inside the other: the smaller cross-section
+            else:
+                a = math.sqrt(prod) / (2.0 * dist)
+            heat = 2.0 * lam * math.sqrt(math.pi) * a * (T_surface[j] - T_surface[i])
+            q[i] += heat
+            owned = j < n_owned
+            if owned:
+                q[j] -= heat
+            w = 0.5 * (in_b[i] + in_b[j]) * (1.0 if owned else 0.5)
+            flux[0] += w * heat * dx
+            flux[1] += w * heat * dy
+            flux[2] += w * heat * dz
+            total += abs(heat)
+    return total
+
+
+@kernel
+def wall_heat(x, radius, n_owned, height, lam, T_bottom, T_top, T_surface, q):
+    """Contact conduction with the walls y = 0 (T_bottom) and y = H (T_top);
+    returns the heat the walls gave the particles [W]."""
+    total = 0.0
+    for i in range(n_owned):
+        R = radius[i]
+        for w in range(2):
+            gap = x[i, 1] if w == 0 else height - x[i, 1]
+            if gap >= R:
+                continue
+            a = math.sqrt(max(R * R - gap * gap, 0.0))
+            wall_t = T_bottom if w == 0 else T_top
+            heat = 2.0 * lam * math.sqrt(math.pi) * a * (wall_t - T_surface[i])
+            q[i] += heat
+            total += heat
+    return total

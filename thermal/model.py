@@ -1,0 +1,173 @@
+"""The thermal model of a run: per-particle shell temperatures, one thermal step every
+`interval` DEM steps, the energy budget and the flux diagnostics (3.9-3.15, 4.9-4.13).
+Arrays only; the decomposition moves temperatures with their particles and sends
+ghost surface temperatures through the `domain` it is given."""
+import math
+
+import numpy as np
+
+from pdem.box import image_shifts
+from pdem.errors import RunError
+
+from .kernels import (advance_shells, contact_heat, hold_regions, shell_energy, volume_mean, wall_heat)
+from .setup import nusselt
+
+
+class ThermalModel:
+    def __init__(self, scene, n_owned):
+        th = scene.derived.thermal
+        self.th = th
+        self.model = scene.thermal.model
+        self.shells = th.shells
+        self.lam, self.cp = th.conductivity, th.heat_capacity
+        self.interval, self.dt = th.interval, th.dt
+        self.walls = scene.box.boundary == "walls"
+        self.height = scene.derived.box[1]
+        self.T = np.full((n_owned, self.shells), th.initial)
+        self.T_surface = np.full(n_owned, th.initial)     # owned, then ghosts after exchanges
+        self.transfer = np.zeros(n_owned)
+        self.q_contact = np.zeros(n_owned)
+        self.flux_cond = np.zeros(3)
+        self.transferred = 0.0       # energy given to the fluid since the start [J]
+        self.boundary = 0.0          # energy from walls and held regions since the start [J]
+        self.steps = 0
+        self.energy0 = None
+        b = scene.output.profile_bins
+        self.bins = b
+
+    # ----- layout changes (rebuild: migration, sorting, ghosts)
+    def carried(self, n_owned):
+        return {"T": self.T[:n_owned], "T_surface": self.T_surface[:n_owned]}
+
+    def adopt(self, carried, state, domain):
+        self.T = np.ascontiguousarray(carried["T"])
+        surface = np.empty(len(state.radius))
+        surface[:state.n_owned] = carried["T_surface"]
+        self.T_surface = surface
+        domain.update_ghost_values(self.T_surface)
+
+    # ----- helpers
+    def region_b(self, x, n):
+        """1 for particles between the held regions (all of them between walls)."""
+        if self.walls or not self.th.region:
+            return np.ones(n)
+        y = np.mod(x[:n, 1], self.height)
+        return ((y >= self.th.region) & (y < self.height - self.th.region)).astype(np.float64)
+
+    def rho_c(self, state, n):
+        return state.mass[:n] / (4.0 / 3.0 * math.pi * state.radius[:n] ** 3) * self.cp
+
+    def alpha(self, state, n, volume_fraction_of_bins):
+        if self.th.nusselt == "fixed":
+            return np.full(n, self.th.alpha)
+        # local volume fraction from y bins: Gunn depends on it; Ranz-Marshall does not
+        index = np.clip((np.mod(state.x[:n, 1], self.height) / self.height * self.bins).astype(np.int64), 0, self.bins - 1)
+        eps = 1.0 - volume_fraction_of_bins[index]
+        nu = np.array([nusselt(self.th.nusselt, self.th.reynolds, self.th.prandtl, e) for e in eps])
+        return nu * self.th.fluid_conductivity / (2.0 * state.radius[:n])
+
+    def local_volume_fraction(self, st, box, domain):
+        """Solid fraction in each y bin (for Gunn's correlation)."""
+        n = st.n_owned
+        index = np.clip((np.mod(st.x[:n, 1], self.height) / self.height * self.bins).astype(np.int64), 0, self.bins - 1)
+        solid = domain.sum(np.bincount(index, weights=4.0 / 3.0 * math.pi * st.radius[:n] ** 3, minlength=self.bins))
+        return solid / (box.volume / self.bins)
+
+    # ----- the thermal step
+    def step(self, sim):
+        st, domain, box = sim.state, sim.domain, sim.box
+        n = st.n_owned
+        if self.energy0 is None:
+            self.energy0 = self.energy(st)
+        domain.update_ghost_values(self.T_surface)
+        in_b = self.region_b(st.x, len(st.radius))
+        shifts = np.empty((27, 3))
+        image_shifts(box.lengths, sim.pair_offset, shifts)
+        q = np.zeros(n)
+        self.flux_cond[:] = 0.0
+        contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts,
+                     self.T_surface, self.lam, q, in_b, self.flux_cond)
+        from_walls = 0.0
+        if self.walls and self.th.top is not None:
+            from_walls = wall_heat(st.x, st.radius, n, self.height, self.lam, self.th.bottom, self.th.top,
+                                   self.T_surface, q)
+        self._check_coupling(st, n, q)
+        rho_c = self.rho_c(st, n)
+        alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
+        self.q_contact = q
+        if len(self.transfer) != n:
+            self.transfer = np.zeros(n)
+        surface = np.empty(n)
+        advance_shells(self.T, n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
+                       self.transfer)
+        added = 0.0
+        if self.th.region:
+            added = hold_regions(self.T, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
+                                 self.th.bottom, self.th.top, surface)
+        self.T_surface[:n] = surface
+        self.transferred += self.dt * float(np.sum(self.transfer))
+        self.boundary += self.dt * from_walls + added
+        self.steps += 1
+
+    def _check_coupling(self, st, n, q):
+        """Explicit contact exchange stays monotone while dt sum G < C_surface; q from
+        the hottest neighbour can only reach that if the step is too long."""
+        if n == 0 or not np.any(q):
+            return
+        rho_c = self.rho_c(st, n)
+        surface_cell = 1.0 - ((self.shells - 1) / self.shells) ** 3
+        capacity = rho_c * 4.0 / 3.0 * math.pi * st.radius[:n] ** 3 * surface_cell
+        spread = max(float(np.max(self.T_surface)) - float(np.min(self.T_surface)), 1e-300)
+        worst = float(np.max(self.dt * np.abs(q) / (capacity * spread)))
+        if worst > 1.0:
+            raise RunError(f"the thermal step {self.dt:.3g} s is above the contact coupling limit "
+                           f"(by {worst:.2f}x); lower thermal.coupling_interval (now {self.interval})")
+
+    # ----- diagnostics
+    def energy(self, st):
+        n = st.n_owned
+        return shell_energy(self.T, n, st.radius, self.rho_c(st, n))
+
+    def sample(self, sim):
+        st, domain, box = sim.state, sim.domain, sim.box
+        n = st.n_owned
+        rho_c = self.rho_c(st, n)
+        t_vol = volume_mean(self.T, n)
+        in_b = self.region_b(st.x, n)
+        heat = st.mass[:n] * self.cp * t_vol                          # m c_p T_vol per particle
+        n_b = domain.sum(float(np.sum(in_b)))
+        local = np.zeros(8)
+        local[0:3] = (in_b * heat) @ st.v[:n]          # sum m c_p T v over region B
+        local[3:6] = (in_b * st.mass[:n]) @ st.v[:n]   # sum m v
+        local[6] = float(np.sum(in_b * heat))
+        local[7] = float(np.sum(in_b * st.mass[:n]))
+        sums = domain.sum(local)
+        mcTv, mv, mcT, m_b = sums[0:3], sums[3:6], sums[6], sums[7]
+        v_drift = mv / m_b if m_b > 0 else np.zeros(3)
+        height_b = self.height - 2 * self.th.region
+        volume_b = box.lengths[0] * box.lengths[2] * height_b
+        q_conv = (mcTv - v_drift * mcT) / volume_b
+        q_cond = domain.sum(self.flux_cond) / volume_b
+        energy = domain.sum(shell_energy(self.T, n, st.radius, rho_c))
+        row = {
+            "q_conv": q_conv,
+            "q_cond": q_cond,
+            "q_trans": domain.sum(float(np.sum(self.transfer[:n]))) if len(self.transfer) == n else 0.0,
+            "q_ref": (-self.lam * (self.th.top - self.th.bottom) / height_b) if self.th.top is not None else 0.0,
+            "n_region_b": n_b,
+            "thermal_energy": energy,
+            "thermal_energy_transferred": domain.sum(self.transferred),
+            "thermal_energy_boundary": domain.sum(self.boundary),
+            "mean_temperature": domain.sum(float(np.sum(t_vol))) / max(domain.sum(float(n)), 1.0),
+        }
+        return row
+
+    def snapshot_fields(self, st):
+        n = st.n_owned
+        return {"T": self.T[:n], "T_surface": self.T_surface[:n], "T_vol": volume_mean(self.T, n)}
+
+    def shell_radii(self):
+        """Node radii relative to the particle radius (the centre for the lumped model)."""
+        if self.shells == 1:
+            return np.array([0.0])
+        return (np.arange(self.shells) + 0.5) / self.shells
