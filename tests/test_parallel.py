@@ -46,9 +46,14 @@ def assert_same_run(one, many):
         for step in a["snapshots"]:
             sa, sb = a["snapshots"][step], b["snapshots"][step]
             assert np.array_equal(sa["id"][()], sb["id"][()])
+            assert sorted(sa) == sorted(sb)
             for field in ("x", "v", "omega", "radius"):
                 x, y = sa[field][()], sb[field][()]
                 assert np.all(np.abs(x - y) <= 1e-9 * np.abs(x).max()), (step, field)
+            for field in ("T", "T_surface", "T_vol"):      # the thermal models: temperatures per id
+                if field in sa:
+                    x, y = sa[field][()], sb[field][()]
+                    assert np.all(np.abs(x - y) <= 1e-10 * np.abs(x).max()), (step, field)
         assert b["series/decomposition_migrations"][-1] > 0, "no particle changed rank: nothing was tested"
 
 
@@ -61,6 +66,8 @@ def test_one_and_two_ranks_agree(tmp_path, name):
         assert result.returncode == 0, result.stderr
     with h5py.File(one) as f:
         assert 1800 < len(f["snapshots/0/id"]) < 2200
+        T = f["snapshots/200/T"][()]
+        assert T.shape[1] == 10 and T.max() - T.min() > 1.0     # heat is moving
     assert_same_run(one, two)
 
 

@@ -114,7 +114,7 @@ def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom
 
 @kernel
 def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T_surface, lam, q,
-                 in_b, flux):
+                 conductance, in_b, flux):
     """Q_ij = 2 lambda sqrt(A_co) (T_s,j - T_s,i) into i over every touching pair,
     A_co = pi a^2 of the geometric overlap circle; q gains it for owned particles
     (pairwise: what one loses the other gains; a pair with a ghost is evaluated
@@ -141,11 +141,14 @@ def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T
                 a = r1           # one sphere inside the other: the smaller cross-section
             else:
                 a = math.sqrt(prod) / (2.0 * dist)
-            heat = 2.0 * lam * math.sqrt(math.pi) * a * (T_surface[j] - T_surface[i])
+            g = 2.0 * lam * math.sqrt(math.pi) * a
+            heat = g * (T_surface[j] - T_surface[i])
             q[i] += heat
+            conductance[i] += g
             owned = j < n_owned
             if owned:
                 q[j] -= heat
+                conductance[j] += g
             w = 0.5 * (in_b[i] + in_b[j]) * (1.0 if owned else 0.5)
             flux[0] += w * heat * dx
             flux[1] += w * heat * dy
@@ -155,7 +158,7 @@ def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T
 
 
 @kernel
-def wall_heat(x, radius, n_owned, height, lam, T_bottom, T_top, T_surface, q):
+def wall_heat(x, radius, n_owned, height, lam, T_bottom, T_top, T_surface, q, conductance):
     """Contact conduction with the walls y = 0 (T_bottom) and y = H (T_top);
     returns the heat the walls gave the particles [W]."""
     total = 0.0
@@ -167,7 +170,9 @@ def wall_heat(x, radius, n_owned, height, lam, T_bottom, T_top, T_surface, q):
                 continue
             a = math.sqrt(max(R * R - gap * gap, 0.0))
             wall_t = T_bottom if w == 0 else T_top
-            heat = 2.0 * lam * math.sqrt(math.pi) * a * (wall_t - T_surface[i])
+            g = 2.0 * lam * math.sqrt(math.pi) * a
+            heat = g * (wall_t - T_surface[i])
             q[i] += heat
+            conductance[i] += g
             total += heat
     return total

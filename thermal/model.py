@@ -31,6 +31,7 @@ class ThermalModel:
         self.transferred = 0.0       # energy given to the fluid since the start [J]
         self.boundary = 0.0          # energy from walls and held regions since the start [J]
         self.steps = 0
+        self.q_trans_local = 0.0
         self.energy0 = None
         b = scene.output.profile_bins
         self.bins = b
@@ -84,19 +85,19 @@ class ThermalModel:
         shifts = np.empty((27, 3))
         image_shifts(box.lengths, sim.pair_offset, shifts)
         q = np.zeros(n)
+        conductance = np.zeros(n)
         self.flux_cond[:] = 0.0
         contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts,
-                     self.T_surface, self.lam, q, in_b, self.flux_cond)
+                     self.T_surface, self.lam, q, conductance, in_b, self.flux_cond)
         from_walls = 0.0
         if self.walls and self.th.top is not None:
             from_walls = wall_heat(st.x, st.radius, n, self.height, self.lam, self.th.bottom, self.th.top,
-                                   self.T_surface, q)
-        self._check_coupling(st, n, q)
+                                   self.T_surface, q, conductance)
+        self._check_coupling(st, n, conductance)
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
         self.q_contact = q
-        if len(self.transfer) != n:
-            self.transfer = np.zeros(n)
+        self.transfer = np.zeros(n)
         surface = np.empty(n)
         advance_shells(self.T, n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
                        self.transfer)
@@ -105,23 +106,22 @@ class ThermalModel:
             added = hold_regions(self.T, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
                                  self.th.bottom, self.th.top, surface)
         self.T_surface[:n] = surface
-        self.transferred += self.dt * float(np.sum(self.transfer))
+        self.q_trans_local = float(np.sum(self.transfer))     # heat rate to the fluid [W]
+        self.transferred += self.dt * self.q_trans_local
         self.boundary += self.dt * from_walls + added
         self.steps += 1
 
-    def _check_coupling(self, st, n, q):
-        """Explicit contact exchange stays monotone while dt sum G < C_surface; q from
-        the hottest neighbour can only reach that if the step is too long."""
-        if n == 0 or not np.any(q):
+    def _check_coupling(self, st, n, conductance):
+        """Explicit contact exchange stays monotone (no overshoot) while
+        dt * sum(G) <= heat capacity of the surface shell; beyond that, refuse."""
+        if n == 0:
             return
-        rho_c = self.rho_c(st, n)
         surface_cell = 1.0 - ((self.shells - 1) / self.shells) ** 3
-        capacity = rho_c * 4.0 / 3.0 * math.pi * st.radius[:n] ** 3 * surface_cell
-        spread = max(float(np.max(self.T_surface)) - float(np.min(self.T_surface)), 1e-300)
-        worst = float(np.max(self.dt * np.abs(q) / (capacity * spread)))
+        capacity = self.rho_c(st, n) * 4.0 / 3.0 * math.pi * st.radius[:n] ** 3 * surface_cell
+        worst = float(np.max(self.dt * conductance / capacity))
         if worst > 1.0:
             raise RunError(f"the thermal step {self.dt:.3g} s is above the contact coupling limit "
-                           f"(by {worst:.2f}x); lower thermal.coupling_interval (now {self.interval})")
+                           f"({worst:.2f}x); lower thermal.coupling_interval (now {self.interval})")
 
     # ----- diagnostics
     def energy(self, st):
@@ -152,7 +152,7 @@ class ThermalModel:
         row = {
             "q_conv": q_conv,
             "q_cond": q_cond,
-            "q_trans": domain.sum(float(np.sum(self.transfer[:n]))) if len(self.transfer) == n else 0.0,
+            "q_trans": domain.sum(self.q_trans_local),
             "q_ref": (-self.lam * (self.th.top - self.th.bottom) / height_b) if self.th.top is not None else 0.0,
             "n_region_b": n_b,
             "thermal_energy": energy,

@@ -100,7 +100,10 @@ def derive_thermal(scene, d):
     if t.coupling_interval is not None:
         th.interval = t.coupling_interval
     else:
-        wanted = min(0.5 * th.coupling_limit, 0.05 * th.t_transfer, 0.02 * th.t_conduction)
+        # resolve conduction, transfer and the contact coupling, and let the bed move
+        # at most 1 % strain per thermal step (contacts then last several steps)
+        t_motion = 0.01 / gamma if gamma > 0 else math.inf
+        wanted = min(0.5 * th.coupling_limit, 0.05 * th.t_transfer, 0.02 * th.t_conduction, t_motion)
         th.interval = max(1, int(wanted / d.dt))
     th.dt = th.interval * d.dt
     th.peclet = (dm / 2) ** 2 * gamma * rho * cp / lam

@@ -1,0 +1,233 @@
+"""Heat inside particles, to the fluid and through contacts, against analytic
+solutions, the energy budget and the maximum principle."""
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from conftest import SCENES, simulation
+
+R, ALPHA, LAM, RHO, CP = 5e-3, 100.0, 1.0, 1000.0, 300.0     # Table 3.6
+DIFFUSIVITY = LAM / (RHO * CP)
+
+
+def sphere_roots(bi, count=80):
+    """Roots of 1 - z cot z = Bi (Bi = alpha R / lambda), one in each ((n-1) pi, n pi)."""
+    f = lambda z: 1.0 - z / np.tan(z) - bi
+    return np.array([brentq(f, (n - 1) * np.pi + 1e-13, n * np.pi - 1e-13, xtol=1e-15, rtol=1e-15)
+                     for n in range(1, count + 1)])
+
+
+def cooling_sphere(rstar, fo, bi):
+    """(T - T_f)/(T0 - T_f) in a sphere cooled at its surface (Crank 6.39-6.41), the
+    series summed until its terms fall below 1e-12 (converged to 1e-10)."""
+    z = sphere_roots(bi)
+    c = 4.0 * (np.sin(z) - z * np.cos(z)) / (2.0 * z - np.sin(2.0 * z))
+    terms = c * np.exp(-z ** 2 * fo) * np.sinc(np.outer(np.atleast_1d(rstar), z) / np.pi)
+    assert np.abs(terms[:, -1]).max() < 1e-12
+    return terms.sum(axis=1)
+
+
+def test_the_series_evaluator_is_right():
+    # Fo -> 0: the initial temperature inside; at the centre for large Fo: one-term
+    assert np.allclose(cooling_sphere([0.0, 0.5], 0.002, 0.5), 1.0, atol=1e-9)
+    z1 = sphere_roots(0.5)[0]
+    c1 = 4 * (np.sin(z1) - z1 * np.cos(z1)) / (2 * z1 - np.sin(2 * z1))
+    assert abs(cooling_sphere([0.0], 2.0, 0.5)[0] - c1 * np.exp(-z1 ** 2 * 2.0)) < 1e-12
+
+
+def run_cooling(tmp_path, *sets):
+    out = tmp_path / ("cs" + "_".join(s.replace("=", "").replace(".", "") for s in sets) + ".h5")
+    args = [sys.executable, "-m", "pdem.cli", "run", os.path.join(SCENES, "cooling_sphere.toml"), "--out", str(out)]
+    for s in sets:
+        args += ["--set", s]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    return h5py.File(out)
+
+
+def errors(f, times, dt_steps):
+    radii = f["thermal/shell_radii"][()]
+    out = []
+    for t in times:
+        T = f[f"snapshots/{int(round(t / dt_steps))}/T"][0]
+        out.append(np.max(np.abs((T - 300.0) / 500.0 - cooling_sphere(radii, DIFFUSIVITY * t / R ** 2, ALPHA * R / LAM))))
+    return np.array(out)
+
+
+def test_cooling_sphere_matches_the_analytic_solution(tmp_path):
+    f = run_cooling(tmp_path)
+    assert f["snapshots/0/T"].shape == (1, 16)
+    assert np.all(errors(f, (2, 5, 8, 10), 1e-3) < 1e-3)
+    # the budget: stored energy fell by exactly what went to the fluid
+    e, q = f["series/thermal_energy"][()], f["series/thermal_energy_transferred"][()]
+    assert np.allclose(e[0] - e, q, rtol=0, atol=1e-10 * e[0])
+
+
+def test_cooling_sphere_error_falls_at_second_order(tmp_path):
+    small_dt = ("integration.time_step=2.5e-4", "integration.steps=40000", "output.snapshot_interval=4000")
+    err = [errors(run_cooling(tmp_path, f"thermal.shells={n}", *small_dt), (5, 10), 2.5e-4).max() for n in (6, 12, 24)]
+    assert 3.0 < err[0] / err[1] < 5.0
+    assert 2.5 < err[1] / err[2] < 5.0
+
+
+def _one_sphere(model, bi_r, shells=16, dt=1e-3):
+    tables = {"particles": {"count": 1, "diameter": 2 * R, "density": RHO, "arrangement": "lattice"},
+              "box": {"boundary": "periodic", "size": [0.05, 0.05, 0.05]},
+              "contact": {"stiffness": 1.0}, "integration": {"time_step": dt},
+              "thermal": {"model": model, "conductivity": LAM, "heat_capacity": CP,
+                          "heat_transfer_coefficient": bi_r * LAM / R, "fluid_temperature": 300.0,
+                          "initial_temperature": 800.0, "coupling_interval": 1,
+                          **({"shells": shells} if model == "radial" else {})}}
+    return simulation(tables, x=[[0.025] * 3], v=[[0.0] * 3], radius=[R])
+
+
+def test_lumped_cools_as_exp_minus_three_bi_fo():
+    bi_r = 1e-4
+    sim = _one_sphere("lumped", bi_r)
+    sim.run(5000)
+    fo = DIFFUSIVITY * sim.time / R ** 2
+    theta = (sim.thermal.T[0, 0] - 300.0) / 500.0
+    assert abs(theta - np.exp(-3 * bi_r * fo)) < 1e-8
+    radial = _one_sphere("radial", bi_r, shells=8)
+    radial.run(5000)
+    theta_r = (radial.thermal.snapshot_fields(radial.state)["T_vol"][0] - 300.0) / 500.0
+    assert abs(theta_r - theta) < 1e-7       # at small Bi the shells stay uniform
+
+
+def test_huge_biot_and_long_steps_stay_monotone_and_bounded():
+    """Bi = 1e3 with 0.5 s steps: implicit shells, no overshoot or oscillation."""
+    sim = _one_sphere("radial", 1e3, shells=10, dt=1e-3)
+    sim.thermal.dt = 0.5          # thermal step far beyond every time scale
+    history = []
+    for _ in range(40):
+        sim.thermal.step(sim)
+        history.append(sim.thermal.T[0].copy())
+    history = np.array(history)
+    assert np.all(np.isfinite(history))
+    assert np.all((history >= 300.0 - 1e-9) & (history <= 800.0 + 1e-9))
+    assert np.all(np.diff(history, axis=0) <= 1e-12)          # every shell only cools
+    assert np.all(np.diff(history[-1]) <= 1e-12)              # hottest at the centre
+
+
+def _pair(distance, model="lumped", conductivity=LAM):
+    d = 2 * R
+    tables = {"particles": {"count": 2, "diameter": d, "density": RHO, "arrangement": "lattice"},
+              "box": {"boundary": "periodic", "size": [0.1, 0.1, 0.1]},
+              "contact": {"stiffness": 1e-9, "friction": 0.0},
+              "integration": {"time_step": 0.01},
+              "thermal": {"model": model, "conductivity": conductivity, "heat_capacity": CP,
+                          "heat_transfer_coefficient": 0.0, "fluid_temperature": 300.0,
+                          "initial_temperature": 300.0, "coupling_interval": 1}}
+    sim = simulation(tables, x=[[0.05, 0.05, 0.05], [0.05 + distance, 0.05, 0.05]], v=[[0.0] * 3] * 2,
+                     radius=[R, R])
+    o = np.argsort(sim.state.ids)
+    sim.thermal.T[o[0], :] = 400.0
+    sim.thermal.T_surface[o[0]] = 400.0
+    return sim, o
+
+
+def test_two_particles_in_contact_relax_with_the_two_body_time_constant():
+    overlap = 0.02 * 2 * R
+    sim, o = _pair(2 * R - overlap)
+    a2 = R ** 2 - (R - overlap / 2) ** 2
+    G = 2 * LAM * np.sqrt(np.pi * a2)
+    C = RHO * CP * 4 / 3 * np.pi * R ** 3
+    tau = C / (2 * G)                                   # dT(t) = dT0 exp(-t / tau)
+    steps = int(2 * tau / sim.thermal.dt)
+    sim.run(steps)
+    T = sim.thermal.T[o, 0]
+    measured_tau = -sim.time / np.log((T[0] - T[1]) / 100.0)
+    assert abs(measured_tau / tau - 1) < 0.01
+    assert abs(T.mean() - 350.0) < 1e-9                 # the heat went from one to the other
+
+
+def test_energy_budget_closes_in_a_sheared_box_with_regions_and_transfer():
+    tables = {"particles": {"volume_fraction": 0.58, "diameter": 1e-3, "density": 2500.0, "seed": 5},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [7, 9, 7]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05},
+              "contact": {"friction": 0.3},
+              "thermal": {"model": "radial", "shells": 5, "peclet": 1.0, "conductivity": 1.0, "biot": 1.0,
+                          "top_temperature": 400.0, "bottom_temperature": 300.0, "fixed_region_thickness": 1.5e-3},
+              "output": {"series_interval": 50}}
+    sim = simulation(tables)
+    rows = []
+    for _ in range(12):
+        sim.run(100)
+        rows.append(sim.sample())
+    first_e = sim.thermal.energy0
+    e = np.array([r["thermal_energy"] for r in rows])
+    budget = np.array([-r["thermal_energy_transferred"] + r["thermal_energy_boundary"] for r in rows])
+    exchanged = abs(rows[-1]["thermal_energy_transferred"]) + abs(rows[-1]["thermal_energy_boundary"])
+    assert exchanged > 1e-6 * first_e                    # heat did flow
+    assert np.all(np.abs((e - first_e) - budget) <= 1e-9 * first_e)
+    assert sim.thermal.steps > 10 and rows[-1]["n_region_b"] > 0
+    T = sim.thermal.T[:sim.state.n_owned]
+    assert T.min() >= 300.0 - 1e-9 and T.max() <= 400.0 + 1e-9    # maximum principle
+
+
+def _chain_bed(biot, layers=9):
+    """A simple-cubic bed squeezed by 1 % (six contacts each, forces balanced) between
+    held layers at y = 0 and y = H: a static bed (Fig. 3.5 and the cooled fin, 3.25)."""
+    d = 2 * R
+    s = 0.99 * d
+    n = (4, layers, 4)
+    grid = np.stack(np.meshgrid(*[(np.arange(k) + 0.5) * s for k in n], indexing="ij"), -1).reshape(-1, 3)
+    tables = {"particles": {"count": len(grid), "diameter": d, "density": RHO, "arrangement": "lattice"},
+              "box": {"boundary": "periodic", "size": [k * s for k in n]},
+              "contact": {"stiffness": 1e3, "friction": 0.0},
+              "thermal": {"model": "lumped", "conductivity": LAM, "heat_capacity": 1.0,
+                          "biot": biot, "top_temperature": 400.0, "bottom_temperature": 300.0,
+                          "fluid_temperature": 350.0, "fixed_region_thickness": 0.9 * s}}
+    return simulation(tables, x=grid, v=np.zeros_like(grid), radius=np.full(len(grid), R)), s
+
+
+def _layer_means(sim, s, layers):
+    T = sim.thermal.T[:sim.state.n_owned, 0]
+    k = np.floor(sim.state.x[:sim.state.n_owned, 1] / s).astype(int) % layers
+    return np.array([T[k == j].mean() for j in range(layers)])
+
+
+@pytest.mark.parametrize("biot", [0.0, 2.0])
+def test_static_bed_reaches_the_linear_or_fin_profile(biot):
+    layers = 9
+    sim, s = _chain_bed(biot, layers)
+    # the bed is static: thermal steps alone, 0.01 s each (below the coupling limit C/(6 G) = 0.035 s)
+    sim.thermal.dt = 0.01
+    for _ in range(3000):
+        sim.thermal.step(sim)
+    profile = _layer_means(sim, s, layers)
+    theta = profile - 350.0
+    if biot == 0.0:
+        expected = 300.0 + 100.0 * np.arange(layers) / (layers - 1)        # linear (Fig. 3.5)
+        assert np.allclose(profile, expected, atol=1e-3)
+    else:
+        # discrete fin: G (t[k+1] - 2 t[k] + t[k-1]) = alpha A t[k]  ->  t[k] = c1 r^k + c2 r^-k
+        a2 = R ** 2 - (0.495 * 2 * R) ** 2
+        G = 2 * LAM * np.sqrt(np.pi * a2)
+        H = biot * LAM / (2 * R) * 4 * np.pi * R ** 2
+        r = 1 + H / (2 * G) + np.sqrt((1 + H / (2 * G)) ** 2 - 1)
+        k = np.arange(layers)
+        A = np.array([[1.0, 1.0], [r ** (layers - 1), r ** -(layers - 1.0)]])
+        c1, c2 = np.linalg.solve(A, [-50.0, 50.0])
+        assert np.allclose(theta, c1 * r ** k + c2 * r ** -k, atol=1e-3)
+        assert abs(theta[layers // 2]) < 5.0          # the middle sits near the fluid
+
+
+@pytest.mark.parametrize("pe,bi", [(1e-2, 0.0), (1e-2, 1e3), (1e2, 0.0), (1e2, 1e3)])
+def test_extremes_of_pe_and_bi_stay_bounded(pe, bi):
+    tables = {"particles": {"volume_fraction": 0.55, "diameter": 1e-3, "density": 2500.0, "seed": 3},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [6, 8, 6]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05},
+              "thermal": {"model": "radial", "shells": 10, "peclet": pe, "conductivity": 1.0, "biot": bi,
+                          "top_temperature": 400.0, "bottom_temperature": 300.0,
+                          "initial_temperature": 320.0, "fixed_region_thickness": 1.2e-3}}
+    sim = simulation(tables)
+    sim.run(600)
+    T = sim.thermal.T[:sim.state.n_owned]
+    assert np.all(np.isfinite(T)) and sim.thermal.steps >= 1
+    assert T.min() >= 300.0 - 1e-9 and T.max() <= 400.0 + 1e-9
