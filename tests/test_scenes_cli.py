@@ -42,7 +42,8 @@ def test_info_json_has_derived_quantities_and_groups():
 
 def test_set_overrides_are_parsed_as_toml():
     result = pdem("info", os.path.join(SCENES, "sheared_box.toml"), "--json",
-                  "--set", "contact.friction=0.3", "--set", "box.boundary=walls")
+                  "--set", "contact.friction=0.3", "--set", "box.boundary=walls",
+                  "--set", "thermal.fixed_region_thickness=0.0")
     info = json.loads(result.stdout)
     assert info["groups"]["friction"] == 0.3 and info["boundary"] == "walls"
 
