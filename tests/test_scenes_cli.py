@@ -150,3 +150,22 @@ def test_sheared_box_stays_bounded_at_the_extremes_of_gdot_star(tmp_path, gdot_s
         assert np.all(elastic >= 0)
         x = f["snapshots/2000/x"][()]
         assert np.all((x >= 0) & (x < 8e-3))
+
+
+def test_info_reports_thermal_groups_and_derives_cp_and_alpha_from_them():
+    result = pdem("info", os.path.join(SCENES, "sheared_box.toml"), "--json", "--set", "thermal.peclet=0.01",
+                  "--set", "thermal.biot=25.0")
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    g, th = info["groups"], info["thermal"]
+    assert g["Pe"] == pytest.approx(0.01) and g["Bi"] == pytest.approx(25.0) and g["Pi1"] == pytest.approx(0.01 / 25)
+    d, rho, gamma, lam = 1e-3, 2500.0, 10.0, 1.0
+    assert th["heat_capacity"] == pytest.approx(0.01 * lam / ((d / 2) ** 2 * gamma * rho))     # (3.20)
+    assert th["heat_transfer_coefficient"] == pytest.approx(25.0 * lam / d)                     # (3.21)
+    assert th["fluid_temperature"] == 350.0                                                     # (T_top + T_bot)/2
+    assert th["coupling_interval"] >= 1 and "thermal_radial" in info["models"]
+
+
+def test_thermal_keys_without_a_model_are_refused():
+    result = pdem("validate", os.path.join(SCENES, "sheared_box.toml"), "--set", "thermal.model=none")
+    assert result.returncode == 2 and "thermal.conductivity" in result.stderr and "thermal.model = 'none'" in result.stderr
