@@ -205,6 +205,13 @@ def test_static_bed_reaches_the_linear_or_fin_profile(biot):
     if biot == 0.0:
         expected = 300.0 + 100.0 * np.arange(layers) / (layers - 1)        # linear (Fig. 3.5)
         assert np.allclose(profile, expected, atol=1e-3)
+        # q_cond, the volume average over region B, is the heat current per column / area
+        a2 = R ** 2 - (0.495 * 2 * R) ** 2
+        G = 2 * LAM * np.sqrt(np.pi * a2)
+        row = sim.sample()
+        assert row["q_cond"][1] == pytest.approx(-G * (100.0 / (layers - 1)) / s ** 2, rel=1e-3)
+        assert abs(row["q_cond"][0]) < 1e-9 * abs(row["q_cond"][1])
+        assert row["q_ref"] == pytest.approx(-LAM * 100.0 / (layers * s - 2 * 0.9 * s))
     else:
         # discrete fin: G (t[k+1] - 2 t[k] + t[k-1]) = alpha A t[k]  ->  t[k] = c1 r^k + c2 r^-k
         a2 = R ** 2 - (0.495 * 2 * R) ** 2
@@ -231,3 +238,44 @@ def test_extremes_of_pe_and_bi_stay_bounded(pe, bi):
     T = sim.thermal.T[:sim.state.n_owned]
     assert np.all(np.isfinite(T)) and sim.thermal.steps >= 1
     assert T.min() >= 300.0 - 1e-9 and T.max() <= 400.0 + 1e-9
+
+
+def test_nusselt_correlations():
+    from thermal.setup import nusselt
+    re, pr = 100.0, 0.7
+    assert nusselt("ranz_marshall", re, pr, 1.0) == pytest.approx(2 + 0.6 * re ** 0.5 * pr ** (1 / 3))
+    # Gunn (1978): denser beds transfer more at the same Reynolds number
+    assert nusselt("gunn", re, pr, 0.4) > nusselt("gunn", re, pr, 0.9)
+    tables = {"particles": {"volume_fraction": 0.5, "diameter": 1e-3, "density": 2500.0, "seed": 3},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [6, 8, 6]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05},
+              "thermal": {"model": "lumped", "conductivity": 1.0, "peclet": 1.0, "nusselt": "gunn",
+                          "fluid_conductivity": 0.026, "fluid_density": 1.2, "fluid_viscosity": 1.8e-5,
+                          "fluid_heat_capacity": 1005.0, "slip_velocity": 1.0, "fluid_temperature": 300.0,
+                          "initial_temperature": 350.0, "coupling_interval": 5}}
+    sim = simulation(tables)
+    th = sim.scene.derived.thermal
+    alpha = sim.thermal.alpha(sim.state, sim.state.n_owned, sim.thermal.local_volume_fraction(sim.state, sim.box, sim.domain))
+    expected_mean = nusselt("gunn", th.reynolds, th.prandtl, 0.5) * 0.026 / 1e-3
+    assert abs(np.mean(alpha) / expected_mean - 1) < 0.1          # local fractions scatter about 0.5
+    sim.run(200)
+    T = sim.thermal.T[:sim.state.n_owned]
+    assert np.all((T > 300.0) & (T < 350.0))                        # cooling towards the fluid
+
+
+def test_a_particle_on_a_hot_wall_heats_with_the_wall_contact_time_constant():
+    gap = 0.98 * R
+    tables = {"particles": {"count": 1, "diameter": 2 * R, "density": RHO, "arrangement": "lattice"},
+              "box": {"boundary": "walls", "size": [0.05, 0.05, 0.05]},
+              "contact": {"stiffness": 1e-9, "friction": 0.0}, "integration": {"time_step": 0.01},
+              "thermal": {"model": "lumped", "conductivity": LAM, "heat_capacity": CP,
+                          "heat_transfer_coefficient": 0.0, "top_temperature": 300.0,
+                          "bottom_temperature": 400.0, "initial_temperature": 300.0, "coupling_interval": 1}}
+    sim = simulation(tables, x=[[0.025, gap, 0.025]], v=[[0.0] * 3], radius=[R])
+    G = 2 * LAM * np.sqrt(np.pi * (R ** 2 - gap ** 2))
+    tau = RHO * CP * 4 / 3 * np.pi * R ** 3 / G
+    sim.run(int(tau / 0.01))
+    T = sim.thermal.T[0, 0]
+    assert abs(-sim.time / np.log((400.0 - T) / 100.0) / tau - 1) < 0.01
+    row = sim.sample()
+    assert row["thermal_energy"] - sim.thermal.energy0 == pytest.approx(row["thermal_energy_boundary"], rel=1e-9)

@@ -114,12 +114,13 @@ def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom
 
 @kernel
 def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T_surface, lam, q,
-                 conductance, in_b, flux):
+                 conductance, height, b_lo, b_hi, flux):
     """Q_ij = 2 lambda sqrt(A_co) (T_s,j - T_s,i) into i over every touching pair,
     A_co = pi a^2 of the geometric overlap circle; q gains it for owned particles
     (pairwise: what one loses the other gains; a pair with a ghost is evaluated
-    bitwise alike on both ranks). flux += sum w Q_ij r_ij with w the mean of the
-    two particles' region-B weights (halved for a ghost partner)."""
+    alike on both ranks). flux += sum w Q_ij r_ij, w the fraction of the branch
+    from j to i inside region B (b_lo <= y < b_hi), halved for a ghost partner:
+    the volume average of the conductive flux over region B."""
     n = nbr_start.shape[0] - 1
     total = 0.0
     for i in range(n):
@@ -149,7 +150,13 @@ def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T
             if owned:
                 q[j] -= heat
                 conductance[j] += g
-            w = 0.5 * (in_b[i] + in_b[j]) * (1.0 if owned else 0.5)
+            y_i = x[i, 1] - height * math.floor(x[i, 1] / height)
+            y_lo, y_hi = min(y_i, y_i - dy), max(y_i, y_i - dy)
+            if y_hi - y_lo > 1e-12 * height:
+                inside = max(0.0, min(y_hi, b_hi) - max(y_lo, b_lo)) / (y_hi - y_lo)
+            else:
+                inside = 1.0 if b_lo <= y_i < b_hi else 0.0
+            w = inside * (1.0 if owned else 0.5)
             flux[0] += w * heat * dx
             flux[1] += w * heat * dy
             flux[2] += w * heat * dz

@@ -81,14 +81,14 @@ class ThermalModel:
         if self.energy0 is None:
             self.energy0 = self.energy(st)
         domain.update_ghost_values(self.T_surface)
-        in_b = self.region_b(st.x, len(st.radius))
+        b_lo, b_hi = (self.th.region, self.height - self.th.region) if not self.walls else (-1.0, 2 * self.height)
         shifts = np.empty((27, 3))
         image_shifts(box.lengths, sim.pair_offset, shifts)
         q = np.zeros(n)
         conductance = np.zeros(n)
         self.flux_cond[:] = 0.0
         contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts,
-                     self.T_surface, self.lam, q, conductance, in_b, self.flux_cond)
+                     self.T_surface, self.lam, q, conductance, self.height, b_lo, b_hi, self.flux_cond)
         from_walls = 0.0
         if self.walls and self.th.top is not None:
             from_walls = wall_heat(st.x, st.radius, n, self.height, self.lam, self.th.bottom, self.th.top,
