@@ -18,50 +18,49 @@ from pdem.jit import kernel
 
 @kernel
 def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surface, transfer):
-    """alpha: transfer coefficient per particle."""
     """One implicit step of every owned particle's shells (T: n x shells, in place).
-    q_ext: heat arriving at each surface [W]; returns nothing, fills T_surface and
-    transfer (heat to the fluid [W], at the new time)."""
+    alpha: transfer coefficient per particle; q_ext: heat arriving at each surface
+    [W]. Fills T_surface and transfer (heat to the fluid [W], at the new time)."""
     shells = T.shape[1]
-    a = np.empty(shells)
+    # unit-sphere geometry, scaled per particle: volume 4/3 pi R^3 vol[k],
+    # conductance between shells k-1 and k: 4 pi lam R k^2 / shells
+    vol = np.empty(shells)
+    face = np.empty(shells + 1)
+    for k in range(shells):
+        vol[k] = (4.0 / 3.0) * math.pi * ((k + 1.0) ** 3 - k ** 3) / shells ** 3
+    for k in range(shells + 1):
+        face[k] = 4.0 * math.pi * lam * k * k / shells
+    face[shells] = 0.0
     b = np.empty(shells)
-    c = np.empty(shells)
     d = np.empty(shells)
     for i in range(n_owned):
         R = radius[i]
         area = 4.0 * math.pi * R * R
+        h = alpha[i]
         if shells == 1:   # lumped: uniform temperature
             cap = rho_c[i] * (4.0 / 3.0) * math.pi * R ** 3 / dt
-            t_new = (cap * T[i, 0] + q_ext[i] + alpha[i] * area * T_f) / (cap + alpha[i] * area)
+            t_new = (cap * T[i, 0] + q_ext[i] + h * area * T_f) / (cap + h * area)
             T[i, 0] = t_new
             T_surface[i] = t_new
-            transfer[i] = alpha[i] * area * (t_new - T_f)
+            transfer[i] = h * area * (t_new - T_f)
             continue
-        dr = R / shells
-        g = 2.0 * lam / dr
-        h = alpha[i]
+        g = 2.0 * lam * shells / R           # 2 lambda / dr
         G_s = area * g * h / (g + h)
+        cap_scale = rho_c[i] * R ** 3 / dt
         for k in range(shells):
-            volume = (4.0 / 3.0) * math.pi * dr ** 3 * ((k + 1.0) ** 3 - k ** 3)
-            cap = rho_c[i] * volume / dt
-            g_in = lam * 4.0 * math.pi * (k * dr) ** 2 / dr
-            g_out = lam * 4.0 * math.pi * ((k + 1.0) * dr) ** 2 / dr if k < shells - 1 else 0.0
-            a[k] = -g_in
-            c[k] = -g_out
-            b[k] = cap + g_in + g_out
-            d[k] = cap * T[i, k]
+            b[k] = cap_scale * vol[k] + R * (face[k] + face[k + 1])
+            d[k] = cap_scale * vol[k] * T[i, k]
         b[shells - 1] += G_s
         d[shells - 1] += G_s * T_f + g / (g + h) * q_ext[i]
-        # Thomas algorithm (diagonally dominant: no pivoting)
+        # Thomas algorithm, off-diagonals -R face[k] (diagonally dominant: no pivoting)
         for k in range(1, shells):
-            w = a[k] / b[k - 1]
-            b[k] -= w * c[k - 1]
-            d[k] -= w * d[k - 1]
+            w = R * face[k] / b[k - 1]
+            b[k] -= w * R * face[k]
+            d[k] += w * d[k - 1]
         T[i, shells - 1] = d[shells - 1] / b[shells - 1]
         for k in range(shells - 2, -1, -1):
-            T[i, k] = (d[k] - c[k] * T[i, k + 1]) / b[k]
-        t_last = T[i, shells - 1]
-        T_surface[i] = (g * t_last + h * T_f + q_ext[i] / area) / (g + h)
+            T[i, k] = (d[k] + R * face[k + 1] * T[i, k + 1]) / b[k]
+        T_surface[i] = (g * T[i, shells - 1] + h * T_f + q_ext[i] / area) / (g + h)
         transfer[i] = h * area * (T_surface[i] - T_f)
 
 
@@ -183,3 +182,13 @@ def wall_heat(x, radius, n_owned, height, lam, T_bottom, T_top, T_surface, q, co
             conductance[i] += g
             total += heat
     return total
+
+
+@kernel
+def largest_ratio(a, b):
+    worst = 0.0
+    for i in range(a.shape[0]):
+        r = a[i] / b[i]
+        if r > worst:
+            worst = r
+    return worst

@@ -9,7 +9,8 @@ import numpy as np
 from pdem.box import image_shifts
 from pdem.errors import RunError
 
-from .kernels import (advance_shells, contact_heat, hold_regions, shell_energy, volume_mean, wall_heat)
+from .kernels import (advance_shells, contact_heat, hold_regions, largest_ratio, shell_energy, volume_mean,
+                      wall_heat)
 from .setup import nusselt
 
 
@@ -31,6 +32,7 @@ class ThermalModel:
         self.transferred = 0.0       # energy given to the fluid since the start [J]
         self.boundary = 0.0          # energy from walls and held regions since the start [J]
         self.steps = 0
+        self._cache = {}
         self.q_trans_local = 0.0
         self.energy0 = None
         b = scene.output.profile_bins
@@ -41,6 +43,7 @@ class ThermalModel:
         return {"T": self.T[:n_owned], "T_surface": self.T_surface[:n_owned]}
 
     def adopt(self, carried, state, domain):
+        self._cache = {}                       # per-particle constants follow the new layout
         self.T = np.ascontiguousarray(carried["T"])
         surface = np.empty(len(state.radius))
         surface[:state.n_owned] = carried["T_surface"]
@@ -56,11 +59,21 @@ class ThermalModel:
         return ((y >= self.th.region) & (y < self.height - self.th.region)).astype(np.float64)
 
     def rho_c(self, state, n):
-        return state.mass[:n] / (4.0 / 3.0 * math.pi * state.radius[:n] ** 3) * self.cp
+        if "rho_c" not in self._cache:
+            self._cache["rho_c"] = state.mass[:n] / (4.0 / 3.0 * math.pi * state.radius[:n] ** 3) * self.cp
+        return self._cache["rho_c"]
+
+    def surface_capacity(self, state, n):
+        if "capacity" not in self._cache:
+            surface_cell = 1.0 - ((self.shells - 1) / self.shells) ** 3
+            self._cache["capacity"] = self.rho_c(state, n) * 4.0 / 3.0 * math.pi * state.radius[:n] ** 3 * surface_cell
+        return self._cache["capacity"]
 
     def alpha(self, state, n, volume_fraction_of_bins):
         if self.th.nusselt == "fixed":
-            return np.full(n, self.th.alpha)
+            if "alpha" not in self._cache:
+                self._cache["alpha"] = np.full(n, self.th.alpha)
+            return self._cache["alpha"]
         # local volume fraction from y bins: Gunn depends on it; Ranz-Marshall does not
         index = np.clip((np.mod(state.x[:n, 1], self.height) / self.height * self.bins).astype(np.int64), 0, self.bins - 1)
         eps = 1.0 - volume_fraction_of_bins[index]
@@ -116,9 +129,7 @@ class ThermalModel:
         dt * sum(G) <= heat capacity of the surface shell; beyond that, refuse."""
         if n == 0:
             return
-        surface_cell = 1.0 - ((self.shells - 1) / self.shells) ** 3
-        capacity = self.rho_c(st, n) * 4.0 / 3.0 * math.pi * st.radius[:n] ** 3 * surface_cell
-        worst = float(np.max(self.dt * conductance / capacity))
+        worst = self.dt * largest_ratio(conductance, self.surface_capacity(st, n))
         if worst > 1.0:
             raise RunError(f"the thermal step {self.dt:.3g} s is above the contact coupling limit "
                            f"({worst:.2f}x); lower thermal.coupling_interval (now {self.interval})")
