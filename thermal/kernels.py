@@ -31,37 +31,53 @@ def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surf
     for k in range(shells + 1):
         face[k] = 4.0 * math.pi * lam * k * k / shells
     face[shells] = 0.0
-    b = np.empty(shells)
-    d = np.empty(shells)
-    for i in range(n_owned):
-        R = radius[i]
-        area = 4.0 * math.pi * R * R
-        h = alpha[i]
-        if shells == 1:   # lumped: uniform temperature
+    if shells == 1:       # lumped: uniform temperature
+        for i in range(n_owned):
+            R = radius[i]
+            area = 4.0 * math.pi * R * R
+            h = alpha[i]
             cap = rho_c[i] * (4.0 / 3.0) * math.pi * R ** 3 / dt
             t_new = (cap * T[i, 0] + q_ext[i] + h * area * T_f) / (cap + h * area)
             T[i, 0] = t_new
             T_surface[i] = t_new
             transfer[i] = h * area * (t_new - T_f)
-            continue
-        g = 2.0 * lam * shells / R           # 2 lambda / dr
-        G_s = area * g * h / (g + h)
-        cap_scale = rho_c[i] * R ** 3 / dt
+        return
+    # radial: the tridiagonal systems of all particles solved side by side (k outer,
+    # particles inner: the recurrences run along k, the arithmetic vectorises over i)
+    B = np.empty((shells, n_owned))
+    D = np.empty((shells, n_owned))
+    G_s = np.empty(n_owned)
+    g = np.empty(n_owned)
+    for i in range(n_owned):
+        R = radius[i]
+        g[i] = 2.0 * lam * shells / R          # 2 lambda / dr
+        G_s[i] = 4.0 * math.pi * R * R * g[i] * alpha[i] / (g[i] + alpha[i])
+    for k in range(shells):
+        for i in range(n_owned):
+            R = radius[i]
+            cap = rho_c[i] * R ** 3 / dt * vol[k]
+            B[k, i] = cap + R * (face[k] + face[k + 1])
+            D[k, i] = cap * T[i, k]
+    for i in range(n_owned):
+        B[shells - 1, i] += G_s[i]
+        D[shells - 1, i] += G_s[i] * T_f + g[i] / (g[i] + alpha[i]) * q_ext[i]
+    for k in range(1, shells):                 # forward elimination, off-diagonals -R face[k]
+        for i in range(n_owned):
+            off = radius[i] * face[k]
+            w = off / B[k - 1, i]
+            B[k, i] -= w * off
+            D[k, i] += w * D[k - 1, i]
+    for i in range(n_owned):
+        D[shells - 1, i] /= B[shells - 1, i]
+    for k in range(shells - 2, -1, -1):        # back substitution, D becomes the solution
+        for i in range(n_owned):
+            D[k, i] = (D[k, i] + radius[i] * face[k + 1] * D[k + 1, i]) / B[k, i]
+    for i in range(n_owned):
         for k in range(shells):
-            b[k] = cap_scale * vol[k] + R * (face[k] + face[k + 1])
-            d[k] = cap_scale * vol[k] * T[i, k]
-        b[shells - 1] += G_s
-        d[shells - 1] += G_s * T_f + g / (g + h) * q_ext[i]
-        # Thomas algorithm, off-diagonals -R face[k] (diagonally dominant: no pivoting)
-        for k in range(1, shells):
-            w = R * face[k] / b[k - 1]
-            b[k] -= w * R * face[k]
-            d[k] += w * d[k - 1]
-        T[i, shells - 1] = d[shells - 1] / b[shells - 1]
-        for k in range(shells - 2, -1, -1):
-            T[i, k] = (d[k] + R * face[k + 1] * T[i, k + 1]) / b[k]
-        T_surface[i] = (g * T[i, shells - 1] + h * T_f + q_ext[i] / area) / (g + h)
-        transfer[i] = h * area * (T_surface[i] - T_f)
+            T[i, k] = D[k, i]
+        area = 4.0 * math.pi * radius[i] ** 2
+        T_surface[i] = (g[i] * D[shells - 1, i] + alpha[i] * T_f + q_ext[i] / area) / (g[i] + alpha[i])
+        transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
 
 
 @kernel
