@@ -279,3 +279,9 @@ def test_a_particle_on_a_hot_wall_heats_with_the_wall_contact_time_constant():
     assert abs(-sim.time / np.log((400.0 - T) / 100.0) / tau - 1) < 0.01
     row = sim.sample()
     assert row["thermal_energy"] - sim.thermal.energy0 == pytest.approx(row["thermal_energy_boundary"], rel=1e-9)
+
+
+def test_count_weighted_time_average():
+    from thermal.model import count_weighted_mean
+    q = np.array([[1.0, 2.0, 0.0], [3.0, 6.0, 0.0]])
+    assert np.allclose(count_weighted_mean(q, [1, 3]), [2.5, 5.0, 0.0])      # (1*1 + 3*3) / 4

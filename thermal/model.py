@@ -182,3 +182,11 @@ class ThermalModel:
         if self.shells == 1:
             return np.array([0.0])
         return (np.arange(self.shells) + 0.5) / self.shells
+
+
+def count_weighted_mean(values, counts):
+    """Time average of a flux series weighted by the particle count of region B at
+    each sample (5.46): sum_t n_B(t) q(t) / sum_t n_B(t). values: (k, ...) array."""
+    values, counts = np.asarray(values, dtype=np.float64), np.asarray(counts, dtype=np.float64)
+    weights = counts.reshape((-1,) + (1,) * (values.ndim - 1))
+    return np.sum(weights * values, axis=0) / np.sum(counts)
