@@ -1,0 +1,33 @@
+"""Monte-Carlo ray tracing of view factors between spheres: the reference the radiation
+tests compare with, independent of the marking algorithm. Rays leave uniformly
+distributed surface points of sphere i in cosine-weighted directions; the first
+sphere each ray hits receives it."""
+import numpy as np
+def ray_trace(centers, radii, i, n_rays, seed=1):
+    """Fraction of cosine-distributed rays from sphere i whose first hit is each sphere."""
+    rng = np.random.default_rng(seed)
+    c = np.asarray(centers, float); r = np.asarray(radii, float)
+    hits = np.zeros(len(r))
+    chunk = 200000
+    for start in range(0, n_rays, chunk):
+        m = min(chunk, n_rays - start)
+        normal = rng.normal(size=(m, 3)); normal /= np.linalg.norm(normal, axis=1)[:, None]
+        origin = c[i] + r[i] * normal
+        # cosine-weighted direction about the normal
+        u1, u2 = rng.random(m), rng.random(m)
+        rr, th = np.sqrt(u1), 2 * np.pi * u2
+        t1 = np.cross(normal, np.where(np.abs(normal[:, :1]) < 0.9, [[1, 0, 0]], [[0, 1, 0]]))
+        t1 /= np.linalg.norm(t1, axis=1)[:, None]
+        t2 = np.cross(normal, t1)
+        d = (rr * np.cos(th))[:, None] * t1 + (rr * np.sin(th))[:, None] * t2 + np.sqrt(1 - u1)[:, None] * normal
+        best = np.full(m, np.inf); who = np.full(m, -1)
+        for j in range(len(r)):
+            if j == i: continue
+            oc = origin - c[j]
+            b = np.einsum("ij,ij->i", oc, d); cc = np.einsum("ij,ij->i", oc, oc) - r[j] ** 2
+            disc = b * b - cc
+            t = -b - np.sqrt(np.maximum(disc, 0))
+            ok = (disc > 0) & (t > 1e-12) & (t < best)
+            best[ok] = t[ok]; who[ok] = j
+        hits += np.bincount(who[who >= 0], minlength=len(r))
+    return hits / n_rays

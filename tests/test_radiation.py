@@ -1,0 +1,75 @@
+"""View factors (5.10-5.26) against Monte-Carlo ray tracing (tests/raytrace.py)."""
+import numpy as np
+import pytest
+
+from radiation import equal_area_points, view_factors
+from raytrace import ray_trace
+from conftest import scene_from
+from pdem.box import Box
+from pdem.simulation import initial_state
+
+RAYS = 2_000_000
+
+
+def _rotated(centres, seed):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return np.asarray(centres, float) @ q.T
+
+
+def test_equal_area_points():
+    for n in (100, 400, 1600, 10000):
+        p = equal_area_points(n)
+        assert abs(len(p) / n - 1) < 0.03
+        assert np.allclose(np.linalg.norm(p, axis=1), 1.0)
+        assert np.abs(p.mean(axis=0)).max() < 3.0 / np.sqrt(n)      # no side favoured
+
+
+@pytest.mark.parametrize("gap", [0.0, 0.5, 1.0, 2.0, 4.0])
+def test_two_spheres_match_ray_tracing_in_any_orientation(gap):
+    centres = [[0.0, 0.0, 0.0], [1.0 + 0.5 * gap, 0.0, 0.0]]        # S = gap (r = 0.5)
+    reference = ray_trace(centres, [0.5, 0.5], 0, RAYS)[1]
+    sigma = np.sqrt(reference / RAYS)                                 # Monte-Carlo error
+    for points, tolerance in ((400, 0.07), (10000, 0.02)):
+        values = [view_factors(_rotated(centres, seed), [0.5, 0.5], surface_points=points, cutoff=10.0)[0, 1]
+                  for seed in range(4)]
+        assert np.ptp(values) < 1e-12                                  # no dependence on orientation
+        assert abs(values[0] - reference) < tolerance * reference + 3 * sigma
+
+
+def test_reciprocity_of_unequal_spheres_far_apart():
+    """A_i F_ij = A_j F_ji holds for the cap model once the gap exceeds the larger
+    radius; near contact it does not, so the exchange uses a symmetric pair factor."""
+    r = [0.5, 0.25]
+    for distance in (2.0, 3.0):
+        F = view_factors([[0, 0, 0], [distance, 0, 0]], r, cutoff=10.0).toarray()
+        assert abs(r[0] ** 2 * F[0, 1] / (r[1] ** 2 * F[1, 0]) - 1) < 0.03
+
+
+def test_shadowing_against_ray_tracing():
+    """Three spheres: in line the far one is hidden (ray tracing agrees: 0); offset,
+    the model's blind angle (5.3.3: caps are judged from the centre of i) loses part
+    of the partly hidden sphere: at most 0.003 of i's radiation here."""
+    in_line = [[0, 0, 0], [1.5, 0, 0], [3.0, 0, 0]]
+    assert ray_trace(in_line, [0.5] * 3, 0, RAYS)[2] == 0.0
+    assert view_factors(in_line, [0.5] * 3, cutoff=5.0)[0, 2] == 0.0
+    for offset in (0.6, 1.2):
+        centres = [[0, 0, 0], [1.5, 0, 0], [3.0, offset, 0]]
+        reference = ray_trace(centres, [0.5] * 3, 0, RAYS)
+        F = view_factors(centres, [0.5] * 3, surface_points=10000, cutoff=5.0).toarray()[0]
+        assert abs(F[1] - reference[1]) < 0.02 * reference[1]
+        assert -0.003 < F[2] - reference[2] < 0.001
+        assert F[2] <= reference[2] + 0.001                            # the blind angle only hides
+
+
+@pytest.mark.parametrize("phi,expected", [(0.58, 0.99), (0.40, 0.90)])
+def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
+    """Within a 3 d cutoff an interior particle of a phi >= 0.55 bed sees (almost) all
+    its radiation land on neighbours; a looser bed loses a tenth beyond the cutoff."""
+    scene = scene_from({"particles": {"volume_fraction": phi, "diameter": 1.0, "density": 1.0, "seed": 2},
+                        "box": {"boundary": "periodic", "size_in_diameters": [7, 7, 7]},
+                        "contact": {"stiffness": 1e4}})
+    state = initial_state(scene, Box(scene.derived.box, "periodic"))
+    F = view_factors(state.x, state.radius, box=scene.derived.box)
+    sums = np.asarray(F.sum(axis=1)).ravel()
+    assert abs(sums.mean() - expected) < 0.02
+    assert sums.max() < 1.05
