@@ -66,14 +66,10 @@ def minimum_image(dx, dy, dz, box, periodic, offset):
     return dx, dy, dz, kx, ky, kz
 
 
-def image_code(kx, ky, kz):
-    """The image (kx, ky, kz) in {-1, 0, 1}^3 as one small integer 0..26."""
-    return int(kx + 1) + 3 * int(ky + 1) + 9 * int(kz + 1)
-
-
 @inline
 def image_shifts(box, offset, table):
-    """table[code] = the displacement of image `code` (see minimum_image)."""
+    """table[code] = the displacement of image `code` (see minimum_image); the image
+    (kx, ky, kz) in {-1, 0, 1}^3 has code (kx + 1) + 3 (ky + 1) + 9 (kz + 1)."""
     for code in range(27):
         kx = code % 3 - 1
         ky = (code // 3) % 3 - 1

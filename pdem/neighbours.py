@@ -4,7 +4,7 @@ Rows are the owned particles, sorted by cell at every rebuild so the force loop
 walks memory in order; partners are owned or ghost particles (ghosts follow the
 owned ones, so every owned-ghost pair sits in the owned particle's row). A pair
 enters the list when its gap is below the skin: |x_i - x_j| < r_i + r_j + skin,
-and keeps the periodic image it was found at (box.image_code).
+and keeps the periodic image it was found at (box.image_shifts).
 
 The grid covers a `Frame`: the whole box on one rank, or a rank's slab widened by
 the halo along the slab axis, which then does not wrap (ghosts are the images).
@@ -176,7 +176,7 @@ class NeighbourList:
         self.set_frame(frame)
         self.start = np.zeros(1, dtype=np.int64)
         self.partners = np.zeros(0, dtype=np.int64)
-        self.images = np.zeros(0, dtype=np.int8)   # image code of partner j (box.image_code)
+        self.images = np.zeros(0, dtype=np.int8)   # image code of partner j (box.image_shifts)
         self.builds = 0
 
     def set_frame(self, frame):

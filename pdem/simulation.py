@@ -9,7 +9,6 @@ import time as _time
 
 import numpy as np
 
-from . import __version__
 from .box import Box, wrap_all
 from .contacts import collect_history, pair_forces, restore_history, wall_forces
 from .diagnostics import sample
@@ -283,6 +282,3 @@ class Simulation:
                     add_virtual_snapshot(writer, self.step_count, self.time, counts[0], writer.path, fields)
         self.timers["output"] += _time.perf_counter() - t0
 
-
-def version():
-    return __version__

@@ -27,7 +27,6 @@ class ThermalModel:
         self.T = np.full((n_owned, self.shells), th.initial)
         self.T_surface = np.full(n_owned, th.initial)     # owned, then ghosts after exchanges
         self.transfer = np.zeros(n_owned)
-        self.q_contact = np.zeros(n_owned)
         self.flux_cond = np.zeros(3)
         self.transferred = 0.0       # energy given to the fluid since the start [J]
         self.boundary = 0.0          # energy from walls and held regions since the start [J]
@@ -109,7 +108,6 @@ class ThermalModel:
         self._check_coupling(st, n, conductance)
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
-        self.q_contact = q
         self.transfer = np.zeros(n)
         surface = np.empty(n)
         advance_shells(self.T, n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
