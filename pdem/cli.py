@@ -111,6 +111,11 @@ def cmd_run(args):
         print(f"  strain {last['strain']:.4g}, contacts {int(last['n_contacts'])}, coordination "
               f"{last['coordination']:.3f}, pressure {last['pressure']:.4g} Pa, "
               f"fluctuation KE {last['kinetic_energy']:.4g} J")
+        if "thermal_energy" in last:
+            residual = last["thermal_energy_residual"]
+            ratio = f", q_cond,y / q_ref {last['q_cond'][1] / last['q_ref']:.4g}" if last["q_ref"] else ""
+            print(f"  mean temperature {last['mean_temperature']:.6g} K{ratio}, to the fluid "
+                  f"{last['q_trans']:.4g} W, energy budget residual {residual:.3g} J")
         print(f"  wrote {os.path.abspath(scene.output.file)} and {os.path.splitext(scene.output.file)[0]}.xdmf")
     return 0
 

@@ -158,6 +158,8 @@ class ThermalModel:
         q_conv = (mcTv - v_drift * mcT) / volume_b
         q_cond = domain.sum(self.flux_cond) / volume_b
         energy = domain.sum(shell_energy(self.T, n, st.radius, rho_c))
+        initial = domain.sum(self.energy0 if self.energy0 is not None else shell_energy(self.T, n, st.radius, rho_c))
+        transferred, boundary = domain.sum(self.transferred), domain.sum(self.boundary)
         row = {
             "q_conv": q_conv,
             "q_cond": q_cond,
@@ -165,8 +167,10 @@ class ThermalModel:
             "q_ref": (-self.lam * (self.th.top - self.th.bottom) / height_b) if self.th.top is not None else 0.0,
             "n_region_b": n_b,
             "thermal_energy": energy,
-            "thermal_energy_transferred": domain.sum(self.transferred),
-            "thermal_energy_boundary": domain.sum(self.boundary),
+            "thermal_energy_transferred": transferred,
+            "thermal_energy_boundary": boundary,
+            # stored - initial - (boundary - transferred): zero to round-off
+            "thermal_energy_residual": energy - initial - (boundary - transferred),
             "mean_temperature": domain.sum(float(np.sum(t_vol))) / max(domain.sum(float(n)), 1.0),
         }
         return row
