@@ -53,5 +53,8 @@ class SerialDomain:
     def update_ghost_values(self, values):
         pass
 
+    def exchange_pair_values(self, owned, ghosts, values, ids):
+        return values.copy()      # no ghosts on one rank
+
     def abort(self, code=1):
         raise SystemExit(code)

@@ -207,3 +207,25 @@ class SlabDomain:
             self.comm.Sendrecv(out, dest=dest, recvbuf=into, source=source)
             self.bytes_sent += out.nbytes
             values[first:first + len(into)] = into
+
+    def exchange_pair_values(self, owned, ghosts, values, ids):
+        """For pairs (owned i, ghost j) with a value v_ij computed here, return v_ji as
+        computed on j's own rank (where the pair is (owned j, ghost i)): each rank
+        sends its values to the ranks its ghosts came from."""
+        out = np.full(len(owned), np.nan)
+        for dest, source, index, shift, send, first, recv in self._send:
+            mine = (ghosts >= first) & (ghosts < first + recv.shape[0])
+            parcel = (ids[owned[mine]], ids[ghosts[mine]], values[mine])
+            theirs = self.comm.sendrecv(parcel, dest=source, source=dest)
+            if theirs is None or len(theirs[0]) == 0:
+                continue
+            their_owned, my_owned, their_values = theirs
+            keys = their_owned.astype(np.int64) * (2 ** 31) + my_owned.astype(np.int64)
+            order = np.argsort(keys)
+            want = ids[ghosts].astype(np.int64) * (2 ** 31) + ids[owned].astype(np.int64)
+            where = np.clip(np.searchsorted(keys[order], want), 0, len(keys) - 1)
+            hit = keys[order][where] == want
+            out[hit] = their_values[order][where[hit]]
+        if np.any(np.isnan(out)):
+            out[np.isnan(out)] = values[np.isnan(out)]   # a pair the other rank does not see: its own value
+        return out

@@ -179,6 +179,17 @@ def derive(scene):
         raise SceneError("box.size", d.box, f"the wall gap must hold at least two diameters ({2 * d.max_diameter:.4g} m)")
     from thermal.setup import derive_thermal
     d.thermal = derive_thermal(scene, d)
+    rad = scene.radiation
+    if rad.model != "none":
+        if d.thermal is None:
+            raise SceneError("radiation.model", rad.model, "needs a thermal model: set thermal.model = 'lumped' or 'radial'")
+        d.halo_width = max(d.halo_width, rad.cutoff * d.max_diameter + d.skin)   # ghosts as deep as radiation reaches
+        if d.thermal.top is not None and d.thermal.top != d.thermal.bottom:
+            height_b = d.box[1] - 2 * d.thermal.region
+            gradient = abs(d.thermal.top - d.thermal.bottom) / height_b
+            d.pi2 = rad.emissivity * 5.670374419e-8 * d.thermal.top ** 4 / (d.thermal.conductivity * gradient)
+        else:
+            d.pi2 = None
     axis = scene.decomposition.axis
     if axis in ("x", "y") and b.boundary == "lees_edwards":
         raise SceneError("decomposition.axis", axis, "with Lees-Edwards slabs must be along z (the images across y "
@@ -192,6 +203,8 @@ def derive(scene):
         d.models.append("lees_edwards")
     if d.thermal is not None:
         d.models.append(f"thermal_{scene.thermal.model}")
+    if scene.radiation.model != "none":
+        d.models.append("radiation")
     scene.derived = d
     return d
 
@@ -231,6 +244,7 @@ def info_dict(scene):
             **({"Pe": d.thermal.peclet, "Bi": d.thermal.biot,
                 "Pi1": d.thermal.peclet / d.thermal.biot if d.thermal.biot > 0 else None}
                if d.thermal is not None else {}),
+            **({"Pi2": d.pi2} if scene.radiation.model != "none" else {}),
         },
         **({"thermal": {"conductivity": d.thermal.conductivity, "heat_capacity": d.thermal.heat_capacity,
                         "heat_transfer_coefficient": d.thermal.alpha, "fluid_temperature": d.thermal.fluid,

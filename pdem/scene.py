@@ -126,7 +126,15 @@ SCHEMA = {
         "coupling_interval": Key("int", None, "DEM steps per thermal step (default from the thermal time scales and the contact coupling limit)", _range(1, None)),
     },
     "radiation": {
-        "model": Key("str", "none", "radiative exchange model", choices=("none",)),
+        "model": Key("str", "none", "radiative exchange between particles: none, or view_factor (5.2.2-5.2.3; needs a thermal model)",
+                     choices=("none", "view_factor")),
+        "emissivity": Key("float", 1.0, "grey-diffuse emissivity eps of the particles", _range(0.0, 1.0, lo_open=True)),
+        "surface_points": Key("int", 400, "N_p surface points per sphere for the shadowing (5.10-5.20)", _range(10, 100000)),
+        "cutoff": Key("float", 3.0, "largest centre distance of exchanging pairs, in largest diameters (the halo follows)", _range(1.0, 20.0)),
+        "update_interval": Key("int", 1, "thermal steps per update of the radiative heat rates", _range(1, None)),
+        "view_factor_interval": Key("int", 10, "radiation updates per view-factor update (also after every neighbour rebuild)", _range(1, None)),
+        "radiosity_tolerance": Key("float", 1e-10, "grey particles: Jacobi sweeps of the radiosity stop at this relative change", _range(1e-15, 0.1)),
+        "periodic_exchange": Key("bool", True, "exchange across the periodic box faces (false: as the dissertation, 5.5)"),
     },
 }
 

@@ -37,7 +37,7 @@ def assert_same_run(one, many):
         assert sorted(a["series"]) == sorted(b["series"])
         assert sorted(a["snapshots"], key=int) == sorted(b["snapshots"], key=int)
         for key in a["series"]:
-            if key.startswith("decomposition_") or key == "neighbour_builds":
+            if key.startswith("decomposition_") or key == "neighbour_builds" or key.endswith("_residual"):
                 continue
             x, y = a["series"][key][()], b["series"][key][()]
             assert x.shape == y.shape

@@ -22,6 +22,10 @@ class ThermalModel:
         self.shells = th.shells
         self.lam, self.cp = th.conductivity, th.heat_capacity
         self.interval, self.dt = th.interval, th.dt
+        self.radiation = None
+        if scene.radiation.model != "none":
+            from radiation.model import RadiationModel
+            self.radiation = RadiationModel(scene)
         self.walls = scene.box.boundary == "walls"
         self.height = scene.derived.box[1]
         self.T = np.full((n_owned, self.shells), th.initial)
@@ -105,6 +109,8 @@ class ThermalModel:
         if self.walls and self.th.top is not None:
             from_walls = wall_heat(st.x, st.radius, n, self.height, self.lam, self.th.bottom, self.th.top,
                                    self.T_surface, q, conductance)
+        if self.radiation is not None:
+            self.radiation.heat(sim, self, self.T_surface, q, conductance, b_lo, b_hi)
         self._check_coupling(st, n, conductance)
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
@@ -173,6 +179,9 @@ class ThermalModel:
             "thermal_energy_residual": energy - initial - (boundary - transferred),
             "mean_temperature": domain.sum(float(np.sum(t_vol))) / max(domain.sum(float(n)), 1.0),
         }
+        if self.radiation is not None:
+            row["q_rad"] = domain.sum(self.radiation.flux) / volume_b        # (5.47)
+            row["q_tot"] = row["q_conv"] + row["q_cond"] + row["q_rad"]      # (5.49)
         return row
 
     def snapshot_fields(self, st):
