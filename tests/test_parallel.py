@@ -31,13 +31,13 @@ def pdem_run(ranks, scene, out, *args):
     return result
 
 
-def assert_same_run(one, many):
+def assert_same_run(one, many, skip=()):
     with h5py.File(one) as a, h5py.File(many) as b:
         assert a.attrs["n_ranks"] == 1 and b.attrs["n_ranks"] > 1
         assert sorted(a["series"]) == sorted(b["series"])
         assert sorted(a["snapshots"], key=int) == sorted(b["snapshots"], key=int)
         for key in a["series"]:
-            if key.startswith("decomposition_") or key == "neighbour_builds" or key.endswith("_residual"):
+            if key.startswith("decomposition_") or key == "neighbour_builds" or key.endswith("_residual") or key in skip:
                 continue
             x, y = a["series"][key][()], b["series"][key][()]
             assert x.shape == y.shape
@@ -160,3 +160,34 @@ def test_per_rank_snapshot_files_join_into_the_gathered_layout(tmp_path):
             for field in ("id", "x", "v", "omega", "radius"):
                 assert np.array_equal(a["snapshots"][step][field][()], b["snapshots"][step][field][()][order])
             assert a["snapshots"][step].attrs["time"] == b["snapshots"][step].attrs["time"]
+
+
+def test_radiation_on_one_and_two_ranks_agree(tmp_path):
+    """The view factors of pairs split by a slab face use F_ji from the other rank;
+    temperatures per id must not depend on the split."""
+    scene = os.path.join(SCENES, "radiation_shear.toml")
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    extra = ["--set", "thermal.coupling_interval=10", "--set", "radiation.emissivity=0.7"]
+    for ranks, out in ((1, one), (2, two)):
+        result = pdem_run(ranks, scene, out, "--steps", "200", *SMALL, *extra)
+        assert result.returncode == 0, result.stderr
+    with h5py.File(two) as f:
+        assert np.abs(f["series/q_rad"][-1]).max() > 0
+        assert f["series/decomposition_ghosts"][-1] > 0
+    # temperatures, heat rates and energies agree; the q_rad diagnostic: see the next test
+    assert_same_run(one, two, skip=("q_rad", "q_tot"))
+    with h5py.File(one) as a, h5py.File(two) as b:
+        x, y = a["series/q_rad"][()], b["series/q_rad"][()]
+        assert np.all(np.abs(x - y) <= 1e-3 * np.abs(x).max())
+
+
+@pytest.mark.xfail(strict=True, reason="known: the q_rad flux vector differs by ~4e-4 between 1 and 2 ranks "
+                                        "(the heat itself agrees to 1e-13); to be found")
+def test_radiative_flux_series_agrees_to_round_off(tmp_path):
+    scene = os.path.join(SCENES, "radiation_shear.toml")
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    for ranks, out in ((1, one), (2, two)):
+        assert pdem_run(ranks, scene, out, "--steps", "60", *SMALL, "--set", "thermal.coupling_interval=10").returncode == 0
+    with h5py.File(one) as a, h5py.File(two) as b:
+        x, y = a["series/q_rad"][()], b["series/q_rad"][()]
+        assert np.all(np.abs(x - y) <= 1e-10 * np.abs(x).max())

@@ -73,3 +73,66 @@ def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     sums = np.asarray(F.sum(axis=1)).ravel()
     assert abs(sums.mean() - expected) < 0.02
     assert sums.max() < 1.05
+
+
+SIGMA = 5.670374419e-8
+R = 0.5e-3
+
+
+def _hot_pair(distance, emissivity, cutoff=5.0):
+    from conftest import simulation
+    tables = {"particles": {"count": 2, "diameter": 2 * R, "density": 1000.0, "arrangement": "lattice"},
+              "box": {"boundary": "periodic", "size": [0.02, 0.02, 0.02]},
+              "contact": {"stiffness": 1e-9}, "integration": {"time_step": 1e-3},
+              "thermal": {"model": "lumped", "conductivity": 1.0, "heat_capacity": 1000.0,
+                          "heat_transfer_coefficient": 0.0, "fluid_temperature": 300.0,
+                          "initial_temperature": 300.0, "coupling_interval": 1},
+              "radiation": {"model": "view_factor", "cutoff": cutoff, "emissivity": emissivity}}
+    sim = simulation(tables, x=[[0.01, 0.01, 0.01], [0.01 + distance, 0.01, 0.01]], v=[[0, 0, 0]] * 2,
+                     radius=[R, R])
+    o = np.argsort(sim.state.ids)
+    sim.thermal.T[o[0], :] = 1000.0
+    sim.thermal.T_surface[o[0]] = 1000.0
+    return sim, o
+
+
+@pytest.mark.parametrize("emissivity", [1.0, 0.6])
+def test_pair_exchange_is_5_27(emissivity):
+    """Q = sigma (T1^4 - T2^4) / ((1-e)/(A e) + (1-e)/(A e) + 1/(F A)): the radiosity
+    of a pair network gives exactly the two-surface formula (5.27)."""
+    sim, o = _hot_pair(1.5e-3, emissivity)
+    sim.thermal.step(sim)
+    q = sim.thermal.radiation.q_rad[o]
+    F = view_factors([[0, 0, 0], [1.5e-3, 0, 0]], [R, R])[0, 1]
+    A = 4 * np.pi * R ** 2
+    e = emissivity
+    expected = SIGMA * (1000.0 ** 4 - 300.0 ** 4) / (2 * (1 - e) / (A * e) + 1 / (F * A))
+    assert q[1] == pytest.approx(expected, rel=1e-9)
+    assert q[0] == -q[1]                                    # pairwise: what one loses the other gains
+
+
+def test_radiation_conserves_energy_in_a_hot_bed_and_respects_the_coupling_limit():
+    from conftest import simulation
+    tables = {"particles": {"volume_fraction": 0.55, "diameter": 1e-3, "density": 2500.0, "seed": 4},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [8, 10, 8]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05},
+              "thermal": {"model": "radial", "shells": 5, "peclet": 1.0, "conductivity": 1.0, "biot": 0.0,
+                          "top_temperature": 1000.0, "bottom_temperature": 300.0, "initial_temperature": 600.0,
+                          "fixed_region_thickness": 1.5e-3},
+              "radiation": {"model": "view_factor", "emissivity": 0.8}}
+    sim = simulation(tables)
+    assert sim.scene.derived.halo_width >= 3e-3
+    for _ in range(6):
+        sim.run(200)
+    rad = sim.thermal.radiation
+    assert abs(rad.q_rad.sum()) <= 1e-12 * np.abs(rad.q_rad).sum()         # zero to round-off
+    row = sim.sample()
+    assert abs(row["thermal_energy_residual"]) <= 1e-9 * row["thermal_energy"]
+    assert row["q_rad"][1] < 0                                              # heat flows down, from hot to cold
+    T = sim.thermal.T[:sim.state.n_owned]
+    assert T.min() >= 300.0 - 1e-9 and T.max() <= 1000.0 + 1e-9
+    # a thermal step far beyond the radiative coupling limit is refused, not integrated wildly
+    from pdem.errors import RunError
+    sim.thermal.dt *= 1e4
+    with pytest.raises(RunError, match="coupling limit"):
+        sim.thermal.step(sim)
