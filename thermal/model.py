@@ -133,6 +133,16 @@ class ThermalModel:
         dt * sum(G) <= heat capacity of the surface shell; beyond that, refuse."""
         if n == 0:
             return
+        if self.shells > 1:
+            # the surface node has no capacity: T_s = T_last + Q / (A g), g = 2 lambda n / R; an
+            # exchange conductance above A g would make it overshoot whatever the step
+            if "surface_conductance" not in self._cache:
+                self._cache["surface_conductance"] = (4.0 * math.pi * st.radius[:n] ** 2
+                                                      * 2.0 * self.lam * self.shells / st.radius[:n])
+            ratio = largest_ratio(conductance, self._cache["surface_conductance"])
+            if ratio > 1.0:
+                raise RunError(f"the surface shell is too thin for the heat exchanged through it ({ratio:.2f}x "
+                               f"its conductance): lower thermal.shells (now {self.shells}) or use thermal.model = 'lumped'")
         worst = self.dt * largest_ratio(conductance, self.surface_capacity(st, n))
         if worst > 1.0:
             raise RunError(f"the thermal step {self.dt:.3g} s is above the contact coupling limit "

@@ -97,13 +97,19 @@ def derive_thermal(scene, d):
     a_contact = 0.2 * R     # overlap circle of a 2 % overlap
     conductance = 6 * 2 * lam * math.sqrt(math.pi) * a_contact     # six such contacts
     th.coupling_limit = rho_c * 4 / 3 * math.pi * R ** 3 * surface_cell / conductance
+    th.radiation_limit = math.inf
+    if scene.radiation.model != "none":    # linearised exchange 4 sigma T^3 over the whole surface
+        t_max = max(v for v in (th.top, th.bottom, th.initial, th.fluid) if v is not None)
+        g_rad = 4.0 * 5.670374419e-8 * t_max ** 3 * 4.0 * math.pi * R * R * scene.radiation.emissivity
+        th.radiation_limit = rho_c * 4 / 3 * math.pi * R ** 3 * surface_cell / g_rad
     if t.coupling_interval is not None:
         th.interval = t.coupling_interval
     else:
         # resolve conduction, transfer and the contact coupling, and let the bed move
         # at most 1 % strain per thermal step (contacts then last several steps)
         t_motion = 0.01 / gamma if gamma > 0 else math.inf
-        wanted = min(0.5 * th.coupling_limit, 0.05 * th.t_transfer, 0.02 * th.t_conduction, t_motion)
+        wanted = min(0.5 * th.coupling_limit, 0.5 * th.radiation_limit, 0.05 * th.t_transfer,
+                     0.02 * th.t_conduction, t_motion)
         th.interval = max(1, int(wanted / d.dt))
     th.dt = th.interval * d.dt
     th.peclet = (dm / 2) ** 2 * gamma * rho * cp / lam
