@@ -136,3 +136,21 @@ def test_radiation_conserves_energy_in_a_hot_bed_and_respects_the_coupling_limit
     sim.thermal.dt *= 1e4
     with pytest.raises(RunError, match="coupling limit"):
         sim.thermal.step(sim)
+
+
+def test_radiation_too_strong_for_thin_shells_is_refused_not_overshot():
+    """Metre-sized hot particles: 4 sigma T^3 A exceeds what a surface shell of R/10
+    conducts, and the capacity-free surface node would overshoot; the run stops."""
+    from conftest import simulation
+    from pdem.errors import RunError
+    tables = {"particles": {"volume_fraction": 0.55, "diameter": 1.0, "density": 2.0, "seed": 4},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [8, 10, 8]},
+              "shear": {"rate": 1.0, "gdot_star": 0.05},
+              "thermal": {"model": "radial", "shells": 10, "peclet": 1.0, "conductivity": 1.0, "biot": 0.0,
+                          "top_temperature": 1000.0, "bottom_temperature": 300.0, "fixed_region_thickness": 1.5},
+              "radiation": {"model": "view_factor"}}
+    sim = simulation(tables)
+    with pytest.raises(RunError, match="lower thermal.shells"):
+        for _ in range(5):
+            sim.thermal.step(sim)
+    assert np.all(sim.thermal.T <= 1000.0 + 1e-9) and np.all(sim.thermal.T >= 300.0 - 1e-9)
