@@ -160,9 +160,11 @@ class RadiationModel:
         if self.nlist is None:
             self.nlist = NeighbourList(domain.frame, 0.0, self.cutoff)
         self.nlist.set_frame(domain.frame)
-        self.nlist.build(st.x, st.radius, n, box.lengths, box.offset)
+        # the images are those of the main list's reference (positions are wrapped only
+        # at rebuilds), so the exchange can displace them with sim.pair_offset
+        self.nlist.build(st.x, st.radius, n, box.lengths, sim.pair_offset)
         shift = np.empty((27, 3))
-        image_shifts(box.lengths, box.offset, shift)
+        image_shifts(box.lengths, sim.pair_offset, shift)
         row_start, other, code, forward, backward = _full_adjacency(
             n, self.nlist.start, self.nlist.partners, self.nlist.images.astype(np.int64))
         F = _row_view_factors(st.x, st.radius, n, row_start, other, code, shift, self.points, self.cutoff)
