@@ -16,8 +16,9 @@ import numpy as np
 from pdem.box import image_shifts
 from pdem.jit import kernel
 from pdem.neighbours import NeighbourList
+from thermal.kernels import add_pair_heat, branch_share_in_region
 
-from .view_factors import cap_fraction, equal_area_points
+from .view_factors import cap_fraction, equal_area_points, visible_share
 
 SIGMA = 5.670374419e-8
 
@@ -58,9 +59,8 @@ def _full_adjacency(n_owned, start, partners, images):
 def _row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, cutoff):
     """F for every adjacency entry (i -> j): nearest surface first, the cap fraction of
     the corrected solid angle scaled by the share of its points no nearer one took."""
-    n_p = points.shape[0]
     F = np.zeros(other.shape[0])
-    taken = np.zeros(n_p, dtype=np.bool_)
+    taken = np.zeros(points.shape[0], dtype=np.bool_)
     for i in range(n_owned):
         a, b = row_start[i], row_start[i + 1]
         if a == b:
@@ -83,24 +83,7 @@ def _row_view_factors(x, radius, n_owned, row_start, other, code, shift, points,
             if dist > cutoff or dist == 0.0:
                 continue
             f, cos_star = cap_fraction(dist, radius[i], radius[j])
-            ux, uy, uz = dx / dist, dy / dist, dz / dist
-            inside = free = 0
-            best, best_dot = 0, -2.0
-            for p in range(n_p):
-                dot = points[p, 0] * ux + points[p, 1] * uy + points[p, 2] * uz
-                if dot > best_dot:
-                    best, best_dot = p, dot
-                if dot > cos_star:
-                    inside += 1
-                    if not taken[p]:
-                        free += 1
-                        taken[p] = True
-            if inside == 0:
-                visible = 0.0 if taken[best] else 1.0
-                taken[best] = True
-            else:
-                visible = free / inside
-            F[e] = f * visible
+            F[e] = f * visible_share(points, taken, dx / dist, dy / dist, dz / dist, cos_star)
     return F
 
 
@@ -115,20 +98,11 @@ def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo,
         heat = AF[k] * (J[j] - J[i])
         t = max(T_surface[i], T_surface[j])
         g = 4.0 * 5.670374419e-8 * t * t * t * AF[k]
-        q[i] += heat
-        conductance[i] += g
-        owned = j < n_owned
-        if owned:
-            q[j] -= heat
-            conductance[j] += g
+        owned = add_pair_heat(q, conductance, i, j, n_owned, heat, g)
         dx = x[i, 0] - x[j, 0] - shift[pair_code[k], 0]
         dy = x[i, 1] - x[j, 1] - shift[pair_code[k], 1]
         dz = x[i, 2] - x[j, 2] - shift[pair_code[k], 2]
-        y_i = x[i, 1] - height * math.floor(x[i, 1] / height)
-        lo, hi = min(y_i, y_i - dy), max(y_i, y_i - dy)
-        inside = (max(0.0, min(hi, b_hi) - max(lo, b_lo)) / (hi - lo)) if hi - lo > 1e-12 * height \
-            else (1.0 if b_lo <= y_i < b_hi else 0.0)
-        w = inside * (1.0 if owned else 0.5)
+        w = branch_share_in_region(x[i, 1], dy, height, b_lo, b_hi) * (1.0 if owned else 0.5)
         flux[0] += w * heat * dx
         flux[1] += w * heat * dy
         flux[2] += w * heat * dz

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import scipy.sparse
 
-from pdem.jit import kernel
+from pdem.jit import inline, kernel
 
 CORRECTION_A = 0.03407
 CORRECTION_B = -1.965
@@ -47,18 +47,41 @@ def cap_fraction(distance, r_i, r_j):
     return 0.5 * (1.0 - math.cos(phi_star)), math.cos(phi_star)
 
 
+@inline
+def visible_share(points, taken, ux, uy, uz, cos_star):
+    """Share of the points inside the cap (direction u, half-angle with cosine
+    cos_star) not taken by a nearer neighbour; marks them taken. A cap narrower than
+    the point spacing is decided by its nearest point."""
+    inside = 0
+    free = 0
+    best, best_dot = 0, -2.0
+    for p in range(points.shape[0]):
+        dot = points[p, 0] * ux + points[p, 1] * uy + points[p, 2] * uz
+        if dot > best_dot:
+            best, best_dot = p, dot
+        if dot > cos_star:
+            inside += 1
+            if not taken[p]:
+                free += 1
+                taken[p] = True
+    if inside == 0:
+        visible = 0.0 if taken[best] else 1.0
+        taken[best] = True
+        return visible
+    return free / inside
+
+
 @kernel
 def _marked_view_factors(x, radius, points, cutoff, box, images):
     """Rows (i, j, F) of every particle's view factors, images of j summed later."""
     n = x.shape[0]
-    n_p = points.shape[0]
     rows = [0]
     cols = [0]
     vals = [0.0]
     rows.pop()
     cols.pop()
     vals.pop()
-    taken = np.zeros(n_p, dtype=np.bool_)
+    taken = np.zeros(points.shape[0], dtype=np.bool_)
     capacity = n * images.shape[0]
     cand_j = np.empty(capacity, dtype=np.int64)
     cand_d = np.empty(capacity)
@@ -88,23 +111,7 @@ def _marked_view_factors(x, radius, points, cutoff, box, images):
             j = cand_j[c]
             ux, uy, uz, dist = cand_u[c, 0], cand_u[c, 1], cand_u[c, 2], cand_u[c, 3]
             f, cos_star = cap_fraction(dist, radius[i], radius[j])
-            inside = 0
-            free = 0
-            best, best_dot = -1, -2.0
-            for p in range(n_p):
-                dot = points[p, 0] * ux + points[p, 1] * uy + points[p, 2] * uz
-                if dot > best_dot:
-                    best, best_dot = p, dot
-                if dot > cos_star:
-                    inside += 1
-                    if not taken[p]:
-                        free += 1
-                        taken[p] = True
-            if inside == 0:        # a cap narrower than the point spacing: its nearest point decides
-                visible = 0.0 if taken[best] else 1.0
-                taken[best] = True
-            else:
-                visible = free / inside
+            visible = visible_share(points, taken, ux, uy, uz, cos_star)
             if visible > 0.0:
                 rows.append(i)
                 cols.append(j)

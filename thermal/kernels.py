@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from pdem.jit import kernel
+from pdem.jit import inline, kernel
 
 
 @kernel
@@ -127,6 +127,30 @@ def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom
     return added
 
 
+@inline
+def add_pair_heat(q, conductance, i, j, n_owned, heat, g):
+    """heat into i, out of j (when j is owned here), and the pair conductance to
+    both for the coupling check; returns whether j is owned."""
+    q[i] += heat
+    conductance[i] += g
+    owned = j < n_owned
+    if owned:
+        q[j] -= heat
+        conductance[j] += g
+    return owned
+
+
+@inline
+def branch_share_in_region(y, dy, height, b_lo, b_hi):
+    """Fraction of the branch from y - dy to y (y wrapped into [0, height)) inside
+    b_lo <= y < b_hi: the weight of a pair in the volume average over region B."""
+    y_i = y - height * math.floor(y / height)
+    lo, hi = min(y_i, y_i - dy), max(y_i, y_i - dy)
+    if hi - lo > 1e-12 * height:
+        return max(0.0, min(hi, b_hi) - max(lo, b_lo)) / (hi - lo)
+    return 1.0 if b_lo <= y_i < b_hi else 0.0
+
+
 @kernel
 def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T_surface, lam, q,
                  conductance, height, b_lo, b_hi, flux):
@@ -159,19 +183,8 @@ def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T
                 a = math.sqrt(prod) / (2.0 * dist)
             g = 2.0 * lam * math.sqrt(math.pi) * a
             heat = g * (T_surface[j] - T_surface[i])
-            q[i] += heat
-            conductance[i] += g
-            owned = j < n_owned
-            if owned:
-                q[j] -= heat
-                conductance[j] += g
-            y_i = x[i, 1] - height * math.floor(x[i, 1] / height)
-            y_lo, y_hi = min(y_i, y_i - dy), max(y_i, y_i - dy)
-            if y_hi - y_lo > 1e-12 * height:
-                inside = max(0.0, min(y_hi, b_hi) - max(y_lo, b_lo)) / (y_hi - y_lo)
-            else:
-                inside = 1.0 if b_lo <= y_i < b_hi else 0.0
-            w = inside * (1.0 if owned else 0.5)
+            owned = add_pair_heat(q, conductance, i, j, n_owned, heat, g)
+            w = branch_share_in_region(x[i, 1], dy, height, b_lo, b_hi) * (1.0 if owned else 0.5)
             flux[0] += w * heat * dx
             flux[1] += w * heat * dy
             flux[2] += w * heat * dz
