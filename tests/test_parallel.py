@@ -181,8 +181,6 @@ def test_radiation_on_one_and_two_ranks_agree(tmp_path):
         assert np.all(np.abs(x - y) <= 1e-3 * np.abs(x).max())
 
 
-@pytest.mark.xfail(strict=True, reason="known: the q_rad flux vector differs by ~4e-4 between 1 and 2 ranks "
-                                        "(the heat itself agrees to 1e-13); to be found")
 def test_radiative_flux_series_agrees_to_round_off(tmp_path):
     scene = os.path.join(SCENES, "radiation_shear.toml")
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"

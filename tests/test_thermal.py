@@ -285,3 +285,15 @@ def test_count_weighted_time_average():
     from thermal.model import count_weighted_mean
     q = np.array([[1.0, 2.0, 0.0], [3.0, 6.0, 0.0]])
     assert np.allclose(count_weighted_mean(q, [1, 3]), [2.5, 5.0, 0.0])      # (1*1 + 3*3) / 4
+
+
+def test_branch_weight_in_region_b_does_not_depend_on_which_end_is_first():
+    """A branch across the periodic y face lies partly in B's image: both ends give
+    the same weight, and it equals the measured length inside B (0 .. 10 box)."""
+    from thermal.kernels import branch_share_in_region
+    height, b_lo, b_hi = 10.0, 1.0, 9.0
+    # from y = 0.5 down across the face to y = -1.5 (= 8.5): 0.5 of its 2.0 in B
+    assert branch_share_in_region(0.5, 2.0, height, b_lo, b_hi) == pytest.approx(0.25, abs=1e-15)
+    assert branch_share_in_region(8.5, -2.0, height, b_lo, b_hi) == pytest.approx(0.25, abs=1e-15)
+    assert branch_share_in_region(5.0, 1.0, height, b_lo, b_hi) == 1.0
+    assert branch_share_in_region(9.5, 0.4, height, b_lo, b_hi) == 0.0

@@ -147,7 +147,12 @@ def branch_share_in_region(y, dy, height, b_lo, b_hi):
     y_i = y - height * math.floor(y / height)
     lo, hi = min(y_i, y_i - dy), max(y_i, y_i - dy)
     if hi - lo > 1e-12 * height:
-        return max(0.0, min(hi, b_hi) - max(lo, b_lo)) / (hi - lo)
+        # a branch across a periodic y face lies partly in the images of B below and
+        # above; counting them makes the weight the same whichever end is i
+        inside = 0.0
+        for image in (-height, 0.0, height):
+            inside += max(0.0, min(hi, b_hi + image) - max(lo, b_lo + image))
+        return inside / (hi - lo)
     return 1.0 if b_lo <= y_i < b_hi else 0.0
 
 
