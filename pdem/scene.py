@@ -133,7 +133,10 @@ SCHEMA = {
         "cutoff": Key("float", 3.0, "largest centre distance of exchanging pairs, in largest diameters (the halo follows)", _range(1.0, 20.0)),
         "update_interval": Key("int", 1, "thermal steps per update of the radiative heat rates", _range(1, None)),
         "view_factor_interval": Key("int", 10, "radiation updates per view-factor update (also after every neighbour rebuild)", _range(1, None)),
-        "radiosity_tolerance": Key("float", 1e-10, "grey particles: Jacobi sweeps of the radiosity stop at this relative change", _range(1e-15, 0.1)),
+        "reflection": Key("str", "exact", "grey particles: exact (the radiosity of the pair network, conjugate gradients) or iterative (the dissertation's successive reflections, 5.28-5.32)",
+                          choices=("exact", "iterative")),
+        "radiosity_tolerance": Key("float", 1e-10, "reflection = exact: relative residual at which the radiosity solve stops", _range(1e-15, 0.1)),
+        "reflection_tolerance": Key("float", 1e-3, "reflection = iterative: i_break of 5.32, bounces stop once one changes every heat rate by less than this fraction of the largest direct one", _range(1e-12, 1.0)),
         "periodic_exchange": Key("bool", True, "exchange across the periodic box faces (false: as the dissertation, 5.5)"),
     },
 }

@@ -1,13 +1,16 @@
 """Radiative exchange between particles within a cutoff (dissertation 5.27), grey
-diffuse surfaces, with reflection through the exact radiosity of the pair network.
+diffuse surfaces, with reflection.
 
 Each unordered pair carries one symmetric pair factor AF = (A_i F_ij + A_j F_ji)/2
 and exchanges Q = AF (J_j - J_i) into i: what i gains j loses, bitwise alike on
 both ranks of a pair split by a slab face, so the total radiative heat rate is
 zero to round-off. Black surfaces: J = sigma T^4. Grey: J = eps sigma T^4 +
 (1 - eps) G with the irradiation G_i = (sum_j AF_ij J_j + (A_i - sum_j AF_ij) J_i)/A_i
-(what the cutoff does not reach returns to i), solved by Jacobi iteration with the
-ghosts' radiosities refreshed each sweep. Arrays only; ranks only through `domain`.
+(what the cutoff does not reach returns to i), either solved exactly (conjugate
+gradients over the pair network) or by the dissertation's successive reflections
+(5.28-5.32). The rates are then taken implicitly in the surface temperatures
+(`implicit_heat`), which keeps hot scenes bounded at any step. Arrays only; ranks
+only through `domain`.
 """
 import math
 
@@ -16,11 +19,14 @@ import numpy as np
 from pdem.box import image_shifts
 from pdem.jit import kernel
 from pdem.neighbours import NeighbourList
-from thermal.kernels import add_pair_heat, branch_share_in_region
+from pdem.errors import RunError
+from thermal.kernels import branch_share_in_region
 
+from .pair_system import gather_pairs, pair_weight_sums, solve_pair_system
 from .view_factors import cap_fraction, equal_area_points, visible_share
 
 SIGMA = 5.670374419e-8
+MAX_BOUNCES = 10000      # successive reflections before the iteration gives up
 
 
 @kernel
@@ -88,17 +94,16 @@ def _row_view_factors(x, radius, n_owned, row_start, other, code, shift, points,
 
 
 @kernel
-def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo, b_hi, q, conductance,
-              T_surface, flux):
-    """Q = AF (J_j - J_i) into i for every pair; owned ends updated; the radiative
-    conductance 4 sigma T^3 AF feeds the thermal coupling check."""
-    total = 0.0
+def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo, b_hi, q, flux):
+    """Q = AF (J_j - J_i) into i for every pair, owned ends updated, and the flux sum
+    of (5.47) over region B."""
     for k in range(pair_i.shape[0]):
         i, j = pair_i[k], pair_j[k]
         heat = AF[k] * (J[j] - J[i])
-        t = max(T_surface[i], T_surface[j])
-        g = 4.0 * 5.670374419e-8 * t * t * t * AF[k]
-        owned = add_pair_heat(q, conductance, i, j, n_owned, heat, g)
+        q[i] += heat
+        owned = j < n_owned
+        if owned:
+            q[j] -= heat
         dx = x[i, 0] - x[j, 0] - shift[pair_code[k], 0]
         dy = x[i, 1] - x[j, 1] - shift[pair_code[k], 1]
         dz = x[i, 2] - x[j, 2] - shift[pair_code[k], 2]
@@ -106,8 +111,6 @@ def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo,
         flux[0] += w * heat * dx
         flux[1] += w * heat * dy
         flux[2] += w * heat * dz
-        total += abs(heat)
-    return total
 
 
 class RadiationModel:
@@ -118,15 +121,18 @@ class RadiationModel:
         self.cutoff = r.cutoff * d.max_diameter
         self.periodic = r.periodic_exchange
         self.update_interval, self.view_factor_interval = r.update_interval, r.view_factor_interval
+        self.reflection = r.reflection
         self.tolerance = r.radiosity_tolerance
+        self.i_break = r.reflection_tolerance
         self.nlist = None
         self.builds_seen = -1
         self.updates = 0
-        self.q_rad = np.zeros(0)
-        self.g_rad = np.zeros(0)
+        self.q_rad = np.zeros(0)         # explicit rates at the last update [W], owned
         self.flux = np.zeros(3)
+        self.escaping = 0.0              # area-weighted share of emission no neighbour within the cutoff receives
         self.pairs = None
-        self.sweeps = 0
+        self.iterations = 0              # of the last reflection solve
+        self.linearised = None           # (pair_i, pair_j, 4 sigma T^3 AF) and the surface temperatures of the update
 
     def _pair_factors(self, sim):
         st, box, domain = sim.state, sim.box, sim.domain
@@ -158,11 +164,55 @@ class RadiationModel:
         if not self.periodic:        # no exchange across the box faces (5.5): images and shifted ghosts out
             keep &= (codes == 13) & np.all((st.x[cols] >= 0) & (st.x[cols] < box.lengths), axis=1)
         self.pairs = (rows[keep], cols[keep], af[keep], codes[keep])
+        seen = np.empty(n)
+        pair_weight_sums(self.pairs[0], self.pairs[1], self.pairs[2], n, seen)
+        self.seen = seen                                       # sum_j AF_ij of the owned particles
+        total_area = domain.sum(float(np.sum(area[:n])))
+        self.escaping = 1.0 - domain.sum(float(np.sum(seen))) / total_area if total_area > 0 else 0.0
 
-    def heat(self, sim, thermal, T_surface, q, conductance, b_lo, b_hi):
-        """Add the radiative heat rates of the owned particles to q (updating them
-        every `update_interval` thermal steps, the view factors every
-        `view_factor_interval` updates and after every neighbour rebuild)."""
+    def _radiosity(self, domain, emission, area, n):
+        """J of every particle (owned and ghosts): black, the exact grey-diffuse
+        solution, or the dissertation's successive reflections (5.28-5.32)."""
+        J = emission.copy()
+        if self.eps == 1.0:
+            return J
+        pi, pj, af, _ = self.pairs
+        eps = self.eps
+        if self.reflection == "exact":
+            # (A eps/(1-eps) + sum AF) J_i - sum_j AF_ij J_j = A eps E_b/(1-eps)
+            diag = area[:n] * eps / (1.0 - eps) + self.seen
+            J, self.iterations = solve_pair_system(domain, (pi, pj, af), diag, area[:n] * eps / (1.0 - eps) * emission[:n],
+                                                   len(J), emission[:n], self.tolerance, "the grey radiosity")
+            return J
+        # successive reflections from J = eps E_b: each bounce reflects (1 - eps) of what
+        # arrives; stop once a bounce changes no heat rate by i_break of the first ones (5.32)
+        J = eps * emission
+        gathered = np.empty(len(J))
+        domain.update_ghost_values(J)
+        gather_pairs(pi, pj, af, J, n, gathered)
+        first = domain.max(float(np.max(np.abs(gathered[:n] - self.seen * J[:n]))) if n else 0.0)
+        # a bed at one temperature exchanges nothing: judge bounces against round-off then
+        floor = 1e-13 * domain.max(float(np.max(self.seen * emission[:n])) if n else 0.0)
+        moved = np.empty(len(J))
+        for bounce in range(1, MAX_BOUNCES + 1):
+            G = (gathered[:n] + (area[:n] - self.seen) * J[:n]) / area[:n]
+            before = J.copy()
+            J[:n] = eps * emission[:n] + (1.0 - eps) * G
+            domain.update_ghost_values(J)
+            change = J - before
+            gather_pairs(pi, pj, af, J, n, gathered)
+            gather_pairs(pi, pj, af, change, n, moved)
+            largest = domain.max(float(np.max(np.abs(moved[:n] - self.seen * change[:n]))) if n else 0.0)
+            if largest <= self.i_break * max(first, floor):
+                self.iterations = bounce
+                return J
+        raise RunError(f"the reflection iteration did not fall below radiation.reflection_tolerance = {self.i_break:g} "
+                       f"in {MAX_BOUNCES} bounces; raise it or set radiation.reflection = 'exact'")
+
+    def heat(self, sim, thermal, T_surface, q, b_lo, b_hi):
+        """Add the radiative heat rates of the owned particles, as they are at the last
+        update, to q (updating them every `update_interval` thermal steps, the view
+        factors every `view_factor_interval` updates and after every neighbour rebuild)."""
         st, box, domain = sim.state, sim.box, sim.domain
         n = st.n_owned
         rebuilt = sim.nlist.builds != self.builds_seen
@@ -171,31 +221,48 @@ class RadiationModel:
                 self._pair_factors(sim)
                 self.builds_seen = sim.nlist.builds
             pi, pj, af, codes = self.pairs
-            emission = SIGMA * T_surface ** 4
-            J = emission.copy()
-            if self.eps < 1.0:
-                seen = np.bincount(pi, weights=af, minlength=len(T_surface)) + np.bincount(pj, weights=af, minlength=len(T_surface))
-                area = 4.0 * math.pi * st.radius ** 2
-                for sweep in range(1000):
-                    domain.update_ghost_values(J)
-                    gathered = np.bincount(pi, weights=af * J[pj], minlength=len(J)) + \
-                        np.bincount(pj, weights=af * J[pi], minlength=len(J))
-                    G = (gathered + (area - seen) * J) / area
-                    new = self.eps * emission + (1.0 - self.eps) * G
-                    change = domain.max(float(np.max(np.abs(new[:n] - J[:n]))) if n else 0.0)
-                    J[:n] = new[:n]
-                    if change <= self.tolerance * domain.max(float(np.max(J[:n])) if n else 0.0):
-                        break
-                self.sweeps = sweep + 1
-                domain.update_ghost_values(J)
+            area = 4.0 * math.pi * st.radius ** 2
+            J = self._radiosity(domain, SIGMA * T_surface ** 4, area, n)
             shift = np.empty((27, 3))
             image_shifts(box.lengths, sim.pair_offset, shift)
             self.q_rad = np.zeros(n)
-            self.g_rad = np.zeros(n)
             self.flux = np.zeros(3)
-            _exchange(pi, pj, af, J, n, st.x, shift, codes, thermal.height, b_lo, b_hi, self.q_rad, self.g_rad,
-                      T_surface, self.flux)
+            _exchange(pi, pj, af, J, n, st.x, shift, codes, thermal.height, b_lo, b_hi, self.q_rad, self.flux)
+            # the radiosity network in radiosity temperatures Theta = (J/sigma)^(1/4) is linear
+            # with chord conductances: AF (J_i - J_j) = s_ij (Theta_i - Theta_j) between surfaces,
+            # eps A/(1-eps) (E_b - J) = k_i (T_i - Theta_i) through each grey surface
+            theta = np.sqrt(np.sqrt(np.maximum(J, 0.0) / SIGMA))
+            ti, tj = theta[pi], theta[pj]
+            chords = SIGMA * af * (ti + tj) * (ti * ti + tj * tj)
+            if self.eps < 1.0:
+                t, th = T_surface[:n], theta[:n]
+                surface = self.eps * area[:n] / (1.0 - self.eps) * SIGMA * (t + th) * (t * t + th * th)
+            else:
+                surface = np.full(n, np.inf)
+            self.linearised = (pi, pj, chords, surface, T_surface.copy())
         self.updates += 1
-        if len(self.q_rad) == n:
-            q += self.q_rad
-            conductance += self.g_rad
+        q += self.q_rad
+
+    def implicit_heat(self, domain, trial_surface, response):
+        """Heat rates [W] to add to the explicit ones so that the exchange is taken at
+        the new temperatures: backward Euler on the radiosity network with the chord
+        conductances of the last update frozen. Unknowns theta = Theta_new - Theta_ref,
+        one per particle; each particle's shells answer a surface heat Q with
+        T_s = trial + response Q (the shell step is linear), in series with its surface
+        conductance k: kappa = 1/(response + 1/k), and
+            (kappa_i + sum_j s_ij) theta_i - sum_j s_ij theta_j = kappa_i (trial_i - T_ref,i),
+        then Q_i += sum_j s_ij (theta_j - theta_i): pairwise, so conservative whatever
+        the solver leaves. With the exact radiosity the rates are then a linear M-matrix
+        network at the new time, so no step, however long, takes a temperature outside
+        the range of the old ones."""
+        pi, pj, s, k, T_ref = self.linearised
+        n = len(trial_surface)
+        sums = np.empty(n)
+        pair_weight_sums(pi, pj, s, n, sums)
+        kappa = 1.0 / (response + 1.0 / k)
+        theta, self.iterations_implicit = solve_pair_system(
+            domain, (pi, pj, s), kappa + sums, kappa * (trial_surface - T_ref[:n]), len(T_ref),
+            trial_surface - T_ref[:n], 1e-12, "the implicit radiative step")
+        gathered = np.empty(len(theta))
+        gather_pairs(pi, pj, s, theta, n, gathered)
+        return gathered[:n] - sums * theta[:n]

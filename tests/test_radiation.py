@@ -111,7 +111,7 @@ def test_pair_exchange_is_5_27(emissivity):
     assert q[0] == -q[1]                                    # pairwise: what one loses the other gains
 
 
-def test_radiation_conserves_energy_in_a_hot_bed_and_respects_the_coupling_limit():
+def test_radiation_conserves_energy_in_a_hot_bed_and_contacts_respect_the_coupling_limit():
     from conftest import simulation
     tables = {"particles": {"volume_fraction": 0.55, "diameter": 1e-3, "density": 2500.0, "seed": 4},
               "box": {"boundary": "lees_edwards", "size_in_diameters": [8, 10, 8]},
@@ -131,18 +131,63 @@ def test_radiation_conserves_energy_in_a_hot_bed_and_respects_the_coupling_limit
     assert row["q_rad"][1] < 0                                              # heat flows down, from hot to cold
     T = sim.thermal.T[:sim.state.n_owned]
     assert T.min() >= 300.0 - 1e-9 and T.max() <= 1000.0 + 1e-9
-    # a thermal step far beyond the radiative coupling limit is refused, not integrated wildly
+    # radiation is implicit, but contact conduction is explicit: a thermal step far beyond
+    # its limit is refused, not integrated wildly
     from pdem.errors import RunError
     sim.thermal.dt *= 1e4
     with pytest.raises(RunError, match="coupling limit"):
         sim.thermal.step(sim)
 
 
-def test_radiation_too_strong_for_thin_shells_is_refused_not_overshot():
-    """Metre-sized hot particles: 4 sigma T^3 A exceeds what a surface shell of R/10
-    conducts, and the capacity-free surface node would overshoot; the run stops."""
+def _hot_bed(model, emissivity, top, bottom, conductivity, shells=10, **radiation):
     from conftest import simulation
-    from pdem.errors import RunError
+    tables = {"particles": {"volume_fraction": 0.55, "diameter": 1e-3, "density": 2500.0, "seed": 4},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [8, 10, 8]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05},
+              "thermal": {"model": model, "peclet": 1.0, "conductivity": conductivity, "biot": 0.0,
+                          "top_temperature": top, "bottom_temperature": bottom,
+                          "initial_temperature": bottom, "fixed_region_thickness": 1.5e-3},
+              "radiation": {"model": "view_factor", "emissivity": emissivity, **radiation}}
+    if model == "radial":
+        tables["thermal"]["shells"] = shells
+    return simulation(tables)
+
+
+@pytest.mark.parametrize("model", ["lumped", "radial"])
+@pytest.mark.parametrize("emissivity", [0.1, 1.0])
+def test_extreme_radiation_stays_bounded_at_any_step(model, emissivity):
+    """T from 1 K to 2,000 K, Pi2 = 1e6 (a conductivity of a few micro-W/(m K)) and
+    thermal steps a thousand times beyond the explicit radiative limit: the exchange is
+    implicit with frozen chord slopes, so no temperature leaves [1 K, 2,000 K], none
+    is NaN, the radiative rates sum to zero and the energy budget closes."""
+    probe = _hot_bed(model, emissivity, 2000.0, 1.0, 1.0)
+    conductivity = probe.scene.derived.pi2 / 1e6          # Pi2 is inversely proportional to it
+    sim = _hot_bed(model, emissivity, 2000.0, 1.0, conductivity)
+    assert sim.scene.derived.pi2 == pytest.approx(1e6, rel=1e-9)
+    rng = np.random.default_rng(3)
+    n = sim.state.n_owned
+    sim.thermal.T[:] = rng.uniform(1.0, 2000.0, size=(n, 1))      # every particle somewhere in the range
+    sim.thermal.T_surface[:n] = sim.thermal.T[:, -1]
+    sim.thermal.dt = 0.2 * sim.scene.derived.thermal.coupling_limit     # contacts stay explicit
+    explicit_limit = sim.scene.derived.thermal.radiation_limit
+    assert sim.thermal.dt > 1e3 * explicit_limit
+    for _ in range(5):
+        sim.thermal.step(sim)
+        T = sim.thermal.T
+        assert np.all(np.isfinite(T))
+        assert T.min() >= 1.0 - 1e-9 and T.max() <= 2000.0 * (1 + 1e-12)
+    rad = sim.thermal.radiation
+    assert abs(rad.q_rad.sum()) <= 1e-12 * np.abs(rad.q_rad).sum()
+    row = sim.sample()
+    assert abs(row["thermal_energy_residual"]) <= 1e-9 * row["thermal_energy"]
+    # the bed heats towards region A's temperature without overshooting it
+    assert 1.0 < row["mean_temperature"] < 2000.0
+
+
+def test_metre_sized_hot_particles_with_thin_shells_stay_bounded():
+    """4 sigma T^3 A far above what a surface shell of R/10 conducts: explicit, the
+    capacity-free surface node would overshoot; implicit it stays within [T_bot, T_top]."""
+    from conftest import simulation
     tables = {"particles": {"volume_fraction": 0.55, "diameter": 1.0, "density": 2.0, "seed": 4},
               "box": {"boundary": "lees_edwards", "size_in_diameters": [8, 10, 8]},
               "shear": {"rate": 1.0, "gdot_star": 0.05},
@@ -150,7 +195,52 @@ def test_radiation_too_strong_for_thin_shells_is_refused_not_overshot():
                           "top_temperature": 1000.0, "bottom_temperature": 300.0, "fixed_region_thickness": 1.5},
               "radiation": {"model": "view_factor"}}
     sim = simulation(tables)
-    with pytest.raises(RunError, match="lower thermal.shells"):
-        for _ in range(5):
-            sim.thermal.step(sim)
-    assert np.all(sim.thermal.T <= 1000.0 + 1e-9) and np.all(sim.thermal.T >= 300.0 - 1e-9)
+    n = sim.state.n_owned
+    for _ in range(5):
+        sim.thermal.step(sim)
+        assert np.all(sim.thermal.T <= 1000.0 + 1e-9) and np.all(sim.thermal.T >= 300.0 - 1e-9)
+    surface_conductance = 4 * np.pi * 0.5 ** 2 * 2 * 1.0 * 10 / 0.5
+    g = sim.thermal.radiation.linearised[2]
+    assert g.max() > 0.1 * surface_conductance            # the regime the explicit scheme could not take
+    assert abs(sim.sample()["thermal_energy_residual"]) <= 1e-9 * sim.sample()["thermal_energy"]
+
+
+@pytest.mark.parametrize("i_break", [1e-2, 1e-4, 1e-8])
+def test_iterative_reflection_approaches_the_exact_radiosity(i_break):
+    """The dissertation's successive reflections (5.28-5.32) stop once a bounce moves
+    every heat rate by less than i_break of the largest direct one; the error left
+    against the exact radiosity is of that order (the bounces shrink by at most 1 - eps)."""
+    rates = {}
+    for reflection in ("exact", "iterative"):
+        sim = _hot_bed("lumped", 0.5, 1000.0, 300.0, 1.0, reflection=reflection, reflection_tolerance=i_break)
+        n = sim.state.n_owned
+        sim.thermal.T[:] = np.random.default_rng(3).uniform(300.0, 1000.0, size=(n, 1))
+        sim.thermal.T_surface[:n] = sim.thermal.T[:, 0]
+        sim.thermal.step(sim)
+        rates[reflection] = sim.thermal.radiation.q_rad.copy()
+        if reflection == "iterative":
+            bounces = sim.thermal.radiation.iterations
+    scale = np.abs(rates["exact"]).max()
+    error = np.abs(rates["iterative"] - rates["exact"]).max() / scale
+    assert error < 2.0 * i_break / 0.5               # geometric tail after the last bounce: i_break/eps
+    assert abs(rates["iterative"].sum()) <= 1e-12 * np.abs(rates["iterative"]).sum()
+    assert 1 <= bounces < 200
+
+
+def test_pair_exchange_by_iteration_is_5_27():
+    sim, o = _hot_pair(1.5e-3, 0.6)
+    sim.thermal.radiation.reflection, sim.thermal.radiation.i_break = "iterative", 1e-10
+    sim.thermal.step(sim)
+    q = sim.thermal.radiation.q_rad[o]
+    F = view_factors([[0, 0, 0], [1.5e-3, 0, 0]], [R, R])[0, 1]
+    A, e = 4 * np.pi * R ** 2, 0.6
+    assert q[1] == pytest.approx(SIGMA * (1000.0 ** 4 - 300.0 ** 4) / (2 * (1 - e) / (A * e) + 1 / (F * A)), rel=1e-8)
+
+
+def test_reflection_that_cannot_converge_stops_with_a_message(monkeypatch):
+    import radiation.model
+    from pdem.errors import RunError
+    monkeypatch.setattr(radiation.model, "MAX_BOUNCES", 3)
+    sim = _hot_bed("lumped", 0.1, 1000.0, 300.0, 1.0, reflection="iterative", reflection_tolerance=1e-12)
+    with pytest.raises(RunError, match="radiation.reflection_tolerance"):
+        sim.thermal.step(sim)

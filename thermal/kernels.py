@@ -17,10 +17,12 @@ from pdem.jit import inline, kernel
 
 
 @kernel
-def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surface, transfer):
+def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surface, transfer, response):
     """One implicit step of every owned particle's shells (T: n x shells, in place).
     alpha: transfer coefficient per particle; q_ext: heat arriving at each surface
-    [W]. Fills T_surface and transfer (heat to the fluid [W], at the new time)."""
+    [W]. Fills T_surface and transfer (heat to the fluid [W], at the new time), and,
+    if `response` has n_owned entries, dT_surface/dq_ext [K/W] (the step is linear in q_ext)."""
+    want_response = response.shape[0] == n_owned
     shells = T.shape[1]
     # unit-sphere geometry, scaled per particle: volume 4/3 pi R^3 vol[k],
     # conductance between shells k-1 and k: 4 pi lam R k^2 / shells
@@ -41,6 +43,8 @@ def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surf
             T[i, 0] = t_new
             T_surface[i] = t_new
             transfer[i] = h * area * (t_new - T_f)
+            if want_response:
+                response[i] = 1.0 / (cap + h * area)
         return
     # radial: the tridiagonal systems of all particles solved side by side (k outer,
     # particles inner: the recurrences run along k, the arithmetic vectorises over i)
@@ -67,6 +71,10 @@ def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surf
             w = off / B[k - 1, i]
             B[k, i] -= w * off
             D[k, i] += w * D[k - 1, i]
+    if want_response:     # a unit q_ext enters only the last row, which no elimination step scales
+        for i in range(n_owned):
+            share = g[i] / (g[i] + alpha[i])
+            response[i] = (g[i] * share / B[shells - 1, i] + 1.0 / (4.0 * math.pi * radius[i] ** 2)) / (g[i] + alpha[i])
     for i in range(n_owned):
         D[shells - 1, i] /= B[shells - 1, i]
     for k in range(shells - 2, -1, -1):        # back substitution, D becomes the solution

@@ -110,14 +110,21 @@ class ThermalModel:
             from_walls = wall_heat(st.x, st.radius, n, self.height, self.lam, self.th.bottom, self.th.top,
                                    self.T_surface, q, conductance)
         if self.radiation is not None:
-            self.radiation.heat(sim, self, self.T_surface, q, conductance, b_lo, b_hi)
+            self.radiation.heat(sim, self, self.T_surface, q, b_lo, b_hi)
         self._check_coupling(st, n, conductance)
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
         self.transfer = np.zeros(n)
         surface = np.empty(n)
+        if self.radiation is not None:
+            # radiation is stiff (T^3, Pi2 up to 1e6): a trial step gives the surface
+            # temperatures and their response to heat, the exchange is then taken implicitly
+            response = np.empty(n)
+            advance_shells(self.T.copy(), n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
+                           self.transfer, response)
+            q += self.radiation.implicit_heat(domain, surface, response)
         advance_shells(self.T, n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
-                       self.transfer)
+                       self.transfer, np.empty(0))
         added = 0.0
         if self.th.region:
             added = hold_regions(self.T, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
