@@ -64,7 +64,8 @@ def test_shadowing_against_ray_tracing():
 @pytest.mark.parametrize("phi,expected", [(0.58, 0.99), (0.40, 0.90)])
 def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     """Within a 3 d cutoff an interior particle of a phi >= 0.55 bed sees (almost) all
-    its radiation land on neighbours; a looser bed loses a tenth beyond the cutoff."""
+    its radiation land on neighbours; a looser bed loses a tenth beyond the cutoff.
+    Ray tracing of the same bed agrees."""
     scene = scene_from({"particles": {"volume_fraction": phi, "diameter": 1.0, "density": 1.0, "seed": 2},
                         "box": {"boundary": "periodic", "size_in_diameters": [7, 7, 7]},
                         "contact": {"stiffness": 1e4}})
@@ -73,6 +74,26 @@ def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     sums = np.asarray(F.sum(axis=1)).ravel()
     assert abs(sums.mean() - expected) < 0.02
     assert sums.max() < 1.05
+    # the central particle against ray tracing among the periodic images around it:
+    # rays are counted for the spheres within the cutoff (3 d) and blocked by all
+    # within 4 d, so what passes beyond the cutoff is what the model lets escape
+    x, r, L = state.x, state.radius, np.array(scene.derived.box)
+    i = int(np.argmin(np.linalg.norm(x - L / 2, axis=1)))
+    centres, radii, owner = [], [], []
+    for shift in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1])).reshape(3, -1).T * L:
+        near = np.linalg.norm(x + shift - x[i], axis=1) <= 4.0
+        centres.append(x[near] + shift), radii.append(r[near]), owner.append(np.nonzero(near)[0])
+    centres, radii, owner = np.concatenate(centres), np.concatenate(radii), np.concatenate(owner)
+    distance = np.linalg.norm(centres - x[i], axis=1)
+    hits = ray_trace(centres, radii, int(np.argmin(distance)), 400_000)
+    within = distance <= 3.0
+    reference = np.bincount(owner[within], weights=hits[within], minlength=len(r))
+    model = F[i].toarray().ravel()
+    assert abs(model.sum() - reference.sum()) < 0.02        # measured 0.003 (0.58) and 0.015 (0.40)
+    # per neighbour the cap model and its blind angle (5.3.3) err by up to 0.0055 of the
+    # 0.075 a touching neighbour gets (Monte-Carlo noise here: 4e-4), 0.11 summed
+    assert np.abs(model - reference).max() < 0.01
+    assert np.abs(model - reference).sum() < 0.15
 
 
 SIGMA = 5.670374419e-8
@@ -244,3 +265,39 @@ def test_reflection_that_cannot_converge_stops_with_a_message(monkeypatch):
     sim = _hot_bed("lumped", 0.1, 1000.0, 300.0, 1.0, reflection="iterative", reflection_tolerance=1e-12)
     with pytest.raises(RunError, match="radiation.reflection_tolerance"):
         sim.thermal.step(sim)
+
+
+def test_escaping_share_and_switching_periodic_exchange_off():
+    """radiation_escaping is the area-weighted share of emission no neighbour within
+    the cutoff receives: 1 - the mean view-factor row sum of the bed (symmetrised).
+    Without periodic exchange (5.5) no pair crosses a box face, more escapes, and the
+    exchange still conserves energy."""
+    from conftest import simulation
+    tables = {"particles": {"volume_fraction": 0.58, "diameter": 1e-3, "density": 2500.0, "seed": 2},
+              "box": {"boundary": "periodic", "size_in_diameters": [7, 7, 7]},
+              "shear": {"initial_profile": False}, "contact": {"stiffness": 1000.0},
+              "thermal": {"model": "lumped", "conductivity": 1.0, "heat_capacity": 800.0, "biot": 0.0,
+                          "initial_temperature": 500.0, "coupling_interval": 1},
+              "radiation": {"model": "view_factor"}}
+    escaping = {}
+    for periodic in (True, False):
+        tables["radiation"]["periodic_exchange"] = periodic
+        sim = simulation(tables)
+        n = sim.state.n_owned
+        sim.thermal.T[:, 0] = np.linspace(400.0, 900.0, n)
+        sim.thermal.T_surface[:n] = sim.thermal.T[:, 0]
+        sim.thermal.step(sim)
+        rad = sim.thermal.radiation
+        escaping[periodic] = sim.sample()["radiation_escaping"]
+        assert abs(rad.q_rad.sum()) <= 1e-12 * np.abs(rad.q_rad).sum()
+        codes = rad.pairs[3]
+        if periodic:
+            assert np.any(codes != 13)
+            F = view_factors(sim.state.x[:n], sim.state.radius[:n], box=sim.box.lengths).tocsr()
+            A = 4 * np.pi * sim.state.radius[:n] ** 2
+            symmetric = 0.5 * (A[:, None] * F.toarray() + (A[:, None] * F.toarray()).T)
+            assert escaping[True] == pytest.approx(1 - symmetric.sum() / A.sum(), abs=1e-9)
+        else:
+            assert np.all(codes == 13)
+    assert 0.0 < escaping[True] < 0.03
+    assert escaping[False] > escaping[True] + 0.1          # most of a 7 d box lies within 3 d of a face

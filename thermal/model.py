@@ -199,6 +199,8 @@ class ThermalModel:
         if self.radiation is not None:
             row["q_rad"] = domain.sum(self.radiation.flux) / volume_b        # (5.47)
             row["q_tot"] = row["q_conv"] + row["q_cond"] + row["q_rad"]      # (5.49)
+            # share of the emission no neighbour within the cutoff receives (widen the cutoff if large)
+            row["radiation_escaping"] = self.radiation.escaping
         return row
 
     def snapshot_fields(self, st):
