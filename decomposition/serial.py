@@ -40,9 +40,9 @@ class SerialDomain:
     def balance(self, state, cost):
         pass
 
-    def migrate(self, state, extras, history):
+    def migrate(self, state, extras, pair_tables):
         state.drop_ghosts()
-        return state, extras, history
+        return state, extras, pair_tables
 
     def exchange_ghosts(self, state):
         pass

@@ -134,32 +134,35 @@ class SlabDomain:
         self._update_frame()
 
     # ----- migration
-    def migrate(self, state, extras, history):
+    def migrate(self, state, extras, pair_tables):
         """Send owned particles whose coordinate left the slab to their new owner,
-        with their per-particle extras (wall springs, forces) and every contact
-        spring they take part in. Returns the new state, extras and history."""
+        with their per-particle extras (wall springs, forces) and every row of the
+        per-pair tables (id_a, id_b, values: contact springs, radiation pair factors)
+        they take part in. Returns the new state, extras and pair tables."""
         state.drop_ghosts()
         dest = self.owner(state.x[:, self.axis])
         leaving = dest != self.rank
         self.migrated += int(leaving.sum())
-        id_a, id_b, u = history
         outgoing = [None] * self.size
         for q in np.unique(dest[leaving]):
             sel = dest == q
             ids = state.ids[sel]
-            springs = np.isin(id_a, ids) | np.isin(id_b, ids)
-            outgoing[q] = (state.fields(sel), {k: v[sel] for k, v in extras.items()},
-                           (id_a[springs], id_b[springs], u[springs]))
-            self.bytes_sent += int(sel.sum()) * (17 * 8 + sum(v[sel][0].nbytes for v in extras.values())) \
-                + int(springs.sum()) * 40
+            tables = []
+            for id_a, id_b, values in pair_tables:
+                rows = np.isin(id_a, ids) | np.isin(id_b, ids)
+                tables.append((id_a[rows], id_b[rows], values[rows]))
+                self.bytes_sent += int(rows.sum()) * (16 + values[0:1].nbytes)
+            outgoing[q] = (state.fields(sel), {k: v[sel] for k, v in extras.items()}, tables)
+            self.bytes_sent += int(sel.sum()) * (17 * 8 + sum(v[sel][0].nbytes for v in extras.values()))
         incoming = self.comm.alltoall(outgoing)
         keep = ~leaving
-        parts = [(state.fields(keep), {k: v[keep] for k, v in extras.items()}, history)]
+        parts = [(state.fields(keep), {k: v[keep] for k, v in extras.items()}, pair_tables)]
         parts += [p for p in incoming if p is not None]
         fields = {name: np.concatenate([p[0][name] for p in parts]) for name in ParticleState.FIELDS}
         extras = {k: np.ascontiguousarray(np.concatenate([p[1][k] for p in parts])) for k in extras}
-        history = tuple(np.concatenate([p[2][m] for p in parts]) for m in range(3))
-        return ParticleState.from_fields(fields), extras, history
+        pair_tables = [tuple(np.concatenate([p[2][t][m] for p in parts]) for m in range(3))
+                       for t in range(len(pair_tables))]
+        return ParticleState.from_fields(fields), extras, pair_tables
 
     # ----- ghosts
     def exchange_ghosts(self, state):

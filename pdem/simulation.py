@@ -121,7 +121,13 @@ class Simulation:
             extras["wall_hist"] = self.wall_hist[:n]
         if self.thermal is not None:
             extras.update({"thermal_" + k: v for k, v in self.thermal.carried(n).items()})
-        st, extras, saved = domain.migrate(st, extras, saved)
+        tables = [saved]
+        if self.thermal is not None:
+            tables += self.thermal.carried_pairs()
+        st, extras, tables = domain.migrate(st, extras, tables)
+        saved = tables[0]
+        if self.thermal is not None:
+            self.thermal.adopt_pairs(tables[1:])
         order = self.nlist.sort_order(st.x, st.n_owned)
         st.permute(order)
         extras = {k: np.ascontiguousarray(v[order]) for k, v in extras.items()}

@@ -23,7 +23,7 @@ from pdem.errors import RunError
 from thermal.kernels import branch_share_in_region
 
 from .pair_system import gather_pairs, pair_weight_sums, solve_pair_system
-from .view_factors import cap_fraction, equal_area_points, visible_share
+from .view_factors import cap_fraction, equal_area_points, point_rings, visible_share
 
 SIGMA = 5.670374419e-8
 MAX_BOUNCES = 10000      # successive reflections before the iteration gives up
@@ -62,7 +62,7 @@ def _full_adjacency(n_owned, start, partners, images):
 
 
 @kernel
-def _row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, cutoff):
+def _row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, cutoff):
     """F for every adjacency entry (i -> j): nearest surface first, the cap fraction of
     the corrected solid angle scaled by the share of its points no nearer one took."""
     F = np.zeros(other.shape[0])
@@ -79,7 +79,10 @@ def _row_view_factors(x, radius, n_owned, row_start, other, code, shift, points,
             dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
             gaps[e - a] = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[i] - radius[j]
         taken[:] = False
+        untaken = points.shape[0]
         for o in np.argsort(gaps):
+            if untaken == 0:          # every point marked: farther neighbours are hidden
+                break
             e = a + o
             j = other[e]
             dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
@@ -89,7 +92,10 @@ def _row_view_factors(x, radius, n_owned, row_start, other, code, shift, points,
             if dist > cutoff or dist == 0.0:
                 continue
             f, cos_star = cap_fraction(dist, radius[i], radius[j])
-            F[e] = f * visible_share(points, taken, dx / dist, dy / dist, dz / dist, cos_star)
+            visible, marked = visible_share(points, ring_start, ring_theta, taken, dx / dist, dy / dist, dz / dist,
+                                            cos_star)
+            untaken -= marked
+            F[e] = f * visible
     return F
 
 
@@ -117,8 +123,11 @@ class RadiationModel:
     def __init__(self, scene):
         r, d = scene.radiation, scene.derived
         self.eps = r.emissivity
-        self.points = equal_area_points(r.surface_points)
+        points = equal_area_points(r.surface_points)
+        self.points = (points, *point_rings(points))
         self.cutoff = r.cutoff * d.max_diameter
+        # the half list reaches r_i + r_j + skin: that is the cutoff for the smallest pair
+        self.list_args = (d.max_diameter, self.cutoff - d.min_diameter)
         self.periodic = r.periodic_exchange
         self.update_interval, self.view_factor_interval = r.update_interval, r.view_factor_interval
         self.reflection = r.reflection
@@ -131,27 +140,35 @@ class RadiationModel:
         self.flux = np.zeros(3)
         self.escaping = 0.0              # area-weighted share of emission no neighbour within the cutoff receives
         self.pairs = None
+        self.stored = None               # the last pair factors by id pair
         self.iterations = 0              # of the last reflection solve
         self.linearised = None           # (pair_i, pair_j, 4 sigma T^3 AF) and the surface temperatures of the update
 
-    def _pair_factors(self, sim):
+    def _pair_list(self, sim):
+        """The radiation pairs of the current layout: rows (owned), partners (owned or
+        ghost), image codes, and the adjacency the view factors are computed on."""
         st, box, domain = sim.state, sim.box, sim.domain
         n = st.n_owned
         if self.nlist is None:
-            self.nlist = NeighbourList(domain.frame, 0.0, self.cutoff)
+            self.nlist = NeighbourList(domain.frame, *self.list_args)
         self.nlist.set_frame(domain.frame)
         # the images are those of the main list's reference (positions are wrapped only
         # at rebuilds), so the exchange can displace them with sim.pair_offset
         self.nlist.build(st.x, st.radius, n, box.lengths, sim.pair_offset)
+        n_pairs = int(self.nlist.start[n])
+        rows = np.repeat(np.arange(n), np.diff(self.nlist.start))
+        return rows, self.nlist.partners[:n_pairs], self.nlist.images[:n_pairs].astype(np.int64)
+
+    def _pair_factors(self, sim):
+        """Fresh view factors: AF = (A_i F_ij + A_j F_ji)/2 for every pair."""
+        st, box, domain = sim.state, sim.box, sim.domain
+        n = st.n_owned
+        rows, cols, codes = self._pair_list(sim)
         shift = np.empty((27, 3))
         image_shifts(box.lengths, sim.pair_offset, shift)
         row_start, other, code, forward, backward = _full_adjacency(
             n, self.nlist.start, self.nlist.partners, self.nlist.images.astype(np.int64))
-        F = _row_view_factors(st.x, st.radius, n, row_start, other, code, shift, self.points, self.cutoff)
-        start = self.nlist.start
-        n_pairs = int(start[n])
-        rows = np.repeat(np.arange(n), np.diff(start))
-        cols = self.nlist.partners[:n_pairs]
+        F = _row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff)
         area = 4.0 * math.pi * st.radius ** 2
         f_ij = F[forward]
         f_ji = np.where(backward >= 0, F[np.maximum(backward, 0)], 0.0)
@@ -159,7 +176,53 @@ class RadiationModel:
         if ghost.any():       # F_ji of a ghost j was computed on j's own rank
             f_ji[ghost] = domain.exchange_pair_values(rows[ghost], cols[ghost], f_ij[ghost], st.ids)
         af = 0.5 * (area[rows] * f_ij + area[cols] * f_ji)
-        codes = self.nlist.images[:n_pairs].astype(np.int64)
+        self._keep_pairs(sim, rows, cols, af, codes)
+        keys = self._keys(st.ids, self.pairs[0], self.pairs[1])
+        order = np.argsort(keys)
+        self.stored = (keys[order], self.pairs[2][order])          # by id pair, to outlive rebuilds
+        if np.any(np.diff(self.stored[0]) == 0):   # a box under two cutoffs: one id pair, several images
+            self.stored = None
+
+    def _carried_pair_factors(self, sim):
+        """After a neighbour rebuild (new layout) between view-factor updates: the pair
+        factors last computed, looked up by id pair; a pair that was not within the
+        cutoff then has none until the next update. Across a slab face both ranks
+        take the larger of their two values, so the pair stays symmetric."""
+        st, domain = sim.state, sim.domain
+        rows, cols, codes = self._pair_list(sim)
+        keys = self._keys(st.ids, rows, cols)
+        stored_keys, stored_af = self.stored
+        af = np.zeros(len(keys))
+        if len(stored_keys):
+            at = np.minimum(np.searchsorted(stored_keys, keys), len(stored_keys) - 1)
+            hit = stored_keys[at] == keys
+            af[hit] = stored_af[at[hit]]
+        ghost = cols >= st.n_owned
+        if ghost.any():
+            af[ghost] = np.maximum(af[ghost], domain.exchange_pair_values(rows[ghost], cols[ghost], af[ghost], st.ids))
+        self._keep_pairs(sim, rows, cols, af, codes)
+
+    def carried_pairs(self):
+        """The stored pair factors as (id_lo, id_hi, AF): they migrate with particles."""
+        if self.stored is None:
+            return []
+        keys, af = self.stored
+        return [(keys >> 32, keys & (2 ** 32 - 1), af)]
+
+    def adopt_pairs(self, tables):
+        if tables:
+            lo, hi, af = tables[0]
+            keys, first = np.unique(lo * (2 ** 32) + hi, return_index=True)   # a pair a rank got twice
+            self.stored = (keys, af[first])
+
+    @staticmethod
+    def _keys(ids, rows, cols):
+        a, b = ids[rows].astype(np.int64), ids[cols].astype(np.int64)
+        return np.minimum(a, b) * (2 ** 32) + np.maximum(a, b)
+
+    def _keep_pairs(self, sim, rows, cols, af, codes):
+        st, box, domain = sim.state, sim.box, sim.domain
+        n = st.n_owned
         keep = af > 0.0
         if not self.periodic:        # no exchange across the box faces (5.5): images and shifted ghosts out
             keep &= (codes == 13) & np.all((st.x[cols] >= 0) & (st.x[cols] < box.lengths), axis=1)
@@ -167,7 +230,8 @@ class RadiationModel:
         seen = np.empty(n)
         pair_weight_sums(self.pairs[0], self.pairs[1], self.pairs[2], n, seen)
         self.seen = seen                                       # sum_j AF_ij of the owned particles
-        total_area = domain.sum(float(np.sum(area[:n])))
+        area = 4.0 * math.pi * st.radius[:n] ** 2
+        total_area = domain.sum(float(np.sum(area)))
         self.escaping = 1.0 - domain.sum(float(np.sum(seen))) / total_area if total_area > 0 else 0.0
 
     def _radiosity(self, domain, emission, area, n):
@@ -211,15 +275,19 @@ class RadiationModel:
 
     def heat(self, sim, thermal, T_surface, q, b_lo, b_hi):
         """Add the radiative heat rates of the owned particles, as they are at the last
-        update, to q (updating them every `update_interval` thermal steps, the view
-        factors every `view_factor_interval` updates and after every neighbour rebuild)."""
+        update, to q (updating them every `update_interval` thermal steps and after
+        every neighbour rebuild, the view factors every `view_factor_interval` updates)."""
         st, box, domain = sim.state, sim.box, sim.domain
         n = st.n_owned
         rebuilt = sim.nlist.builds != self.builds_seen
-        if self.updates % self.update_interval == 0 or rebuilt:
-            if rebuilt or self.pairs is None or (self.updates // self.update_interval) % self.view_factor_interval == 0:
+        due = self.updates % self.update_interval == 0
+        if due or rebuilt:
+            fresh = due and (self.updates // self.update_interval) % self.view_factor_interval == 0
+            if self.pairs is None or fresh or (rebuilt and self.stored is None):
                 self._pair_factors(sim)
-                self.builds_seen = sim.nlist.builds
+            elif rebuilt:
+                self._carried_pair_factors(sim)
+            self.builds_seen = sim.nlist.builds
             pi, pj, af, codes = self.pairs
             area = 4.0 * math.pi * st.radius ** 2
             J = self._radiosity(domain, SIGMA * T_surface ** 4, area, n)

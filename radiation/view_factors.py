@@ -47,32 +47,72 @@ def cap_fraction(distance, r_i, r_j):
     return 0.5 * (1.0 - math.cos(phi_star)), math.cos(phi_star)
 
 
+def point_rings(points):
+    """Ring layout of equal-area points (rings of one polar angle, the k-th point of
+    a ring of m at azimuth 2 pi k / m): ring starts and (polar angle, its cosine, its
+    sine) per ring, so a cap only visits the rings and azimuths it can reach."""
+    z = points[:, 2]
+    starts = np.concatenate(([0], np.nonzero(np.diff(z) != 0.0)[0] + 1, [len(z)])).astype(np.int64)
+    theta = np.arccos(np.clip(z[starts[:-1]], -1.0, 1.0))
+    assert np.all(np.diff(theta) > 0)
+    return starts, np.stack([theta, np.cos(theta), np.sin(theta)], axis=1)
+
+
 @inline
-def visible_share(points, taken, ux, uy, uz, cos_star):
+def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, cos_star):
     """Share of the points inside the cap (direction u, half-angle with cosine
-    cos_star) not taken by a nearer neighbour; marks them taken. A cap narrower than
-    the point spacing is decided by its nearest point."""
+    cos_star) not taken by a nearer neighbour; marks them taken and returns
+    (share, points newly taken). A cap narrower than the point spacing is decided by
+    its nearest point. Only rings within the cap's polar reach and, in each, the
+    azimuths within reach (one point of margin) are tested, each by the same dot
+    product as a scan of all points would use."""
     inside = 0
     free = 0
-    best, best_dot = 0, -2.0
-    for p in range(points.shape[0]):
-        dot = points[p, 0] * ux + points[p, 1] * uy + points[p, 2] * uz
-        if dot > best_dot:
-            best, best_dot = p, dot
-        if dot > cos_star:
-            inside += 1
-            if not taken[p]:
-                free += 1
-                taken[p] = True
+    half = math.acos(min(1.0, max(-1.0, cos_star)))
+    theta_u = math.acos(min(1.0, max(-1.0, uz)))
+    phi_u = math.atan2(uy, ux)
+    sin_u = math.sqrt(ux * ux + uy * uy)
+    # rings by increasing polar angle: those within the cap's polar reach
+    m_lo = np.searchsorted(ring_theta[:, 0], theta_u - half - 1e-9)
+    m_hi = np.searchsorted(ring_theta[:, 0], theta_u + half + 1e-9)
+    for m in range(m_lo, m_hi):
+        first, count = ring_start[m], ring_start[m + 1] - ring_start[m]
+        k_lo, k_hi = 0, count - 1
+        across = ring_theta[m, 2] * sin_u
+        if across > 1e-12:
+            c = (cos_star - ring_theta[m, 1] * uz) / across
+            if c < 1.0 + 1e-9 and c > -1.0:
+                reach = math.acos(min(1.0, c))
+                step = 2.0 * math.pi / count
+                lo = int(math.floor((phi_u - reach) / step)) - 1
+                hi = int(math.ceil((phi_u + reach) / step)) + 1
+                if hi - lo + 1 < count:
+                    k_lo, k_hi = lo, hi
+            elif c >= 1.0 + 1e-9:
+                continue
+        for kk in range(k_lo, k_hi + 1):
+            p = first + (kk % count)
+            dot = points[p, 0] * ux + points[p, 1] * uy + points[p, 2] * uz
+            if dot > cos_star:
+                inside += 1
+                if not taken[p]:
+                    free += 1
+                    taken[p] = True
     if inside == 0:
-        visible = 0.0 if taken[best] else 1.0
+        best, best_dot = 0, -2.0
+        for p in range(points.shape[0]):
+            dot = points[p, 0] * ux + points[p, 1] * uy + points[p, 2] * uz
+            if dot > best_dot:
+                best, best_dot = p, dot
+        if taken[best]:
+            return 0.0, 0
         taken[best] = True
-        return visible
-    return free / inside
+        return 1.0, 1
+    return free / inside, free
 
 
 @kernel
-def _marked_view_factors(x, radius, points, cutoff, box, images):
+def _marked_view_factors(x, radius, points, ring_start, ring_theta, cutoff, box, images):
     """Rows (i, j, F) of every particle's view factors, images of j summed later."""
     n = x.shape[0]
     rows = [0]
@@ -107,11 +147,15 @@ def _marked_view_factors(x, radius, points, cutoff, box, images):
                 m += 1
         order = np.argsort(cand_d[:m])
         taken[:] = False
+        untaken = points.shape[0]
         for c in order:
+            if untaken == 0:          # every point marked: farther neighbours are hidden
+                break
             j = cand_j[c]
             ux, uy, uz, dist = cand_u[c, 0], cand_u[c, 1], cand_u[c, 2], cand_u[c, 3]
             f, cos_star = cap_fraction(dist, radius[i], radius[j])
-            visible = visible_share(points, taken, ux, uy, uz, cos_star)
+            visible, marked = visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, cos_star)
+            untaken -= marked
             if visible > 0.0:
                 rows.append(i)
                 cols.append(j)
@@ -136,8 +180,9 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None)
         grid = np.meshgrid(*[np.arange(-k, k + 1) for k in reach], indexing="ij")
         images = np.stack([g.ravel() for g in grid], axis=1).astype(np.float64)
     if surface_points not in _POINTS:
-        _POINTS[surface_points] = equal_area_points(surface_points)
-    rows, cols, vals = _marked_view_factors(x, r, _POINTS[surface_points], cutoff, lengths, images)
+        points = equal_area_points(surface_points)
+        _POINTS[surface_points] = (points, *point_rings(points))
+    rows, cols, vals = _marked_view_factors(x, r, *_POINTS[surface_points], cutoff, lengths, images)
     n = len(r)
     return scipy.sparse.csr_matrix((np.array(vals, dtype=np.float64), (np.array(rows, dtype=np.int64),
                                     np.array(cols, dtype=np.int64))), shape=(n, n))

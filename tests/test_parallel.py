@@ -163,17 +163,20 @@ def test_per_rank_snapshot_files_join_into_the_gathered_layout(tmp_path):
 
 
 def test_radiation_on_one_and_two_ranks_agree(tmp_path):
-    """The view factors of pairs split by a slab face use F_ji from the other rank;
+    """The view factors of pairs split by a slab face use F_ji from the other rank, and
+    between view-factor updates the pair factors migrate with their particles;
     temperatures per id must not depend on the split."""
     scene = os.path.join(SCENES, "radiation_shear.toml")
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"
-    extra = ["--set", "thermal.coupling_interval=10", "--set", "radiation.emissivity=0.7"]
+    extra = ["--set", "thermal.coupling_interval=10", "--set", "radiation.emissivity=0.7",
+             "--set", "radiation.view_factor_interval=20"]
     for ranks, out in ((1, one), (2, two)):
-        result = pdem_run(ranks, scene, out, "--steps", "200", *SMALL, *extra)
+        result = pdem_run(ranks, scene, out, "--steps", "400", *SMALL, *extra)
         assert result.returncode == 0, result.stderr
     with h5py.File(two) as f:
         assert np.abs(f["series/q_rad"][-1]).max() > 0
         assert f["series/decomposition_ghosts"][-1] > 0
+        assert f["series/neighbour_builds"][-1] > 10 and f["series/decomposition_migrations"][-1] > 0
     # temperatures, heat rates and energies agree; the q_rad diagnostic: see the next test
     assert_same_run(one, two, skip=("q_rad", "q_tot"))
     with h5py.File(one) as a, h5py.File(two) as b:

@@ -301,3 +301,26 @@ def test_escaping_share_and_switching_periodic_exchange_off():
             assert np.all(codes == 13)
     assert 0.0 < escaping[True] < 0.03
     assert escaping[False] > escaping[True] + 0.1          # most of a 7 d box lies within 3 d of a face
+
+
+def test_pair_factors_outlive_a_rebuild_by_particle_ids():
+    """Between view-factor updates a neighbour rebuild (new order, wrapped positions)
+    keeps every pair's factor: looked up by id pair, it equals a fresh computation
+    for particles that have not moved."""
+    sim = _hot_bed("lumped", 1.0, 1000.0, 300.0, 1.0, view_factor_interval=100)
+    rad = sim.thermal.radiation
+    sim.thermal.step(sim)
+
+    def by_ids():
+        pi, pj, af, _ = rad.pairs
+        keys = rad._keys(sim.state.ids, pi, pj)
+        return dict(zip(keys.tolist(), af.tolist()))
+
+    fresh = by_ids()
+    sim.state.permute(np.random.default_rng(1).permutation(sim.state.n_owned))
+    sim.rebuild()
+    sim.thermal.step(sim)                     # a rebuild between updates: carried
+    assert rad.stored is not None and by_ids() == fresh
+    rad._pair_factors(sim)                    # and fresh again in the new layout
+    assert by_ids().keys() == fresh.keys()
+    assert max(abs(by_ids()[k] - v) for k, v in fresh.items()) <= 1e-15 * max(fresh.values())

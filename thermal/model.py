@@ -45,6 +45,14 @@ class ThermalModel:
     def carried(self, n_owned):
         return {"T": self.T[:n_owned], "T_surface": self.T_surface[:n_owned]}
 
+    def carried_pairs(self):
+        """Per-pair tables (id_a, id_b, values) that travel with migrating particles."""
+        return self.radiation.carried_pairs() if self.radiation is not None else []
+
+    def adopt_pairs(self, tables):
+        if self.radiation is not None:
+            self.radiation.adopt_pairs(tables)
+
     def adopt(self, carried, state, domain):
         self._cache = {}                       # per-particle constants follow the new layout
         self.T = np.ascontiguousarray(carried["T"])
