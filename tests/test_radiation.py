@@ -322,5 +322,6 @@ def test_pair_factors_outlive_a_rebuild_by_particle_ids():
     sim.thermal.step(sim)                     # a rebuild between updates: carried
     assert rad.stored is not None and by_ids() == fresh
     rad._pair_factors(sim)                    # and fresh again in the new layout
-    assert by_ids().keys() == fresh.keys()
-    assert max(abs(by_ids()[k] - v) for k, v in fresh.items()) <= 1e-15 * max(fresh.values())
+    again = by_ids()
+    assert again.keys() == fresh.keys()
+    assert max(abs(again[k] - v) for k, v in fresh.items()) <= 1e-15 * max(fresh.values())
