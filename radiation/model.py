@@ -256,7 +256,7 @@ class RadiationModel:
         gather_pairs(pi, pj, af, J, n, gathered)
         first = domain.max(float(np.max(np.abs(gathered[:n] - self.seen * J[:n]))) if n else 0.0)
         # a bed at one temperature exchanges nothing: judge bounces against round-off then
-        floor = 1e-13 * domain.max(float(np.max(self.seen * emission[:n])) if n else 0.0)
+        floor = 1e-12 * domain.max(float(np.max(self.seen * emission[:n])) if n else 0.0)
         moved = np.empty(len(J))
         for bounce in range(1, MAX_BOUNCES + 1):
             G = (gathered[:n] + (area[:n] - self.seen) * J[:n]) / area[:n]
@@ -267,7 +267,7 @@ class RadiationModel:
             gather_pairs(pi, pj, af, J, n, gathered)
             gather_pairs(pi, pj, af, change, n, moved)
             largest = domain.max(float(np.max(np.abs(moved[:n] - self.seen * change[:n]))) if n else 0.0)
-            if largest <= self.i_break * max(first, floor):
+            if largest <= max(self.i_break * first, floor):
                 self.iterations = bounce
                 return J
         raise RunError(f"the reflection iteration did not fall below radiation.reflection_tolerance = {self.i_break:g} "

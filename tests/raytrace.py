@@ -31,3 +31,19 @@ def ray_trace(centers, radii, i, n_rays, seed=1):
             best[ok] = t[ok]; who[ok] = j
         hits += np.bincount(who[who >= 0], minlength=len(r))
     return hits / n_rays
+
+
+def ray_trace_in_periodic_bed(x, radii, box, i, n_rays, cutoff=3.0, blockers=4.0):
+    """Per particle, the fraction of i's rays that first hit one of its periodic images
+    within `cutoff` (centre distance) of i; every image within `blockers` can block,
+    so rays passing beyond the cutoff count for no one (what the cutoff lets escape)."""
+    x, radii, box = np.asarray(x, float), np.asarray(radii, float), np.asarray(box, float)
+    centres, rad, owner = [], [], []
+    for shift in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1])).reshape(3, -1).T * box:
+        near = np.linalg.norm(x + shift - x[i], axis=1) <= blockers
+        centres.append(x[near] + shift), rad.append(radii[near]), owner.append(np.nonzero(near)[0])
+    centres, rad, owner = np.concatenate(centres), np.concatenate(rad), np.concatenate(owner)
+    distance = np.linalg.norm(centres - x[i], axis=1)
+    hits = ray_trace(centres, rad, int(np.argmin(distance)), n_rays)
+    within = distance <= cutoff
+    return np.bincount(owner[within], weights=hits[within], minlength=len(radii))

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from radiation import equal_area_points, view_factors
-from raytrace import ray_trace
+from raytrace import ray_trace, ray_trace_in_periodic_bed
 from conftest import scene_from
 from pdem.box import Box
 from pdem.simulation import initial_state
@@ -77,17 +77,9 @@ def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     # the central particle against ray tracing among the periodic images around it:
     # rays are counted for the spheres within the cutoff (3 d) and blocked by all
     # within 4 d, so what passes beyond the cutoff is what the model lets escape
-    x, r, L = state.x, state.radius, np.array(scene.derived.box)
-    i = int(np.argmin(np.linalg.norm(x - L / 2, axis=1)))
-    centres, radii, owner = [], [], []
-    for shift in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1])).reshape(3, -1).T * L:
-        near = np.linalg.norm(x + shift - x[i], axis=1) <= 4.0
-        centres.append(x[near] + shift), radii.append(r[near]), owner.append(np.nonzero(near)[0])
-    centres, radii, owner = np.concatenate(centres), np.concatenate(radii), np.concatenate(owner)
-    distance = np.linalg.norm(centres - x[i], axis=1)
-    hits = ray_trace(centres, radii, int(np.argmin(distance)), 400_000)
-    within = distance <= 3.0
-    reference = np.bincount(owner[within], weights=hits[within], minlength=len(r))
+    L = np.array(scene.derived.box)
+    i = int(np.argmin(np.linalg.norm(state.x - L / 2, axis=1)))
+    reference = ray_trace_in_periodic_bed(state.x, state.radius, L, i, 400_000)
     model = F[i].toarray().ravel()
     assert abs(model.sum() - reference.sum()) < 0.02        # measured 0.003 (0.58) and 0.015 (0.40)
     # per neighbour the cap model and its blind angle (5.3.3) err by up to 0.0055 of the
@@ -259,12 +251,20 @@ def test_pair_exchange_by_iteration_is_5_27():
 
 
 def test_reflection_that_cannot_converge_stops_with_a_message(monkeypatch):
+    """Limited to 3 bounces, eps = 0.1 cannot reach i_break = 1e-12: a clear stop. A
+    bed at one temperature exchanges nothing and stops at once (judged against
+    round-off, not against a zero first rate)."""
     import radiation.model
     from pdem.errors import RunError
     monkeypatch.setattr(radiation.model, "MAX_BOUNCES", 3)
     sim = _hot_bed("lumped", 0.1, 1000.0, 300.0, 1.0, reflection="iterative", reflection_tolerance=1e-12)
+    n = sim.state.n_owned
+    sim.thermal.T[:, 0] = sim.thermal.T_surface[:n] = np.linspace(300.0, 1000.0, n)
     with pytest.raises(RunError, match="radiation.reflection_tolerance"):
         sim.thermal.step(sim)
+    uniform = _hot_bed("lumped", 0.1, 300.0, 300.0 - 1e-9, 1.0, reflection="iterative", reflection_tolerance=1e-12)
+    uniform.thermal.step(uniform)
+    assert uniform.thermal.radiation.iterations == 1
 
 
 def test_escaping_share_and_switching_periodic_exchange_off():
