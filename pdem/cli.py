@@ -116,6 +116,9 @@ def cmd_run(args):
             ratio = f", q_cond,y / q_ref {last['q_cond'][1] / last['q_ref']:.4g}" if last["q_ref"] else ""
             print(f"  mean temperature {last['mean_temperature']:.6g} K{ratio}, to the fluid "
                   f"{last['q_trans']:.4g} W, energy budget residual {residual:.3g} J")
+            if "q_rad" in last and last["q_ref"]:
+                print(f"  radiation: q_rad,y / q_ref {last['q_rad'][1] / last['q_ref']:.4g}, "
+                      f"{last['radiation_escaping']:.3g} of the emission escapes the cutoff")
         print(f"  wrote {os.path.abspath(scene.output.file)} and {os.path.splitext(scene.output.file)[0]}.xdmf")
     return 0
 

@@ -138,7 +138,7 @@ class RadiationModel:
         self.updates = 0
         self.q_rad = np.zeros(0)         # explicit rates at the last update [W], owned
         self.flux = np.zeros(3)
-        self.escaping = 0.0              # area-weighted share of emission no neighbour within the cutoff receives
+        self.escaping = math.nan         # area-weighted share of emission no neighbour within the cutoff receives
         self.pairs = None
         self.stored = None               # the last pair factors by id pair
         self.iterations = 0              # of the last reflection solve
