@@ -41,7 +41,9 @@ def assert_same_run(one, many, skip=()):
                 continue
             x, y = a["series"][key][()], b["series"][key][()]
             assert x.shape == y.shape
-            scale = np.abs(x).max()
+            assert np.array_equal(np.isnan(x), np.isnan(y)), key      # NaN: not yet defined (on both)
+            x, y = x[~np.isnan(x)], y[~np.isnan(y)]
+            scale = np.abs(x).max() if x.size else 0.0
             assert np.all(np.abs(x - y) <= 1e-10 * scale), key
         for step in a["snapshots"]:
             sa, sb = a["snapshots"][step], b["snapshots"][step]
