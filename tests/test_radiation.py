@@ -325,3 +325,40 @@ def test_pair_factors_outlive_a_rebuild_by_particle_ids():
     again = by_ids()
     assert again.keys() == fresh.keys()
     assert max(abs(again[k] - v) for k, v in fresh.items()) <= 1e-15 * max(fresh.values())
+
+
+def test_two_black_plates_of_particles_exchange_sigma_af_delta_t4():
+    """Two square monolayers (periodic in x and z, so plates without edges) at 1000 K
+    and 300 K, 1.5 d apart: the heat one plate receives is sigma (T1^4 - T2^4) times
+    the sum over cross-plate pairs of the symmetric pair factor from
+    radiation.view_factors, and it stays below the parallel-plate bound sigma (T1^4 -
+    T2^4) per plate area."""
+    from conftest import simulation
+    d, side = 2 * R, 6
+    grid = (np.arange(side) + 0.5) * d
+    layer = np.array([[gx, 0.0, gz] for gx in grid for gz in grid])
+    hot, cold = layer + [0, 3 * d, 0], layer + [0, 4.5 * d, 0]
+    x = np.vstack([hot, cold])
+    n = len(x)
+    tables = {"particles": {"count": n, "diameter": d, "density": 1000.0, "arrangement": "lattice"},
+              "box": {"boundary": "periodic", "size": [side * d, 12 * d, side * d]},
+              "shear": {"initial_profile": False}, "contact": {"stiffness": 1e-9},
+              "integration": {"time_step": 1e-3},
+              "thermal": {"model": "lumped", "conductivity": 1.0, "heat_capacity": 1000.0,
+                          "heat_transfer_coefficient": 0.0, "fluid_temperature": 300.0,
+                          "initial_temperature": 300.0, "coupling_interval": 1},
+              "radiation": {"model": "view_factor"}}
+    sim = simulation(tables, x=x, v=np.zeros((n, 3)), radius=np.full(n, R))
+    by_id = np.argsort(sim.state.ids)
+    hot_rows = by_id[:len(hot)]
+    sim.thermal.T[hot_rows, :] = 1000.0
+    sim.thermal.T_surface[hot_rows] = 1000.0
+    sim.thermal.step(sim)
+    q = sim.thermal.radiation.q_rad[by_id]
+    F = view_factors(x, np.full(n, R), box=[side * d, 12 * d, side * d]).toarray()
+    A = 4 * np.pi * R ** 2
+    af = 0.5 * A * (F[:len(hot), len(hot):] + F[len(hot):, :len(hot)].T)
+    delta = SIGMA * (1000.0 ** 4 - 300.0 ** 4)
+    assert q[len(hot):].sum() == pytest.approx(delta * af.sum(), rel=1e-10)
+    assert q.sum() == pytest.approx(0.0, abs=1e-12 * np.abs(q).sum())
+    assert 0.3 * delta * (side * d) ** 2 < q[len(hot):].sum() < delta * (side * d) ** 2
