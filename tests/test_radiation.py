@@ -361,4 +361,5 @@ def test_two_black_plates_of_particles_exchange_sigma_af_delta_t4():
     delta = SIGMA * (1000.0 ** 4 - 300.0 ** 4)
     assert q[len(hot):].sum() == pytest.approx(delta * af.sum(), rel=1e-10)
     assert q.sum() == pytest.approx(0.0, abs=1e-12 * np.abs(q).sum())
-    assert 0.3 * delta * (side * d) ** 2 < q[len(hot):].sum() < delta * (side * d) ** 2
+    # measured 0.78 of the parallel-plate exchange: the rest escapes sideways between the spheres
+    assert 0.6 * delta * (side * d) ** 2 < q[len(hot):].sum() < delta * (side * d) ** 2
