@@ -23,80 +23,10 @@ from pdem.errors import RunError
 from thermal.kernels import branch_share_in_region
 
 from .pair_system import gather_pairs, pair_weight_sums, solve_pair_system
-from .view_factors import cap_fraction, equal_area_points, point_rings, visible_share
+from .view_factors import equal_area_points, full_adjacency, point_rings, row_view_factors
 
 SIGMA = 5.670374419e-8
 MAX_BOUNCES = 10000      # successive reflections before the iteration gives up
-
-
-@kernel
-def _full_adjacency(n_owned, start, partners, images):
-    """Both directions of every pair of a half list, as CSR over the owned rows."""
-    count = np.zeros(n_owned + 1, dtype=np.int64)
-    for i in range(n_owned):
-        for k in range(start[i], start[i + 1]):
-            count[i + 1] += 1
-            j = partners[k]
-            if j < n_owned:
-                count[j + 1] += 1
-    for i in range(n_owned):
-        count[i + 1] += count[i]
-    fill = count[:-1].copy()
-    other = np.empty(count[n_owned], dtype=np.int64)
-    code = np.empty(count[n_owned], dtype=np.int64)
-    forward = np.empty(start[n_owned], dtype=np.int64)    # entry of (i -> j) per half-list pair
-    backward = np.full(start[n_owned], -1, dtype=np.int64)  # entry of (j -> i), -1 for a ghost j
-    for i in range(n_owned):
-        for k in range(start[i], start[i + 1]):
-            j = partners[k]
-            other[fill[i]] = j
-            code[fill[i]] = images[k]
-            forward[k] = fill[i]
-            fill[i] += 1
-            if j < n_owned:
-                other[fill[j]] = i
-                code[fill[j]] = 26 - images[k]     # the opposite image
-                backward[k] = fill[j]
-                fill[j] += 1
-    return count, other, code, forward, backward
-
-
-@kernel
-def _row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, cutoff):
-    """F for every adjacency entry (i -> j): nearest surface first, the cap fraction of
-    the corrected solid angle scaled by the share of its points no nearer one took."""
-    F = np.zeros(other.shape[0])
-    taken = np.zeros(points.shape[0], dtype=np.bool_)
-    for i in range(n_owned):
-        a, b = row_start[i], row_start[i + 1]
-        if a == b:
-            continue
-        gaps = np.empty(b - a)
-        for e in range(a, b):
-            j = other[e]
-            dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
-            dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
-            dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
-            gaps[e - a] = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[i] - radius[j]
-        taken[:] = False
-        untaken = points.shape[0]
-        for o in np.argsort(gaps):
-            if untaken == 0:          # every point marked: farther neighbours are hidden
-                break
-            e = a + o
-            j = other[e]
-            dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
-            dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
-            dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
-            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if dist > cutoff or dist == 0.0:
-                continue
-            f, cos_star = cap_fraction(dist, radius[i], radius[j])
-            visible, marked = visible_share(points, ring_start, ring_theta, taken, dx / dist, dy / dist, dz / dist,
-                                            cos_star)
-            untaken -= marked
-            F[e] = f * visible
-    return F
 
 
 @kernel
@@ -166,9 +96,9 @@ class RadiationModel:
         rows, cols, codes = self._pair_list(sim)
         shift = np.empty((27, 3))
         image_shifts(box.lengths, sim.pair_offset, shift)
-        row_start, other, code, forward, backward = _full_adjacency(
+        row_start, other, code, forward, backward = full_adjacency(
             n, self.nlist.start, self.nlist.partners, self.nlist.images.astype(np.int64))
-        F = _row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff)
+        F = row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff)
         area = 4.0 * math.pi * st.radius ** 2
         f_ij = F[forward]
         f_ji = np.where(backward >= 0, F[np.maximum(backward, 0)], 0.0)

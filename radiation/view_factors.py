@@ -16,6 +16,7 @@ import numpy as np
 import scipy.sparse
 
 from pdem.jit import inline, kernel
+from pdem.neighbours import Frame, NeighbourList
 
 CORRECTION_A = 0.03407
 CORRECTION_B = -1.965
@@ -112,80 +113,118 @@ def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, cos_star):
 
 
 @kernel
-def _marked_view_factors(x, radius, points, ring_start, ring_theta, cutoff, box, images):
-    """Rows (i, j, F) of every particle's view factors, images of j summed later."""
-    n = x.shape[0]
-    rows = [0]
-    cols = [0]
-    vals = [0.0]
-    rows.pop()
-    cols.pop()
-    vals.pop()
+def full_adjacency(n_owned, start, partners, images):
+    """Both directions of every pair of a half list, as CSR over the owned rows."""
+    count = np.zeros(n_owned + 1, dtype=np.int64)
+    for i in range(n_owned):
+        for k in range(start[i], start[i + 1]):
+            count[i + 1] += 1
+            j = partners[k]
+            if j < n_owned:
+                count[j + 1] += 1
+    for i in range(n_owned):
+        count[i + 1] += count[i]
+    fill = count[:-1].copy()
+    other = np.empty(count[n_owned], dtype=np.int64)
+    code = np.empty(count[n_owned], dtype=np.int64)
+    forward = np.empty(start[n_owned], dtype=np.int64)    # entry of (i -> j) per half-list pair
+    backward = np.full(start[n_owned], -1, dtype=np.int64)  # entry of (j -> i), -1 for a ghost j
+    for i in range(n_owned):
+        for k in range(start[i], start[i + 1]):
+            j = partners[k]
+            other[fill[i]] = j
+            code[fill[i]] = images[k]
+            forward[k] = fill[i]
+            fill[i] += 1
+            if j < n_owned:
+                other[fill[j]] = i
+                code[fill[j]] = 26 - images[k]     # the opposite image
+                backward[k] = fill[j]
+                fill[j] += 1
+    return count, other, code, forward, backward
+
+
+@kernel
+def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, cutoff):
+    """F for every adjacency entry (i -> j): nearest surface first, the cap fraction of
+    the corrected solid angle scaled by the share of its points no nearer one took."""
+    F = np.zeros(other.shape[0])
     taken = np.zeros(points.shape[0], dtype=np.bool_)
-    capacity = n * images.shape[0]
-    cand_j = np.empty(capacity, dtype=np.int64)
-    cand_d = np.empty(capacity)
-    cand_u = np.empty((capacity, 4))
-    for i in range(n):
-        m = 0
-        for j in range(n):
-            for a in range(images.shape[0]):
-                if j == i and images[a, 0] == 0 and images[a, 1] == 0 and images[a, 2] == 0:
-                    continue
-                dx = x[j, 0] + images[a, 0] * box[0] - x[i, 0]
-                dy = x[j, 1] + images[a, 1] * box[1] - x[i, 1]
-                dz = x[j, 2] + images[a, 2] * box[2] - x[i, 2]
-                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-                if dist > cutoff or dist == 0.0:
-                    continue
-                cand_j[m] = j
-                cand_d[m] = dist - radius[i] - radius[j]     # nearest surface first
-                cand_u[m, 0] = dx / dist
-                cand_u[m, 1] = dy / dist
-                cand_u[m, 2] = dz / dist
-                cand_u[m, 3] = dist
-                m += 1
-        order = np.argsort(cand_d[:m])
+    for i in range(n_owned):
+        a, b = row_start[i], row_start[i + 1]
+        if a == b:
+            continue
+        gaps = np.empty(b - a)
+        for e in range(a, b):
+            j = other[e]
+            dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
+            dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
+            dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
+            gaps[e - a] = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[i] - radius[j]
         taken[:] = False
         untaken = points.shape[0]
-        for c in order:
+        for o in np.argsort(gaps):
             if untaken == 0:          # every point marked: farther neighbours are hidden
                 break
-            j = cand_j[c]
-            ux, uy, uz, dist = cand_u[c, 0], cand_u[c, 1], cand_u[c, 2], cand_u[c, 3]
+            e = a + o
+            j = other[e]
+            dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
+            dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
+            dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if dist > cutoff or dist == 0.0:
+                continue
             f, cos_star = cap_fraction(dist, radius[i], radius[j])
-            visible, marked = visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, cos_star)
+            visible, marked = visible_share(points, ring_start, ring_theta, taken, dx / dist, dy / dist, dz / dist,
+                                            cos_star)
             untaken -= marked
-            if visible > 0.0:
-                rows.append(i)
-                cols.append(j)
-                vals.append(f * visible)
-    return rows, cols, vals
+            F[e] = f * visible
+    return F
 
 
 def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None):
     """View factors F[i, j] (scipy.sparse.csr_matrix) from particle i to particle j,
     summed over all periodic images of j that i sees within `cutoff` (largest
     centre-to-centre distance; None: three times the largest diameter). box: the
-    periodic box lengths, or None for no periodic images."""
+    periodic box lengths, or None for no periodic images.
+
+    The same kernels as a run: the images within the cutoff of the box are added as
+    explicit copies (as ghosts are), pairs come from a cell list, so the cost grows
+    with N, not N^2."""
     x = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3)
     r = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
+    n = len(r)
     cutoff = float(cutoff) if cutoff is not None else 3.0 * 2.0 * float(r.max())
-    if box is None:
-        lengths = np.ones(3)
-        images = np.zeros((1, 3))
-    else:
+    owner = np.arange(n)
+    if box is not None:
         lengths = np.asarray(box, dtype=np.float64)
+        x = x - lengths * np.floor(x / lengths)
         reach = [int(math.ceil(cutoff / length)) for length in lengths]
-        grid = np.meshgrid(*[np.arange(-k, k + 1) for k in reach], indexing="ij")
-        images = np.stack([g.ravel() for g in grid], axis=1).astype(np.float64)
+        copies, owners = [x], [owner]
+        for k in np.array(np.meshgrid(*[np.arange(-m, m + 1) for m in reach], indexing="ij")).reshape(3, -1).T:
+            if not k.any():
+                continue
+            shifted = x + k * lengths
+            near = np.all((shifted >= -cutoff) & (shifted < lengths + cutoff), axis=1)
+            copies.append(shifted[near]), owners.append(owner[near])
+        x, owner = np.concatenate(copies), np.concatenate(owners)
+    origin = x.min(axis=0) - cutoff
+    frame = Frame(origin, x.max(axis=0) + cutoff - origin, np.zeros(3, dtype=np.int64))
+    nlist = NeighbourList(frame, 2.0 * float(r.max()), cutoff - 2.0 * float(r.min()))
+    order = nlist.sort_order(x, n)                     # the originals in cell order, the copies after
+    sorted_to_original = np.concatenate([order, owner[n:]])
+    x = np.ascontiguousarray(np.concatenate([x[:n][order], x[n:]]))
+    radius = np.ascontiguousarray(r[sorted_to_original])
+    nlist.build(x, radius, n, np.ones(3), 0.0)
+    row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images.astype(np.int64))
     if surface_points not in _POINTS:
         points = equal_area_points(surface_points)
         _POINTS[surface_points] = (points, *point_rings(points))
-    rows, cols, vals = _marked_view_factors(x, r, *_POINTS[surface_points], cutoff, lengths, images)
-    n = len(r)
-    return scipy.sparse.csr_matrix((np.array(vals, dtype=np.float64), (np.array(rows, dtype=np.int64),
-                                    np.array(cols, dtype=np.int64))), shape=(n, n))
+    F = row_view_factors(x, radius, n, row_start, other, code, np.zeros((27, 3)), *_POINTS[surface_points], cutoff)
+    rows = sorted_to_original[np.repeat(np.arange(n), np.diff(row_start))]
+    matrix = scipy.sparse.csr_matrix((F, (rows, sorted_to_original[other])), shape=(n, n))   # images summed
+    matrix.eliminate_zeros()
+    return matrix
 
 
 _POINTS = {}
