@@ -41,11 +41,12 @@ def equal_area_points(count):
 
 @kernel
 def cap_fraction(distance, r_i, r_j):
-    """(1 - cos phi*) / 2 of the corrected solid angle of j seen from i's centre."""
+    """(1 - cos phi*) / 2 of the corrected solid angle of j seen from i's centre, and
+    phi* itself."""
     s = (distance - r_i - r_j) / r_j
     phi = math.asin(min(1.0, r_j / distance)) if distance > r_j else 0.5 * math.pi
     phi_star = min(phi + CORRECTION_A * math.exp(CORRECTION_B * s), 0.5 * math.pi)
-    return 0.5 * (1.0 - math.cos(phi_star)), math.cos(phi_star)
+    return 0.5 * (1.0 - math.cos(phi_star)), phi_star
 
 
 def point_rings(points):
@@ -60,18 +61,19 @@ def point_rings(points):
 
 
 @inline
-def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, cos_star):
-    """Share of the points inside the cap (direction u, half-angle with cosine
-    cos_star) not taken by a nearer neighbour; marks them taken and returns
+def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, half):
+    """Share of the points inside the cap (direction u, half-angle `half`) not taken by a nearer neighbour; marks them taken and returns
     (share, points newly taken). A cap narrower than the point spacing is decided by
     its nearest point. Only rings within the cap's polar reach and, in each, the
     azimuths within reach (one point of margin) are tested, each by the same dot
     product as a scan of all points would use."""
     inside = 0
     free = 0
-    half = math.acos(min(1.0, max(-1.0, cos_star)))
+    cos_star = math.cos(half)
     theta_u = math.acos(min(1.0, max(-1.0, uz)))
     phi_u = math.atan2(uy, ux)
+    if phi_u < 0.0:            # in [0, 2 pi): every azimuth window below lies in [0, 2 count)
+        phi_u += 2.0 * math.pi
     sin_u = math.sqrt(ux * ux + uy * uy)
     # rings by increasing polar angle: those within the cap's polar reach
     m_lo = np.searchsorted(ring_theta[:, 0], theta_u - half - 1e-9)
@@ -91,8 +93,11 @@ def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, cos_star):
                     k_lo, k_hi = lo, hi
             elif c >= 1.0 + 1e-9:
                 continue
+        if k_lo < 0:           # azimuths wrap: shift the window into [0, 2 count)
+            k_lo += count
+            k_hi += count
         for kk in range(k_lo, k_hi + 1):
-            p = first + (kk % count)
+            p = first + (kk if kk < count else kk - count)
             dot = points[p, 0] * ux + points[p, 1] * uy + points[p, 2] * uz
             if dot > cos_star:
                 inside += 1
@@ -174,9 +179,9 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
             dist = math.sqrt(dx * dx + dy * dy + dz * dz)
             if dist > cutoff or dist == 0.0:
                 continue
-            f, cos_star = cap_fraction(dist, radius[i], radius[j])
+            f, half = cap_fraction(dist, radius[i], radius[j])
             visible, marked = visible_share(points, ring_start, ring_theta, taken, dx / dist, dy / dist, dz / dist,
-                                            cos_star)
+                                            half)
             untaken -= marked
             F[e] = f * visible
     return F
