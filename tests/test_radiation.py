@@ -82,9 +82,13 @@ def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     reference = ray_trace_in_periodic_bed(state.x, state.radius, L, i, 400_000)
     model = F[i].toarray().ravel()
     assert abs(model.sum() - reference.sum()) < 0.02        # measured 0.003 (0.58) and 0.015 (0.40)
-    # per neighbour the cap model and its blind angle (5.3.3) err by up to 0.0055 of the
-    # 0.075 a touching neighbour gets (Monte-Carlo noise here: 4e-4), 0.11 summed
-    assert np.abs(model - reference).max() < 0.01
+    # per neighbour the cap model and its blind angle (5.3.3) err, in units of the view
+    # factor of two touching spheres (0.0762, as Fig. 5.16 normalises), by 1.2 % (0.58)
+    # and 1.5 % (0.40) on average and 7.5 % at most (the dissertation against fvDOM:
+    # 1.5 % and 8.5 %); Monte-Carlo noise here is 0.2 %
+    error = np.abs(model - reference)[(model > 0) | (reference > 0)] / 0.0762
+    assert error.mean() < 0.025
+    assert error.max() < 0.12
     assert np.abs(model - reference).sum() < 0.15
 
 
