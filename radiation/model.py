@@ -67,7 +67,8 @@ class RadiationModel:
         self.builds_seen = -1
         self.updates = 0
         self.q_rad = np.zeros(0)         # explicit rates at the last update [W], owned
-        self.flux = np.zeros(3)
+        self.flux = np.zeros(3)           # of the explicit rates at the last update
+        self.flux_implicit = np.zeros(3)  # of the implicit increments of the last thermal step
         self.escaping = math.nan         # area-weighted share of emission no neighbour within the cutoff receives
         self.pairs = None
         self.stored = None               # the last pair factors by id pair
@@ -241,7 +242,7 @@ class RadiationModel:
         self.updates += 1
         q += self.q_rad
 
-    def implicit_heat(self, domain, trial_surface, response):
+    def implicit_heat(self, sim, thermal, trial_surface, response, b_lo, b_hi):
         """Heat rates [W] to add to the explicit ones so that the exchange is taken at
         the new temperatures: backward Euler on the radiosity network with the chord
         conductances of the last update frozen. Unknowns theta = Theta_new - Theta_ref,
@@ -254,6 +255,7 @@ class RadiationModel:
         network at the new time, so no step, however long, takes a temperature outside
         the range of the old ones."""
         pi, pj, s, k, T_ref = self.linearised
+        domain = sim.domain
         n = len(trial_surface)
         sums = np.empty(n)
         pair_weight_sums(pi, pj, s, n, sums)
@@ -261,6 +263,11 @@ class RadiationModel:
         theta, self.iterations_implicit = solve_pair_system(
             domain, (pi, pj, s), kappa + sums, kappa * (trial_surface - T_ref[:n]), len(T_ref),
             trial_surface - T_ref[:n], 1e-12, "the implicit radiative step")
-        gathered = np.empty(len(theta))
-        gather_pairs(pi, pj, s, theta, n, gathered)
-        return gathered[:n] - sums * theta[:n]
+        # the increments pairwise, their flux (5.47) too: the series report the heat moved
+        increment = np.zeros(n)
+        self.flux_implicit = np.zeros(3)
+        shift = np.empty((27, 3))
+        image_shifts(sim.box.lengths, sim.pair_offset, shift)
+        _exchange(pi, pj, s, theta, n, sim.state.x, shift, self.pairs[3], thermal.height, b_lo, b_hi, increment,
+                  self.flux_implicit)
+        return increment

@@ -130,7 +130,7 @@ class ThermalModel:
             response = np.empty(n)
             advance_shells(self.T.copy(), n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
                            self.transfer, response)
-            q += self.radiation.implicit_heat(domain, surface, response)
+            q += self.radiation.implicit_heat(sim, self, surface, response, b_lo, b_hi)
         advance_shells(self.T, n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
                        self.transfer, np.empty(0))
         added = 0.0
@@ -205,7 +205,7 @@ class ThermalModel:
             "mean_temperature": domain.sum(float(np.sum(t_vol))) / max(domain.sum(float(n)), 1.0),
         }
         if self.radiation is not None:
-            row["q_rad"] = domain.sum(self.radiation.flux) / volume_b        # (5.47)
+            row["q_rad"] = domain.sum(self.radiation.flux + self.radiation.flux_implicit) / volume_b     # (5.47)
             row["q_tot"] = row["q_conv"] + row["q_cond"] + row["q_rad"]      # (5.49)
             # share of the emission no neighbour within the cutoff receives (widen the cutoff if large)
             row["radiation_escaping"] = self.radiation.escaping
