@@ -47,4 +47,5 @@ def make_domain(scene):
             f"decomposition.axis = {dec.axis!r}: {size} slabs of {d.box[axis] / size:.4g} m are thinner than the "
             f"halo ({d.halo_width:.4g} m); this scene runs on at most {allowed} ranks", rank)
     from .slab import SlabDomain
-    return SlabDomain(comm, box, dec.axis, d.halo_width, dec.balance_interval, dec.balance_weight)
+    return SlabDomain(comm, box, dec.axis, d.halo_width, dec.balance_interval, dec.balance_weight,
+                      contact_halo=d.contact_halo_width)

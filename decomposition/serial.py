@@ -47,7 +47,7 @@ class SerialDomain:
     def exchange_ghosts(self, state):
         pass
 
-    def update_ghosts(self, state):
+    def update_ghosts(self, state, deep=False):
         pass
 
     def update_ghost_values(self, values):

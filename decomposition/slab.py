@@ -40,7 +40,7 @@ def unpack_ghosts(buf, first, x, v, omega):
 
 
 class SlabDomain:
-    def __init__(self, comm, box, axis, halo, balance_interval=0, balance_weight="count"):
+    def __init__(self, comm, box, axis, halo, balance_interval=0, balance_weight="count", contact_halo=None):
         self.comm = comm
         self.rank, self.size = comm.Get_rank(), comm.Get_size()
         self.is_root = self.rank == 0
@@ -49,6 +49,9 @@ class SlabDomain:
         self.length = float(box.lengths[self.axis])
         self.periodic_axis = bool(box.periodic[self.axis])
         self.halo = float(halo)
+        # ghosts within this of the face take part in contacts and move every step; the
+        # deeper ones (a radiation halo) only when a model asks (update_ghosts(deep=True))
+        self.contact_halo = float(halo if contact_halo is None else min(contact_halo, halo))
         self.balance_interval = balance_interval
         self.balance_weight = balance_weight
         self.bounds = np.linspace(0.0, self.length, self.size + 1)
@@ -171,31 +174,41 @@ class SlabDomain:
         c = state.x[:n, a]
         lo, hi = self.bounds[self.rank], self.bounds[self.rank + 1]
         plans = []
-        for dest, source, select, shift in (
-                (self.down, self.up, c < lo + self.halo, self.length if self.rank == 0 else 0.0),
-                (self.up, self.down, c >= hi - self.halo, -self.length if self.rank == self.size - 1 else 0.0)):
-            index = np.nonzero(select)[0] if dest != MPI.PROC_NULL else np.zeros(0, dtype=np.int64)
+        for dest, source, depth, shift in (
+                (self.down, self.up, c - lo, self.length if self.rank == 0 else 0.0),
+                (self.up, self.down, hi - c, -self.length if self.rank == self.size - 1 else 0.0)):
+            if dest != MPI.PROC_NULL:
+                index = np.nonzero(depth < self.halo)[0]
+                index = index[np.argsort(depth[index] >= self.contact_halo, kind="stable")]   # contact ghosts first
+            else:
+                index = np.zeros(0, dtype=np.int64)
+            near = int(np.count_nonzero(depth[index] < self.contact_halo))
             fields = state.fields(index)
             fields["x"] = fields["x"].copy()
             fields["x"][:, a] += shift
-            received = self.comm.sendrecv(fields, dest=dest, source=source)
+            received = self.comm.sendrecv((fields, near), dest=dest, source=source)
             self.bytes_sent += len(index) * 13 * 8
-            plans.append((dest, source, index, shift, received))
+            plans.append((dest, source, index, shift, near, received))
         self._send = []
-        ghosts = [p[4] for p in plans if p[4] is not None]
+        ghosts = [p[5][0] for p in plans if p[5] is not None]
         start = n
-        for dest, source, index, shift, received in plans:
-            count = 0 if received is None else len(received["radius"])
+        for dest, source, index, shift, near, received in plans:
+            count = 0 if received is None else len(received[0]["radius"])
+            received_near = 0 if received is None else received[1]
             self._send.append((dest, source, np.ascontiguousarray(index, dtype=np.int64), shift,
-                               np.empty((len(index), _GHOST_FIELDS)), start, np.empty((count, _GHOST_FIELDS))))
+                               np.empty((len(index), _GHOST_FIELDS)), start, np.empty((count, _GHOST_FIELDS)),
+                               near, received_near))
             start += count
         if ghosts:
             state.append_ghosts({name: np.concatenate([g[name] for g in ghosts]) for name in ParticleState.FIELDS})
         self.n_ghosts = len(state.radius) - n
 
-    def update_ghosts(self, state):
-        """Positions, velocities and spins of the ghosts, once per step."""
-        for dest, source, index, shift, send, first, recv in self._send:
+    def update_ghosts(self, state, deep=False):
+        """Positions, velocities and spins of the ghosts within the contact halo, once
+        per step; with deep=True of all ghosts (before a radiation update)."""
+        for dest, source, index, shift, send, first, recv, near, received_near in self._send:
+            if not deep:
+                index, send, recv = index[:near], send[:near], recv[:received_near]
             pack_ghosts(state.x, state.v, state.omega, index, self.axis, shift, send)
             self.comm.Sendrecv(send, dest=dest, recvbuf=recv, source=source)
             self.bytes_sent += send.nbytes
@@ -204,7 +217,7 @@ class SlabDomain:
     def update_ghost_values(self, values):
         """One value per particle (e.g. surface temperatures) from owners to ghosts;
         only models that need it call this, so a scene without them sends nothing."""
-        for dest, source, index, shift, send, first, recv in self._send:
+        for dest, source, index, shift, send, first, recv, _, _ in self._send:
             out = np.ascontiguousarray(values[index])
             into = np.empty(recv.shape[0])
             self.comm.Sendrecv(out, dest=dest, recvbuf=into, source=source)
@@ -216,7 +229,7 @@ class SlabDomain:
         computed on j's own rank (where the pair is (owned j, ghost i)): each rank
         sends its values to the ranks its ghosts came from."""
         out = np.full(len(owned), np.nan)
-        for dest, source, index, shift, send, first, recv in self._send:
+        for dest, source, index, shift, send, first, recv, _, _ in self._send:
             mine = (ghosts >= first) & (ghosts < first + recv.shape[0])
             parcel = (ids[owned[mine]], ids[ghosts[mine]], values[mine])
             theirs = self.comm.sendrecv(parcel, dest=source, source=dest)

@@ -169,6 +169,7 @@ def derive(scene):
     d.skin = it.neighbour_skin * dm
     d.cutoff = d.max_diameter + d.skin
     d.halo_width = d.cutoff          # contacts only; later models may widen it
+    d.contact_halo_width = d.cutoff  # the ghosts that move every step
     periodic_axes = (0, 2) if walls else (0, 1, 2)
     for axis in periodic_axes:
         if d.box[axis] < 2.0 * d.cutoff:

@@ -104,6 +104,8 @@ class ThermalModel:
         n = st.n_owned
         if self.energy0 is None:
             self.energy0 = self.energy(st)
+        if self.radiation is not None:
+            domain.update_ghosts(st, deep=True)      # the radiation halo moves only now
         domain.update_ghost_values(self.T_surface)
         b_lo, b_hi = (self.th.region, self.height - self.th.region) if not self.walls else (-1.0, 2 * self.height)
         shifts = np.empty((27, 3))
