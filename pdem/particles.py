@@ -68,9 +68,18 @@ class ParticleState:
 class FileState:
     """What a start-state file provides; the box and density only where the format has them."""
 
-    def __init__(self, x, v, radius, omega=None, ids=None, density=None, box=None):
+    def __init__(self, x, v, radius, omega=None, ids=None, density=None, box=None, temperature=None):
         self.x, self.v, self.radius = x, v, radius
         self.omega, self.ids, self.density, self.box = omega, ids, density, box
+        self.temperature = temperature      # per particle [K], for the thermal models
+
+    def temperatures_of(self, ids):
+        """Start temperature of the particles with these ids (None if the file has none)."""
+        if self.temperature is None:
+            return None
+        file_ids = self.ids if self.ids is not None else np.arange(len(self.radius))
+        order = np.argsort(file_ids)
+        return self.temperature[order[np.searchsorted(file_ids[order], ids)]]
 
 
 def read_state_file(path):
@@ -94,6 +103,8 @@ def read_state_file(path):
         raise InputFileError("every radius must be positive")
     if state.ids is not None and len(np.unique(state.ids)) != len(state.ids):
         raise InputFileError("particle ids must be unique")
+    if state.temperature is not None and np.any(~(state.temperature > 0) | ~np.isfinite(state.temperature)):
+        raise InputFileError("every temperature T must be positive and finite [K]")
     return state
 
 
@@ -103,14 +114,15 @@ _COLUMNS = ("x", "y", "z", "vx", "vy", "vz", "radius")
 def _columns_to_state(get, has):
     missing = [c for c in _COLUMNS if not has(c)]
     if missing:
-        raise InputFileError(f"missing columns {missing}; needed: x,y,z,vx,vy,vz,radius (optional id)")
+        raise InputFileError(f"missing columns {missing}; needed: x,y,z,vx,vy,vz,radius (optional id, T)")
     x = np.column_stack([get("x"), get("y"), get("z")]).astype(np.float64)
     v = np.column_stack([get("vx"), get("vy"), get("vz")]).astype(np.float64)
     omega = None
     if has("wx") and has("wy") and has("wz"):
         omega = np.column_stack([get("wx"), get("wy"), get("wz")]).astype(np.float64)
     ids = np.asarray(get("id"), dtype=np.int64) if has("id") else None
-    return FileState(x, v, np.asarray(get("radius"), dtype=np.float64), omega, ids)
+    temperature = np.asarray(get("T"), dtype=np.float64) if has("T") else None
+    return FileState(x, v, np.asarray(get("radius"), dtype=np.float64), omega, ids, temperature=temperature)
 
 
 def _read_csv(path):
@@ -128,7 +140,8 @@ def _read_hdf5(path):
         if "snapshots" in f:      # a pdem results file: start from its last snapshot
             last = f["snapshots"][max(f["snapshots"], key=int)]
             return FileState(last["x"][()], last["v"][()], last["radius"][()],
-                             last["omega"][()], last["id"][()])
+                             last["omega"][()], last["id"][()],
+                             temperature=last["T_vol"][()] if "T_vol" in last else None)
         return _columns_to_state(lambda c: f[c][()], lambda c: c in f)
 
 

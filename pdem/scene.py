@@ -45,7 +45,7 @@ SCHEMA = {
     "particles": {
         "arrangement": Key("str", "random", "how the start state is made: random packing, simple-cubic lattice, or read from `file`",
                            choices=("random", "lattice", "file")),
-        "file": Key("str", None, "start state: .csv or .h5 (columns x,y,z,vx,vy,vz,radius[,id]) or a LAMMPS data file (atom style sphere); relative to the scene file"),
+        "file": Key("str", None, "start state: .csv or .h5 (columns x,y,z,vx,vy,vz,radius[,id][,T: start temperature]) or a LAMMPS data file (atom style sphere); relative to the scene file"),
         "count": Key("int", None, "number of particles (give this or volume_fraction)", _range(1, None)),
         "volume_fraction": Key("float", None, "solid volume fraction phi (give this or count)", _range(0.0, 0.64, lo_open=True)),
         "diameter": Key("float", None, "particle diameter [m] (monodisperse), median diameter (lognormal)", _positive),

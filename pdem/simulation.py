@@ -85,6 +85,11 @@ class Simulation:
         self.initial_written = False
         self.rank_snapshots = None      # output.RankSnapshots for per-rank snapshot files
         self.thermal = ThermalModel(scene, self.state.n_owned) if d.thermal is not None else None
+        if self.thermal is not None and scene.particles.arrangement == "file" and state is None:
+            start = scene.initial_state.temperatures_of(self.state.ids[:self.state.n_owned])
+            if start is not None:          # a T column: each particle's start temperature
+                self.thermal.T[:] = start[:, None]
+                self.thermal.T_surface[:self.state.n_owned] = start
         self.last_balance = 0
         self.offset_at_build = self.build_offset = self.time_since_build = 0.0
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls

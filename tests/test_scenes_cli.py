@@ -17,7 +17,7 @@ def pdem(*args, cwd=None):
     return subprocess.run(PDEM + list(args), capture_output=True, text=True, cwd=cwd, timeout=300)
 
 
-@pytest.mark.parametrize("name", ["sheared_box", "wall_shear", "two_particle_collision"])
+@pytest.mark.parametrize("name", sorted(f[:-5] for f in os.listdir(SCENES) if f.endswith(".toml")))
 def test_shipped_scenes_validate(name):
     result = pdem("validate", os.path.join(SCENES, name + ".toml"))
     assert result.returncode == 0, result.stderr
@@ -169,3 +169,37 @@ def test_info_reports_thermal_groups_and_derives_cp_and_alpha_from_them():
 def test_thermal_keys_without_a_model_are_refused():
     result = pdem("validate", os.path.join(SCENES, "sheared_box.toml"), "--set", "thermal.model=none")
     assert result.returncode == 2 and "thermal.conductivity" in result.stderr and "thermal.model = 'none'" in result.stderr
+
+
+def test_two_spheres_scene_heats_at_sigma_f_a_delta_t4(tmp_path):
+    """The verification scene from the command line: start temperatures from the T
+    column, 20 thermal steps of 1 ms; the energy sphere 1 gains is the integral of
+    sigma F A (T0^4 - T1^4) (trapezoid over the run: the temperatures move 0.2 K)."""
+    from radiation import view_factors
+    out = tmp_path / "two.h5"
+    result = pdem("run", os.path.join(SCENES, "two_spheres.toml"), "--steps", "20", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    with h5py.File(out) as f:
+        first, last = f["snapshots/0"], f["snapshots/20"]
+        assert list(first["id"][()]) == [0, 1]
+        t0, t1 = first["T_vol"][()], last["T_vol"][()]
+        assert list(t0) == [1000.0, 300.0]
+    r, sigma = 5e-4, 5.670374419e-8
+    F = view_factors([[0.004, 0.005, 0.005], [0.0055, 0.005, 0.005]], [r, r], cutoff=5e-3)[0, 1]
+    area, capacity = 4 * np.pi * r ** 2, 1000.0 * 4 / 3 * np.pi * r ** 3 * 1000.0
+    rate = lambda t: sigma * F * area * (t[0] ** 4 - t[1] ** 4)
+    gained = capacity * (t1[1] - t0[1])
+    assert gained == pytest.approx(0.5 * (rate(t0) + rate(t1)) * 0.020, rel=1e-3)
+    assert capacity * (t0[0] - t1[0]) == pytest.approx(gained, rel=1e-12)     # what one loses the other gains
+
+
+def test_a_bad_start_temperature_is_refused(tmp_path):
+    bad = tmp_path / "hot.csv"
+    bad.write_text("x,y,z,vx,vy,vz,radius,T\n0.004,0.005,0.005,0,0,0,0.0005,-5\n0.0055,0.005,0.005,0,0,0,0.0005,300\n")
+    scene = (open(os.path.join(SCENES, "two_spheres.toml")).read()
+             .replace('file = "two_spheres.csv"', f'file = "{bad}"'))
+    path = tmp_path / "scene.toml"
+    path.write_text(scene)
+    result = pdem("validate", str(path))
+    assert result.returncode == 2
+    assert "particles.file" in result.stderr and "temperature" in result.stderr
