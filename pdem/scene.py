@@ -132,7 +132,7 @@ SCHEMA = {
         "surface_points": Key("int", 400, "N_p surface points per sphere for the shadowing (5.10-5.20)", _range(10, 100000)),
         "cutoff": Key("float", 3.0, "largest centre distance of exchanging pairs, in largest diameters (the halo follows)", _range(1.0, 20.0)),
         "update_interval": Key("int", 1, "thermal steps per update of the radiative heat rates", _range(1, None)),
-        "view_factor_interval": Key("int", 5, "radiation updates per view-factor update (between them, rebuilt neighbour lists keep each pair's factor by particle ids)", _range(1, None)),
+        "view_factor_interval": Key("int", 10, "radiation updates per view-factor update (between them, rebuilt neighbour lists keep each pair's factor by particle ids)", _range(1, None)),
         "reflection": Key("str", "exact", "grey particles: exact (the radiosity of the pair network, conjugate gradients) or iterative (the dissertation's successive reflections, 5.28-5.32)",
                           choices=("exact", "iterative")),
         "radiosity_tolerance": Key("float", 1e-10, "reflection = exact: relative residual at which the radiosity solve stops", _range(1e-15, 0.1)),

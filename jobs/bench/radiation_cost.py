@@ -158,7 +158,7 @@ def main():
     variants += [(f"N_p={p}", [f"radiation.surface_points={p}"]) for p in (100, 400, 1600, 10000)]
     variants += [(f"N_p=400 update={u} view_factors={v}", ["radiation.surface_points=400", f"radiation.update_interval={u}",
                                                           f"radiation.view_factor_interval={v}"])
-                 for u, v in ((1, 1), (1, 3), (1, 10), (1, 30), (5, 1))]
+                 for u, v in ((1, 1), (1, 3), (1, 5), (1, 30), (5, 1))]
     variants += [(f"eps=0.7 {how}", ["radiation.emissivity=0.7", f"radiation.reflection='{how}'"])
                  for how in ("exact", "iterative")]
     walls = {name: [] for name, _ in variants}
