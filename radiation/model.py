@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from pdem.box import image_shifts
+from pdem.box import image_shifts, minimum_image
 from pdem.jit import kernel
 from pdem.neighbours import NeighbourList
 from pdem.errors import RunError
@@ -27,6 +27,45 @@ from .view_factors import equal_area_points, full_adjacency, point_rings, row_vi
 
 SIGMA = 5.670374419e-8
 MAX_BOUNCES = 10000      # successive reflections before the iteration gives up
+
+
+@kernel
+def _remap_pairs(lo, hi, af, sorted_ids, order, n_owned, x, radius, skin, box, periodic, offset):
+    """The stored pairs (id lo, id hi, AF) in the current layout: a row for every pair
+    with an owned end (that end first) and its partner, owned or the ghost copy within
+    reach (r_i + r_j + skin, as the list would have found it), with its image code."""
+    count = lo.shape[0]
+    rows = np.empty(count, dtype=np.int64)
+    cols = np.empty(count, dtype=np.int64)
+    codes = np.empty(count, dtype=np.int64)
+    values = np.empty(count)
+    m = 0
+    for k in range(count):
+        a0, a1 = np.searchsorted(sorted_ids, lo[k]), np.searchsorted(sorted_ids, lo[k] + 1)
+        b0, b1 = np.searchsorted(sorted_ids, hi[k]), np.searchsorted(sorted_ids, hi[k] + 1)
+        row = -1
+        for c in range(a0, a1):
+            if order[c] < n_owned:
+                row, first, last = order[c], b0, b1
+        if row < 0 or (b0 < b1 and order[b0] < n_owned and order[b0] < row):
+            for c in range(b0, b1):
+                if order[c] < n_owned:
+                    row, first, last = order[c], a0, a1
+        if row < 0:
+            continue                       # no end of it lives here now
+        for c in range(first, last):
+            j = order[c]
+            if j == row or (j < n_owned and j < row):
+                continue
+            dx, dy, dz, kx, ky, kz = minimum_image(x[row, 0] - x[j, 0], x[row, 1] - x[j, 1], x[row, 2] - x[j, 2],
+                                                   box, periodic, offset)
+            reach = radius[row] + radius[j] + skin
+            if dx * dx + dy * dy + dz * dz < reach * reach:
+                rows[m], cols[m], values[m] = row, j, af[k]
+                codes[m] = int(kx + 1.0) + 3 * int(ky + 1.0) + 9 * int(kz + 1.0)
+                m += 1
+                break
+    return rows[:m], cols[:m], codes[:m], values[:m]
 
 
 @kernel
@@ -116,21 +155,17 @@ class RadiationModel:
 
     def _carried_pair_factors(self, sim):
         """After a neighbour rebuild (new layout) between view-factor updates: the pair
-        factors last computed, looked up by id pair; a pair that was not within the
-        cutoff then has none until the next update. Across a slab face both ranks
-        take the larger of their two values, so the pair stays symmetric."""
-        st, domain = sim.state, sim.domain
-        rows, cols, codes = self._pair_list(sim)
-        keys = self._keys(st.ids, rows, cols)
+        factors last computed, remapped by id pair to the new indices and images
+        (pairs that came within the cutoff since have none until the next update).
+        A pair split by a slab face is stored on both ranks (its particles carry their
+        pairs when they migrate), so both sides keep it alike."""
+        st, box = sim.state, sim.box
         stored_keys, stored_af = self.stored
-        af = np.zeros(len(keys))
-        if len(stored_keys):
-            at = np.minimum(np.searchsorted(stored_keys, keys), len(stored_keys) - 1)
-            hit = stored_keys[at] == keys
-            af[hit] = stored_af[at[hit]]
-        ghost = cols >= st.n_owned
-        if ghost.any():
-            af[ghost] = np.maximum(af[ghost], domain.exchange_pair_values(rows[ghost], cols[ghost], af[ghost], st.ids))
+        order = np.argsort(st.ids, kind="stable")
+        rows, cols, codes, af = _remap_pairs(stored_keys >> 32, stored_keys & (2 ** 32 - 1), stored_af,
+                                             st.ids[order], order, st.n_owned, st.x, st.radius,
+                                             self.list_args[1], box.lengths,
+                                             sim.domain.frame.periodic, sim.pair_offset)
         self._keep_pairs(sim, rows, cols, af, codes)
 
     def carried_pairs(self):
