@@ -112,11 +112,12 @@ class RadiationModel:
         self.pairs = None
         self.stored = None               # the last pair factors by id pair
         self.iterations = 0              # of the last reflection solve
-        self.linearised = None           # (pair_i, pair_j, 4 sigma T^3 AF) and the surface temperatures of the update
+        self.linearised = None           # pairs, chord conductances s_ij and k_i, surface temperatures of the update
+        self.iterations_implicit = 0     # CG iterations of the last implicit step
 
     def _pair_list(self, sim):
-        """The radiation pairs of the current layout: rows (owned), partners (owned or
-        ghost), image codes, and the adjacency the view factors are computed on."""
+        """The radiation pairs of the current layout from a fresh half list (kept in
+        self.nlist for the view factors): rows (owned), partners (owned or ghost), image codes."""
         st, box, domain = sim.state, sim.box, sim.domain
         n = st.n_owned
         if self.nlist is None:

@@ -98,7 +98,9 @@ def derive_thermal(scene, d):
     conductance = 6 * 2 * lam * math.sqrt(math.pi) * a_contact     # six such contacts
     th.coupling_limit = rho_c * 4 / 3 * math.pi * R ** 3 * surface_cell / conductance
     th.radiation_limit = math.inf
-    if scene.radiation.model != "none":    # linearised exchange 4 sigma T^3 over the whole surface
+    # radiation is taken implicitly (stable at any step); for accuracy the default step
+    # still resolves the radiative time of the surface shell, 4 sigma T^3 over its surface
+    if scene.radiation.model != "none":
         t_max = max(v for v in (th.top, th.bottom, th.initial, th.fluid) if v is not None)
         g_rad = 4.0 * 5.670374419e-8 * t_max ** 3 * 4.0 * math.pi * R * R * scene.radiation.emissivity
         th.radiation_limit = rho_c * 4 / 3 * math.pi * R ** 3 * surface_cell / g_rad
