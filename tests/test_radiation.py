@@ -367,3 +367,35 @@ def test_two_black_plates_of_particles_exchange_sigma_af_delta_t4():
     assert q.sum() == pytest.approx(0.0, abs=1e-12 * np.abs(q).sum())
     # measured 0.78 of the parallel-plate exchange: the rest escapes sideways between the spheres
     assert 0.6 * delta * (side * d) ** 2 < q[len(hot):].sum() < delta * (side * d) ** 2
+
+
+def test_flux_series_measures_the_radiative_conductivity_of_a_bed():
+    """A static black bed with T linear in y (10 K over the box): the q_rad series
+    (5.47, the region-B volume average of Q_ij r_ij) equals -k dT/dy with k = 4 sigma
+    T^3 sum_pairs AF dy^2 / V from radiation.view_factors over the whole bed. Measured
+    within 0.2 % for three packings; the linearisation of T^4 errs by (dT/T)^2 ~ 3e-4,
+    the rest is the sampling of region B (10 of 16 diameters)."""
+    from conftest import simulation
+    d, height = 1e-3, 16e-3
+    tables = {"particles": {"volume_fraction": 0.6, "diameter": d, "density": 2500.0, "seed": 3},
+              "box": {"boundary": "periodic", "size_in_diameters": [10, 16, 10]},
+              "shear": {"initial_profile": False}, "contact": {"stiffness": 1000.0},
+              "thermal": {"model": "lumped", "conductivity": 1.0, "heat_capacity": 800.0, "biot": 0.0,
+                          "top_temperature": 605.0, "bottom_temperature": 595.0, "initial_temperature": 600.0,
+                          "fixed_region_thickness": 3 * d, "coupling_interval": 1},      # A and C as deep as the cutoff
+              "radiation": {"model": "view_factor"}}
+    sim = simulation(tables)
+    n = sim.state.n_owned
+    gradient = 10.0 / height
+    sim.thermal.T[:, 0] = 600.0 + gradient * (np.mod(sim.state.x[:n, 1], height) - height / 2)
+    sim.thermal.T_surface[:n] = sim.thermal.T[:, 0]
+    sim.thermal.step(sim)
+    q = sim.sample()["q_rad"]
+    L = sim.box.lengths
+    F = view_factors(sim.state.x[:n], sim.state.radius[:n], box=L).tocoo()
+    dy = sim.state.x[F.col, 1] - sim.state.x[F.row, 1]
+    dy -= L[1] * np.rint(dy / L[1])
+    area = 4 * np.pi * sim.state.radius[F.row] ** 2
+    k = 4 * SIGMA * 600.0 ** 3 * 0.5 * np.sum(area * F.data * dy ** 2) / np.prod(L)
+    assert q[1] == pytest.approx(-k * gradient, rel=0.01)
+    assert abs(q[0]) < 0.05 * abs(q[1]) and abs(q[2]) < 0.05 * abs(q[1])
