@@ -111,3 +111,31 @@ def test_bad_state_file_is_refused(tmp_path):
     with pytest.raises(SceneError, match="particles.file.*missing columns"):
         scene_from({"particles": {"arrangement": "file", "file": str(bad), "density": 1.0},
                     "box": {"boundary": "periodic", "size": [8.0, 8.0, 8.0]}, "contact": {"stiffness": 1.0}})
+
+
+def test_start_temperatures_follow_their_ids_from_csv_and_from_a_results_file(tmp_path):
+    """A T column gives each particle (by id, in any row order) its start temperature
+    in every shell; a pdem results file restarts from its last snapshot's T_vol."""
+    import h5py
+    ids = np.array([7, 3, 5])
+    x = np.array([[1.0, 1.0, 1.0], [3.0, 1.0, 1.0], [5.0, 1.0, 1.0]])
+    T = np.array([700.0, 300.0, 500.0])
+    csv_file = tmp_path / "hot.csv"
+    csv_file.write_text("id,x,y,z,vx,vy,vz,radius,T\n" + "".join(
+        f"{i},{p[0]},{p[1]},{p[2]},0,0,0,0.5,{t}\n" for i, p, t in zip(ids, x, T)))
+    results = tmp_path / "previous.h5"
+    with h5py.File(results, "w") as f:
+        last = f.create_group("snapshots/40")
+        for name, value in (("x", x), ("v", np.zeros((3, 3))), ("omega", np.zeros((3, 3))),
+                            ("radius", np.full(3, 0.5)), ("id", ids), ("T_vol", T)):
+            last[name] = value
+    for path in (csv_file, results):
+        tables = {"particles": {"arrangement": "file", "file": str(path), "density": 1.0},
+                  "box": {"boundary": "periodic", "size": [8.0, 8.0, 8.0]}, "contact": {"stiffness": 1e4},
+                  "thermal": {"model": "radial", "shells": 4, "conductivity": 1.0, "heat_capacity": 1.0,
+                              "heat_transfer_coefficient": 0.0, "fluid_temperature": 300.0}}
+        sim = simulation(tables)
+        n = sim.state.n_owned
+        by_id = dict(zip(sim.state.ids[:n].tolist(), sim.thermal.T[:n].tolist()))
+        for i, t in zip(ids, T):
+            assert by_id[int(i)] == [t] * 4
