@@ -82,6 +82,8 @@ def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     reference = ray_trace_in_periodic_bed(state.x, state.radius, L, i, 400_000)
     model = F[i].toarray().ravel()
     assert abs(model.sum() - reference.sum()) < 0.02        # measured 0.003 (0.58) and 0.015 (0.40)
+    if phi >= 0.55:
+        assert abs(model.sum() - 1.0) < 0.02                # an interior particle of a dense bed: 0.988
     # per neighbour the cap model and its blind angle (5.3.3) err, in units of the view
     # factor of two touching spheres (0.0762, as Fig. 5.16 normalises), by 1.2 % (0.58)
     # and 1.5 % (0.40) on average and 7.5 % at most (the dissertation against fvDOM:
