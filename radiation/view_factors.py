@@ -61,6 +61,15 @@ def point_rings(points):
 
 
 @inline
+def _rough_acos(x):
+    """acos within 7e-5 rad (Abramowitz & Stegun 4.4.45): good enough to choose which
+    rings and azimuths to test, the exact dot product decides."""
+    a = abs(x)
+    r = math.sqrt(max(0.0, 1.0 - a)) * (1.5707288 + a * (-0.2121144 + a * (0.0742610 - 0.0187293 * a)))
+    return r if x >= 0.0 else math.pi - r
+
+
+@inline
 def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, half):
     """Share of the points inside the cap (direction u, half-angle `half`) not taken by a nearer neighbour; marks them taken and returns
     (share, points newly taken). A cap narrower than the point spacing is decided by
@@ -70,14 +79,14 @@ def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, half):
     inside = 0
     free = 0
     cos_star = math.cos(half)
-    theta_u = math.acos(min(1.0, max(-1.0, uz)))
+    theta_u = _rough_acos(min(1.0, max(-1.0, uz)))
     phi_u = math.atan2(uy, ux)
     if phi_u < 0.0:            # in [0, 2 pi): every azimuth window below lies in [0, 2 count)
         phi_u += 2.0 * math.pi
     sin_u = math.sqrt(ux * ux + uy * uy)
     # rings by increasing polar angle: those within the cap's polar reach
-    m_lo = np.searchsorted(ring_theta[:, 0], theta_u - half - 1e-9)
-    m_hi = np.searchsorted(ring_theta[:, 0], theta_u + half + 1e-9)
+    m_lo = np.searchsorted(ring_theta[:, 0], theta_u - half - 1e-4)
+    m_hi = np.searchsorted(ring_theta[:, 0], theta_u + half + 1e-4)
     for m in range(m_lo, m_hi):
         first, count = ring_start[m], ring_start[m + 1] - ring_start[m]
         k_lo, k_hi = 0, count - 1
@@ -85,7 +94,7 @@ def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, half):
         if across > 1e-12:
             c = (cos_star - ring_theta[m, 1] * uz) / across
             if c < 1.0 + 1e-9 and c > -1.0:
-                reach = math.acos(min(1.0, c))
+                reach = _rough_acos(min(1.0, c)) + 1e-4
                 step = 2.0 * math.pi / count
                 lo = int(math.floor((phi_u - reach) / step)) - 1
                 hi = int(math.ceil((phi_u + reach) / step)) + 1
