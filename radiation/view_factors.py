@@ -71,8 +71,8 @@ def _rough_acos(x):
 
 @inline
 def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, half):
-    """Share of the points inside the cap (direction u, half-angle `half`) not taken by a nearer neighbour; marks them taken and returns
-    (share, points newly taken). A cap narrower than the point spacing is decided by
+    """Share of the points inside the cap (direction u, half-angle `half`) not taken
+    by a nearer neighbour; marks them taken and returns (share, points newly taken). A cap narrower than the point spacing is decided by
     its nearest point. Only rings within the cap's polar reach and, in each, the
     azimuths within reach (one point of margin) are tested, each by the same dot
     product as a scan of all points would use."""
