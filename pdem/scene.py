@@ -137,6 +137,7 @@ SCHEMA = {
                           choices=("exact", "iterative")),
         "radiosity_tolerance": Key("float", 1e-10, "reflection = exact: relative residual at which the radiosity solve stops", _range(1e-15, 0.1)),
         "reflection_tolerance": Key("float", 1e-3, "reflection = iterative: i_break of 5.32, bounces stop once one changes every heat rate by less than this fraction of the largest direct one", _range(1e-12, 1.0)),
+        "wall_exchange": Key("bool", True, "walls at thermal.top/bottom_temperature radiate as black planes to the particles within the cutoff (F = 1/2 unshadowed)"),
         "periodic_exchange": Key("bool", True, "exchange across the periodic box faces (false: as the dissertation, 5.5)"),
     },
 }

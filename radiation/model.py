@@ -102,6 +102,16 @@ class RadiationModel:
         self.reflection = r.reflection
         self.tolerance = r.radiosity_tolerance
         self.i_break = r.reflection_tolerance
+        th = d.thermal
+        # black walls at the wall temperatures take part like neighbours (F = 1/2 unshadowed)
+        self.walls = (scene.box.boundary == "walls" and r.wall_exchange and th is not None and th.top is not None)
+        self.wall_flags = np.array([1, 1] if self.walls else [0, 0], dtype=np.int64)
+        self.wall_J = SIGMA * np.array([th.bottom, th.top]) ** 4 if self.walls else np.zeros(2)
+        self.wall_T = np.array([th.bottom, th.top]) if self.walls else np.zeros(2)
+        self.height = d.box[1]
+        self.wall_af = None              # A_i F_i,wall (owned, 2): per particle, migrates with it
+        self.wall_heat = 0.0             # radiative heat from the walls in the last thermal step [W], owned
+        self.wall_heat_explicit = 0.0
         self.nlist = None
         self.builds_seen = -1
         self.updates = 0
@@ -139,8 +149,10 @@ class RadiationModel:
         image_shifts(box.lengths, sim.pair_offset, shift)
         row_start, other, code, forward, backward = full_adjacency(
             n, self.nlist.start, self.nlist.partners, self.nlist.images.astype(np.int64))
-        F = row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff)
+        F, F_wall = row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff,
+                                     self.wall_flags, self.height)
         area = 4.0 * math.pi * st.radius ** 2
+        self.wall_af = area[:n, None] * F_wall
         f_ij = F[forward]
         f_ji = np.where(backward >= 0, F[np.maximum(backward, 0)], 0.0)
         ghost = backward < 0
@@ -196,7 +208,9 @@ class RadiationModel:
         self.pairs = (rows[keep], cols[keep], af[keep], codes[keep])
         seen = np.empty(n)
         pair_weight_sums(self.pairs[0], self.pairs[1], self.pairs[2], n, seen)
-        self.seen = seen                                       # sum_j AF_ij of the owned particles
+        if self.walls:
+            seen += self.wall_af.sum(axis=1)
+        self.seen = seen                                       # sum_j AF_ij (walls too) of the owned particles
         area = 4.0 * math.pi * st.radius[:n] ** 2
         total_area = domain.sum(float(np.sum(area)))
         self.escaping = 1.0 - domain.sum(float(np.sum(seen))) / total_area if total_area > 0 else 0.0
@@ -212,7 +226,8 @@ class RadiationModel:
         if self.reflection == "exact":
             # (A eps/(1-eps) + sum AF) J_i - sum_j AF_ij J_j = A eps E_b/(1-eps)
             diag = area[:n] * eps / (1.0 - eps) + self.seen
-            J, self.iterations = solve_pair_system(domain, (pi, pj, af), diag, area[:n] * eps / (1.0 - eps) * emission[:n],
+            rhs = area[:n] * eps / (1.0 - eps) * emission[:n] + self._from_walls(n)
+            J, self.iterations = solve_pair_system(domain, (pi, pj, af), diag, rhs,
                                                    len(J), emission[:n], self.tolerance, "the grey radiosity")
             return J
         # successive reflections from J = eps E_b: each bounce reflects (1 - eps) of what
@@ -221,6 +236,7 @@ class RadiationModel:
         gathered = np.empty(len(J))
         domain.update_ghost_values(J)
         gather_pairs(pi, pj, af, J, n, gathered)
+        gathered[:n] += self._from_walls(n)
         first = domain.max(float(np.max(np.abs(gathered[:n] - self.seen * J[:n]))) if n else 0.0)
         # a bed at one temperature exchanges nothing: judge bounces against round-off then
         floor = 1e-12 * domain.max(float(np.max(self.seen * emission[:n])) if n else 0.0)
@@ -232,13 +248,18 @@ class RadiationModel:
             domain.update_ghost_values(J)
             change = J - before
             gather_pairs(pi, pj, af, J, n, gathered)
-            gather_pairs(pi, pj, af, change, n, moved)
+            gathered[:n] += self._from_walls(n)
+            gather_pairs(pi, pj, af, change, n, moved)          # the walls' radiosity does not change
             largest = domain.max(float(np.max(np.abs(moved[:n] - self.seen * change[:n]))) if n else 0.0)
             if largest <= max(self.i_break * first, floor):
                 self.iterations = bounce
                 return J
         raise RunError(f"the reflection iteration did not fall below radiation.reflection_tolerance = {self.i_break:g} "
                        f"in {MAX_BOUNCES} bounces; raise it or set radiation.reflection = 'exact'")
+
+    def _from_walls(self, n):
+        """sum over the walls of A_i F_i,wall J_wall (zero without radiating walls)."""
+        return self.wall_af @ self.wall_J if self.walls else np.zeros(n)
 
     def heat(self, sim, thermal, T_surface, q, b_lo, b_hi):
         """Add the radiative heat rates of the owned particles, as they are at the last
@@ -263,6 +284,10 @@ class RadiationModel:
             self.q_rad = np.zeros(n)
             self.flux = np.zeros(3)
             _exchange(pi, pj, af, J, n, st.x, shift, codes, thermal.height, b_lo, b_hi, self.q_rad, self.flux)
+            if self.walls:             # not in the flux of 5.47, which is between particles
+                from_walls = self._from_walls(n) - self.wall_af.sum(axis=1) * J[:n]
+                self.q_rad += from_walls
+                self.wall_heat_explicit = float(np.sum(from_walls))
             # the radiosity network in radiosity temperatures Theta = (J/sigma)^(1/4) is linear
             # with chord conductances: AF (J_i - J_j) = s_ij (Theta_i - Theta_j) between surfaces,
             # eps A/(1-eps) (E_b - J) = k_i (T_i - Theta_i) through each grey surface
@@ -274,7 +299,11 @@ class RadiationModel:
                 surface = self.eps * area[:n] / (1.0 - self.eps) * SIGMA * (t + th) * (t * t + th * th)
             else:
                 surface = np.full(n, np.inf)
-            self.linearised = (pi, pj, chords, surface, T_surface.copy())
+            walls = np.zeros((n, 2))
+            if self.walls:
+                th, tw = theta[:n, None], self.wall_T[None, :]
+                walls = SIGMA * self.wall_af * (th + tw) * (th * th + tw * tw)
+            self.linearised = (pi, pj, chords, surface, T_surface.copy(), walls)
         self.updates += 1
         q += self.q_rad
 
@@ -290,11 +319,12 @@ class RadiationModel:
         the solver leaves. With the exact radiosity the rates are then a linear M-matrix
         network at the new time, so no step, however long, takes a temperature outside
         the range of the old ones."""
-        pi, pj, s, k, T_ref = self.linearised
+        pi, pj, s, k, T_ref, s_wall = self.linearised
         domain = sim.domain
         n = len(trial_surface)
         sums = np.empty(n)
         pair_weight_sums(pi, pj, s, n, sums)
+        sums += s_wall.sum(axis=1)          # the walls: nodes of fixed temperature
         kappa = 1.0 / (response + 1.0 / k)
         theta, self.iterations_implicit = solve_pair_system(
             domain, (pi, pj, s), kappa + sums, kappa * (trial_surface - T_ref[:n]), len(T_ref),
@@ -306,4 +336,17 @@ class RadiationModel:
         image_shifts(sim.box.lengths, sim.pair_offset, shift)
         _exchange(pi, pj, s, theta, n, sim.state.x, shift, self.pairs[3], thermal.height, b_lo, b_hi, increment,
                   self.flux_implicit)
+        self.wall_heat = 0.0
+        if self.walls:
+            from_walls = -s_wall.sum(axis=1) * theta[:n]
+            increment += from_walls
+            self.wall_heat = self.wall_heat_explicit + float(np.sum(from_walls))
         return increment
+
+    def carried(self, n_owned):
+        """Per-particle arrays that migrate with their particles."""
+        return {"wall_af": self.wall_af[:n_owned]} if self.walls and self.wall_af is not None else {}
+
+    def adopt(self, carried):
+        if "wall_af" in carried:
+            self.wall_af = np.ascontiguousarray(carried["wall_af"])

@@ -159,15 +159,19 @@ def full_adjacency(n_owned, start, partners, images):
 
 
 @kernel
-def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, cutoff):
+def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, cutoff,
+                     walls, height):
     """F for every adjacency entry (i -> j): nearest surface first, the cap fraction of
-    the corrected solid angle scaled by the share of its points no nearer one took."""
+    the corrected solid angle scaled by the share of its points no nearer one took.
+    walls[0], walls[1]: whether the planes y = 0 and y = height take part; a plane
+    within the cutoff of a centre is one more neighbour, its surface gap y - r, its
+    cap the hemisphere facing it (unshadowed F = 1/2, exact for a sphere and a
+    plane). Returns F and the view factors to the two planes (n_owned, 2)."""
     F = np.zeros(other.shape[0])
+    F_wall = np.zeros((n_owned, 2))
     taken = np.zeros(points.shape[0], dtype=np.bool_)
     for i in range(n_owned):
         a, b = row_start[i], row_start[i + 1]
-        if a == b:
-            continue
         gaps = np.empty(b - a)
         for e in range(a, b):
             j = other[e]
@@ -175,12 +179,27 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
             dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
             dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
             gaps[e - a] = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[i] - radius[j]
+        # the planes as neighbours, pending until the sorted particles pass their gap
+        # (flags, not infinite gaps: the kernels assume finite numbers)
+        wall_gap = np.array([x[i, 1] - radius[i], height - x[i, 1] - radius[i]])
+        pending = np.array([walls[0] != 0 and x[i, 1] <= cutoff, walls[1] != 0 and height - x[i, 1] <= cutoff])
         taken[:] = False
         untaken = points.shape[0]
-        for o in np.argsort(gaps):
-            if untaken == 0:          # every point marked: farther neighbours are hidden
+        order = np.argsort(gaps)
+        o = 0                                     # the next particle in gap order
+        while untaken > 0:                        # all points marked: the rest is hidden
+            w = 0 if pending[0] and (not pending[1] or wall_gap[0] <= wall_gap[1]) else 1
+            if pending[w] and (o >= b - a or wall_gap[w] <= gaps[order[o]]):
+                visible, marked = visible_share(points, ring_start, ring_theta, taken, 0.0, 2.0 * w - 1.0, 0.0,
+                                                0.5 * math.pi)
+                untaken -= marked
+                F_wall[i, w] = 0.5 * visible
+                pending[w] = False
+                continue
+            if o >= b - a:
                 break
-            e = a + o
+            e = a + order[o]
+            o += 1
             j = other[e]
             dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
             dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
@@ -193,7 +212,7 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
                                             half)
             untaken -= marked
             F[e] = f * visible
-    return F
+    return F, F_wall
 
 
 def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None):
@@ -234,7 +253,8 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None)
     if surface_points not in _POINTS:
         points = equal_area_points(surface_points)
         _POINTS[surface_points] = (points, *point_rings(points))
-    F = row_view_factors(x, radius, n, row_start, other, code, np.zeros((27, 3)), *_POINTS[surface_points], cutoff)
+    F, _ = row_view_factors(x, radius, n, row_start, other, code, np.zeros((27, 3)), *_POINTS[surface_points], cutoff,
+                            np.zeros(2, dtype=np.int64), 0.0)
     rows = sorted_to_original[np.repeat(np.arange(n), np.diff(row_start))]
     matrix = scipy.sparse.csr_matrix((F, (rows, sorted_to_original[other])), shape=(n, n))   # images summed
     matrix.eliminate_zeros()

@@ -186,6 +186,23 @@ def test_radiation_on_one_and_two_ranks_agree(tmp_path):
         assert np.all(np.abs(x - y) <= 1e-3 * np.abs(x).max())
 
 
+def test_radiating_walls_on_one_and_two_ranks_agree(tmp_path):
+    """Wall-bounded shear with hot walls radiating: the wall factors migrate with their
+    particles; temperatures, energies and series agree per id."""
+    scene = os.path.join(SCENES, "wall_shear.toml")
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    extra = ["--set", "radiation.model='view_factor'", "--set", "thermal.top_temperature=1000.0",
+             "--set", "thermal.coupling_interval=10", "--set", "radiation.view_factor_interval=5",
+             "--set", "particles.velocity_fluctuation=0.02",
+             "--set", "output.series_interval=20", "--set", "output.snapshot_interval=100"]
+    for ranks, out in ((1, one), (2, two)):
+        result = pdem_run(ranks, scene, out, "--steps", "400", *extra)
+        assert result.returncode == 0, result.stderr
+    with h5py.File(two) as f:
+        assert f["series/decomposition_migrations"][-1] > 0
+    assert_same_run(one, two)
+
+
 def test_radiative_flux_series_agrees_to_round_off(tmp_path):
     scene = os.path.join(SCENES, "radiation_shear.toml")
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"

@@ -401,3 +401,36 @@ def test_flux_series_measures_the_radiative_conductivity_of_a_bed():
     k = 4 * SIGMA * 600.0 ** 3 * 0.5 * np.sum(area * F.data * dy ** 2) / np.prod(L)
     assert q[1] == pytest.approx(-k * gradient, rel=0.01)
     assert abs(q[0]) < 0.05 * abs(q[1]) and abs(q[2]) < 0.05 * abs(q[1])
+
+
+def test_hot_walls_radiate_to_the_particles_they_see():
+    """Between walls at 1000 K (bottom) and 300 K (top), a particle 2 d above the hot
+    wall receives sigma A/2 (T_w^4 - T^4) (a sphere sees half of a plane), one hidden
+    behind it receives less, one beyond the cutoff nothing; the energy the walls give
+    is booked as boundary energy, so the budget closes."""
+    from conftest import simulation
+    tables = {"particles": {"count": 3, "diameter": 2 * R, "density": 1000.0, "arrangement": "lattice"},
+              "box": {"boundary": "walls", "size": [0.02, 0.02, 0.02]},
+              "shear": {"initial_profile": False}, "contact": {"stiffness": 1e-9}, "integration": {"time_step": 1e-3},
+              "thermal": {"model": "lumped", "conductivity": 1.0, "heat_capacity": 1000.0,
+                          "heat_transfer_coefficient": 0.0, "fluid_temperature": 300.0, "initial_temperature": 300.0,
+                          "top_temperature": 300.0, "bottom_temperature": 1000.0, "coupling_interval": 1},
+              "radiation": {"model": "view_factor"}}
+    x = [[0.01, 0.002, 0.01], [0.0105, 0.0029, 0.01], [0.01, 0.01, 0.01]]
+    sim = simulation(tables, x=x, v=[[0, 0, 0]] * 3, radius=[R] * 3)
+    by_id = np.argsort(sim.state.ids)
+    sim.thermal.step(sim)
+    rad = sim.thermal.radiation
+    F_wall = rad.wall_af[by_id, 0] / (4 * np.pi * R ** 2)
+    assert F_wall[0] == 0.5 and 0.0 < F_wall[1] < 0.45 and F_wall[2] == 0.0
+    q = rad.q_rad[by_id]
+    assert q[0] == pytest.approx(SIGMA * 4 * np.pi * R ** 2 * 0.5 * (1000.0 ** 4 - 300.0 ** 4), rel=1e-12)
+    for _ in range(20):
+        sim.thermal.step(sim)
+    row = sim.sample()
+    assert row["thermal_energy_boundary"] > 0.0
+    assert abs(row["thermal_energy_residual"]) <= 1e-12 * row["thermal_energy"]
+    tables["radiation"]["wall_exchange"] = False               # and the switch turns it off
+    off = simulation(tables, x=x, v=[[0, 0, 0]] * 3, radius=[R] * 3)
+    off.thermal.step(off)
+    assert np.all(off.thermal.radiation.q_rad == 0.0)

@@ -43,7 +43,10 @@ class ThermalModel:
 
     # ----- layout changes (rebuild: migration, sorting, ghosts)
     def carried(self, n_owned):
-        return {"T": self.T[:n_owned], "T_surface": self.T_surface[:n_owned]}
+        carried = {"T": self.T[:n_owned], "T_surface": self.T_surface[:n_owned]}
+        if self.radiation is not None:
+            carried.update({"radiation_" + k: v for k, v in self.radiation.carried(n_owned).items()})
+        return carried
 
     def carried_pairs(self):
         """Per-pair tables (id_a, id_b, values) that travel with migrating particles."""
@@ -56,6 +59,8 @@ class ThermalModel:
     def adopt(self, carried, state, domain):
         self._cache = {}                       # per-particle constants follow the new layout
         self.T = np.ascontiguousarray(carried["T"])
+        if self.radiation is not None:
+            self.radiation.adopt({k[10:]: v for k, v in carried.items() if k.startswith("radiation_")})
         surface = np.empty(len(state.radius))
         surface[:state.n_owned] = carried["T_surface"]
         self.T_surface = surface
@@ -142,6 +147,8 @@ class ThermalModel:
         self.T_surface[:n] = surface
         self.q_trans_local = float(np.sum(self.transfer))     # heat rate to the fluid [W]
         self.transferred += self.dt * self.q_trans_local
+        if self.radiation is not None:
+            from_walls += self.radiation.wall_heat           # radiating walls (explicit + implicit part)
         self.boundary += self.dt * from_walls + added
         self.steps += 1
 
