@@ -163,7 +163,11 @@ class RadiationModel:
         keys = self._keys(st.ids, self.pairs[0], self.pairs[1])
         order = np.argsort(keys)
         self.stored = (keys[order], self.pairs[2][order])          # by id pair, to outlive rebuilds
-        if np.any(np.diff(self.stored[0]) == 0):   # a box under two cutoffs: one id pair, several images
+        # a box under two cutoffs (one id pair, several images) or ids beyond the 32 bits a
+        # key holds: recompute at every rebuild instead; decided alike on every rank, since
+        # a fresh computation exchanges values between ranks
+        unusable = bool(np.any(np.diff(self.stored[0]) == 0)) or (len(st.ids) > 0 and int(st.ids.max()) >= 2 ** 32)
+        if domain.max(float(unusable)) > 0.0:
             self.stored = None
 
     def _carried_pair_factors(self, sim):
