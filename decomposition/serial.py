@@ -21,6 +21,13 @@ class SerialDomain:
         if self.frame is None:
             self.frame = Frame.whole_box(box)
 
+    def declare(self):
+        from pdem.models import Declared
+        return Declared(scalars={"axis": -1, "bounds": np.zeros(2)}, accumulators={"migrated": 0.0})
+
+    def restore(self, scalars, accumulators):
+        pass
+
     def owned_part(self, state):
         return state
 
@@ -29,6 +36,12 @@ class SerialDomain:
         return np.asarray(value, dtype=np.float64).copy() if np.ndim(value) else value
 
     def max(self, value):
+        return np.array(value, dtype=np.float64) if np.ndim(value) else value
+
+    def gather_objects(self, value):
+        return [value]
+
+    def broadcast(self, value):
         return value
 
     def imbalance(self, n_owned):
@@ -40,9 +53,9 @@ class SerialDomain:
     def balance(self, state, cost):
         pass
 
-    def migrate(self, state, extras, pair_tables):
+    def migrate(self, state, fields, pair_tables):
         state.drop_ghosts()
-        return state, extras, pair_tables
+        return state, fields, pair_tables
 
     def exchange_ghosts(self, state):
         pass

@@ -11,6 +11,7 @@ rebuilds only positions, velocities and spins of the ghosts travel.
 import numpy as np
 from mpi4py import MPI
 
+from pdem.ids import pair_key, split_pair_key
 from pdem.jit import kernel
 from pdem.neighbours import Frame
 from pdem.particles import ParticleState
@@ -87,6 +88,21 @@ class SlabDomain:
         mine = self.owner(state.x[:, self.axis]) == self.rank
         return ParticleState.from_fields(state.fields(mine))
 
+    # ----- declared state (checkpoints)
+    def declare(self):
+        from pdem.models import Declared
+        return Declared(scalars={"axis": self.axis, "bounds": self.bounds.copy()},
+                        accumulators={"migrated": float(self.migrated)})
+
+    def restore(self, scalars, accumulators):
+        """Slab faces of the checkpoint where they fit this rank count and axis (equal
+        slabs otherwise); this rank's share of the migration count."""
+        bounds = np.asarray(scalars["bounds"], dtype=np.float64)
+        if int(scalars["axis"]) == self.axis and len(bounds) == self.size + 1:
+            self.bounds = bounds.copy()
+            self._update_frame()
+        self.migrated = int(accumulators["migrated"])
+
     # ----- reductions
     def sum(self, value):
         if np.ndim(value):
@@ -97,10 +113,25 @@ class SlabDomain:
         return self.comm.allreduce(value, op=MPI.SUM)
 
     def max(self, value):
-        """Largest value over ranks (a float every step: the buffer form, no pickling)."""
+        """Largest value over ranks of a float or, elementwise, of a small array (every
+        step: the buffer form, no pickling). NaN is not ordered: callers that must see
+        a NaN on any rank pass it as +inf."""
+        if np.ndim(value):
+            value = np.ascontiguousarray(value, dtype=np.float64)
+            out = np.empty_like(value)
+            self.comm.Allreduce(value, out, op=MPI.MAX)
+            return out
         self._one[0] = value
         self.comm.Allreduce(self._one, self._one_out, op=MPI.MAX)
         return float(self._one_out[0])
+
+    def gather_objects(self, value):
+        """A list of every rank's `value` on the root (None elsewhere)."""
+        return self.comm.gather(value, root=0)
+
+    def broadcast(self, value):
+        """The root's `value` on every rank."""
+        return self.comm.bcast(value, root=0)
 
     def imbalance(self, n_owned):
         counts = self.comm.allgather(n_owned)
@@ -137,35 +168,37 @@ class SlabDomain:
         self._update_frame()
 
     # ----- migration
-    def migrate(self, state, extras, pair_tables):
+    def migrate(self, state, fields, pair_tables):
         """Send owned particles whose coordinate left the slab to their new owner,
-        with their per-particle extras (wall springs, forces) and every row of the
-        per-pair tables (id_a, id_b, values: contact springs, radiation pair factors)
-        they take part in. Returns the new state, extras and pair tables."""
+        with their declared per-particle fields and every row of the declared pair
+        tables ({name: (unordered id-pair keys, values)}: contact springs, radiation
+        pair factors) they take part in. Returns the new state, fields and tables."""
         state.drop_ghosts()
         dest = self.owner(state.x[:, self.axis])
         leaving = dest != self.rank
         self.migrated += int(leaving.sum())
         outgoing = [None] * self.size
+        ends = {name: split_pair_key(keys) for name, (keys, _) in pair_tables.items()}
         for q in np.unique(dest[leaving]):
             sel = dest == q
             ids = state.ids[sel]
-            tables = []
-            for id_a, id_b, values in pair_tables:
-                rows = np.isin(id_a, ids) | np.isin(id_b, ids)
-                tables.append((id_a[rows], id_b[rows], values[rows]))
-                self.bytes_sent += int(rows.sum()) * (16 + values[0:1].nbytes)
-            outgoing[q] = (state.fields(sel), {k: v[sel] for k, v in extras.items()}, tables)
-            self.bytes_sent += int(sel.sum()) * (17 * 8 + sum(v[sel][0].nbytes for v in extras.values()))
+            tables = {}
+            for name, (keys, values) in pair_tables.items():
+                lo, hi = ends[name]
+                rows = np.isin(lo, ids) | np.isin(hi, ids)
+                tables[name] = (keys[rows], values[rows])
+                self.bytes_sent += int(rows.sum()) * (8 + values[0:1].nbytes)
+            outgoing[q] = (state.fields(sel), {k: v[sel] for k, v in fields.items()}, tables)
+            self.bytes_sent += int(sel.sum()) * (17 * 8 + sum(v[sel][0].nbytes for v in fields.values()))
         incoming = self.comm.alltoall(outgoing)
         keep = ~leaving
-        parts = [(state.fields(keep), {k: v[keep] for k, v in extras.items()}, pair_tables)]
+        parts = [(state.fields(keep), {k: v[keep] for k, v in fields.items()}, pair_tables)]
         parts += [p for p in incoming if p is not None]
-        fields = {name: np.concatenate([p[0][name] for p in parts]) for name in ParticleState.FIELDS}
-        extras = {k: np.ascontiguousarray(np.concatenate([p[1][k] for p in parts])) for k in extras}
-        pair_tables = [tuple(np.concatenate([p[2][t][m] for p in parts]) for m in range(3))
-                       for t in range(len(pair_tables))]
-        return ParticleState.from_fields(fields), extras, pair_tables
+        particle = {name: np.concatenate([p[0][name] for p in parts]) for name in ParticleState.FIELDS}
+        fields = {k: np.ascontiguousarray(np.concatenate([p[1][k] for p in parts])) for k in fields}
+        pair_tables = {name: tuple(np.concatenate([p[2][name][m] for p in parts]) for m in range(2))
+                       for name in pair_tables}
+        return ParticleState.from_fields(particle), fields, pair_tables
 
     # ----- ghosts
     def exchange_ghosts(self, state):
@@ -219,7 +252,7 @@ class SlabDomain:
         only models that need it call this, so a scene without them sends nothing."""
         for dest, source, index, shift, send, first, recv, _, _ in self._send:
             out = np.ascontiguousarray(values[index])
-            into = np.empty(recv.shape[0])
+            into = np.empty((recv.shape[0],) + values.shape[1:])
             self.comm.Sendrecv(out, dest=dest, recvbuf=into, source=source)
             self.bytes_sent += out.nbytes
             values[first:first + len(into)] = into
@@ -236,9 +269,9 @@ class SlabDomain:
             if theirs is None or len(theirs[0]) == 0:
                 continue
             their_owned, my_owned, their_values = theirs
-            keys = their_owned.astype(np.int64) * (2 ** 31) + my_owned.astype(np.int64)
+            keys = pair_key(their_owned, my_owned)
             order = np.argsort(keys)
-            want = ids[ghosts].astype(np.int64) * (2 ** 31) + ids[owned].astype(np.int64)
+            want = pair_key(ids[ghosts], ids[owned])
             where = np.clip(np.searchsorted(keys[order], want), 0, len(keys) - 1)
             hit = keys[order][where] == want
             out[hit] = their_values[order][where[hit]]

@@ -14,7 +14,9 @@ import math
 import numpy as np
 
 from .box import image_shifts
+from .ids import split_pair_key, unordered_pair_key
 from .jit import inline, kernel
+from .models import Declared, Model
 
 
 @inline
@@ -77,13 +79,15 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
                 box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
                 stress, with_stress):
     """Adds pair forces and torques on owned particles (force, torque zeroed by the
-    caller); returns the number of touching pairs. Contacts that opened get their
+    caller); returns the number of touching pairs and the largest overlap as a
+    fraction of the smaller diameter of its pair (the health guard reads it). Contacts that opened get their
     history cleared. Partner j is taken at its image nbr_image[k] fixed at the last
     rebuild (positions are wrapped only then), displaced with the current
     Lees-Edwards offset. A pair with a ghost is computed on both ranks, each
     updating only its own particle and counting half of the pair in the sums."""
     n = nbr_start.shape[0] - 1
     contacts = 0.0
+    worst = 0.0
     shift = np.empty((27, 3))
     image_shifts(box, offset, shift)
     for i in range(n):
@@ -112,6 +116,9 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
             inv = 1.0 / r
             nx, ny, nz = dx * inv, dy * inv, dz * inv
             rj = radius[j]
+            smaller = 2.0 * min(ri, rj)
+            if rsum - r > worst * smaller:
+                worst = (rsum - r) / smaller
             mj = mass[j]
             fx, fy, fz, ftx, fty, ftz, _, _ = contact_force(
                 nx, ny, nz, rsum - r,
@@ -153,7 +160,7 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
         torque[i, 0] += txi
         torque[i, 1] += tyi
         torque[i, 2] += tzi
-    return contacts
+    return contacts, worst
 
 
 @kernel
@@ -161,8 +168,10 @@ def wall_forces(x, v, omega, radius, mass, n_owned, wall_hist, force, torque, he
                 k_n, zeta2, k_t, eta_t_ratio, mu, dt, wall_force, stress, with_stress):
     """Flat walls y = 0 (moving at -U along x) and y = H (+U), infinite mass, same law.
     wall_hist[i, w] is the spring of particle i on wall w; wall_force[w] receives the
-    force the particles exert on wall w. Returns the number of wall contacts."""
+    force the particles exert on wall w. Returns the number of wall contacts and the
+    largest overlap as a fraction of the diameter."""
     contacts = 0
+    worst = 0.0
     for i in range(n_owned):
         ri = radius[i]
         for w in range(2):
@@ -182,6 +191,8 @@ def wall_forces(x, v, omega, radius, mass, n_owned, wall_hist, force, torque, he
                     wall_hist[i, w, 2] = 0.0
                 continue
             contacts += 1
+            if delta > worst * 2.0 * ri:
+                worst = delta / (2.0 * ri)
             hist = wall_hist[i]
             fx, fy, fz, ftx, fty, ftz, _, _ = contact_force(
                 0.0, ny, 0.0, delta, v[i, 0] - uw, v[i, 1], v[i, 2],
@@ -200,7 +211,7 @@ def wall_forces(x, v, omega, radius, mass, n_owned, wall_hist, force, torque, he
                 stress[1, 0] += gap * ny * fx
                 stress[1, 1] += gap * ny * fy
                 stress[1, 2] += gap * ny * fz
-    return contacts
+    return contacts, worst
 
 
 @kernel
@@ -230,6 +241,8 @@ def collect_history(nbr_start, nbr_j, hist, ids):
 @kernel
 def _id_lookup(ids):
     """index_of[id - lowest] for compact id ranges (the usual case); empty otherwise."""
+    if ids.shape[0] == 0:          # a rank that owns no particles and sees no ghosts
+        return 0, np.empty(0, dtype=np.int64)
     lowest, highest = ids.min(), ids.max()
     if highest - lowest > 4 * ids.shape[0] + 16:
         return lowest, np.empty(0, dtype=np.int64)
@@ -245,7 +258,7 @@ def restore_history(id_a, id_b, u, ids, nbr_start, nbr_j, hist):
     u of (j, i) is -u of (i, j)). Returns how many pairs were not found."""
     n_rows = nbr_start.shape[0] - 1
     lowest, index_of = _id_lookup(ids)
-    dense = index_of.shape[0] > 0
+    dense = index_of.shape[0] > 0 or ids.shape[0] == 0
     order = np.empty(0, dtype=np.int64)
     sorted_ids = np.empty(0, dtype=np.int64)
     if not dense:
@@ -280,3 +293,87 @@ def restore_history(id_a, id_b, u, ids, nbr_start, nbr_j, hist):
         if not found:
             lost += 1
     return lost
+
+
+def _canonical_springs(id_a, id_b, u):
+    """Springs keyed by unordered id pair; u is that of the smaller id relative to the
+    larger (negation is exact, so nothing changes in the trajectory)."""
+    flip = id_a > id_b
+    u = u.copy()
+    u[flip] *= -1.0
+    return unordered_pair_key(id_a, id_b), u
+
+
+class ContactHistory(Model):
+    """Particle-particle contacts: the tangential springs, aligned with the neighbour
+    list and carried by id pair across rebuilds, migrations and restarts."""
+    name, phase = "contacts", "force"
+
+    def __init__(self, sim):
+        c, d = sim.scene.contact, sim.scene.derived
+        self.params = (d.k_n, 2.0 * d.damping_ratio, d.k_t, c.tangential_damping_ratio, c.friction)
+        self.hist = np.zeros((0, 3))
+        self.stress = np.zeros((3, 3))
+        self.n_contacts = 0.0
+        self.worst_overlap = 0.0
+        self.lost = 0            # springs whose pair was not found again at a rebuild (diagnostic)
+
+    def declare(self, sim):
+        nlist, ids = sim.nlist, sim.state.ids
+        if self.hist.shape[0]:
+            keys, u = _canonical_springs(*collect_history(nlist.start, nlist.partners, self.hist, ids))
+        else:
+            keys, u = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        return Declared(pairs={"springs": (keys, u)}, scalars={"lost": self.lost})
+
+    def restore(self, scalars, accumulators):
+        self.lost = int(scalars["lost"])
+
+    def adopt(self, sim, fields, pairs):
+        nlist = sim.nlist
+        if self.hist.shape[0] != len(nlist.partners):
+            self.hist = np.zeros((len(nlist.partners), 3))
+        else:
+            self.hist[:] = 0.0
+        keys, u = pairs["springs"]
+        lo, hi = split_pair_key(keys)
+        self.lost += restore_history(lo, hi, u, sim.state.ids, nlist.start, nlist.partners, self.hist)
+
+    def forces(self, sim, with_stress):
+        st, box, nl = sim.state, sim.box, sim.nlist
+        k_n, zeta2, k_t, eta_t_ratio, mu = self.params
+        if with_stress:
+            self.stress[:] = 0.0
+        self.n_contacts, self.worst_overlap = pair_forces(
+            st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, nl.start, nl.partners, nl.images,
+            self.hist, sim.force, sim.torque, box.lengths, sim.pair_offset, box.vshift,
+            k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt, self.stress, with_stress)
+
+
+class Walls(Model):
+    """Flat moving walls at y = 0 and y = H: a spring per particle and wall."""
+    name, phase = "walls", "force"
+
+    def __init__(self, sim):
+        c, d = sim.scene.contact, sim.scene.derived
+        self.params = (d.k_n, 2.0 * d.damping_ratio, d.k_t, c.tangential_damping_ratio, d.wall_friction)
+        self.hist = np.zeros((sim.state.n_owned, 2, 3))
+        self.force = np.zeros((2, 3))
+        self.n_contacts = 0
+        self.worst_overlap = 0.0
+
+    def declare(self, sim):
+        return Declared(fields={"springs": self.hist[:sim.state.n_owned]})
+
+    def adopt(self, sim, fields, pairs):
+        self.hist = np.ascontiguousarray(fields["springs"][:sim.state.n_owned])
+
+    def forces(self, sim, with_stress):
+        st, box = sim.state, sim.box
+        k_n, zeta2, k_t, eta_t_ratio, mu = self.params
+        if with_stress:
+            self.force[:] = 0.0
+        self.n_contacts, self.worst_overlap = wall_forces(
+            st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, self.hist, sim.force, sim.torque,
+            box.lengths[1], box.wall_velocity, k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt,
+            self.force if with_stress else np.zeros((2, 3)), sim.contacts.stress, with_stress)

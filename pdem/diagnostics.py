@@ -64,14 +64,15 @@ def sample(sim):
         0.5 * np.sum(st.inertia[:n, None] * omega ** 2),
     ])
     ke_fluct, ke_trans, ke_rot = domain.sum(local)
-    wall_hist = sim.wall_hist if sim.walls else np.zeros((1, 2, 3))
-    e_el = domain.sum(elastic_energy(st.x, st.radius, sim.nlist.start, sim.nlist.partners, sim.hist,
+    walls = sim.wall_model
+    wall_hist = walls.hist if walls is not None else np.zeros((1, 2, 3))
+    e_el = domain.sum(elastic_energy(st.x, st.radius, sim.nlist.start, sim.nlist.partners, sim.contacts.hist,
                                      box.lengths, sim.nlist.frame.periodic, box.offset, sim.k_n, sim.k_t,
                                      wall_hist, box.lengths[1], sim.walls, n))
     volume = box.volume
-    stress = domain.sum(sim.contact_stress) / volume
-    n_pp = domain.sum(float(sim.n_pair_contacts))
-    n_pw = domain.sum(float(sim.n_wall_contacts))
+    stress = domain.sum(sim.contacts.stress) / volume
+    n_pp = domain.sum(float(sim.contacts.n_contacts))
+    n_pw = domain.sum(float(walls.n_contacts if walls is not None else 0))
     n_total = domain.sum(float(n))
     row = {
         "step": sim.step_count,
@@ -94,11 +95,11 @@ def sample(sim):
         "decomposition_migrations": domain.sum(float(domain.migrated)),
         "decomposition_ghosts": domain.sum(float(domain.n_ghosts)),
     }
-    if sim.thermal is not None:
-        row.update(sim.thermal.sample(sim))
-    if sim.walls:
+    for model in sim.models:
+        row.update(model.sample(sim))
+    if walls is not None:
         row["n_wall_contacts"] = n_pw
-        row["wall_force"] = domain.sum(sim.wall_force)
+        row["wall_force"] = domain.sum(walls.force)
         area = box.lengths[0] * box.lengths[2]
         # shear stress on the top wall: x force the particles exert on it per area
         row["wall_shear_stress"] = float(row["wall_force"][1, 0] / area)

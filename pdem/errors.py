@@ -16,4 +16,18 @@ class InputFileError(Exception):
 
 
 class RunError(Exception):
-    """The run cannot go on (unstable integration); the message says what to change."""
+    """The run cannot go on (unstable integration); the message says what to change.
+    `collective`: raised alike on every rank (then only the root prints it and every
+    rank returns); otherwise the raising rank prints it and ends the whole job."""
+
+    def __init__(self, message, collective=False):
+        super().__init__(message)
+        self.collective = collective
+
+
+class OutputError(Exception):
+    """The output folder became unwritable or full; the last checkpoint is intact."""
+
+
+class CheckpointError(Exception):
+    """A checkpoint cannot be resumed from (format version, corrupt file, a physics override)."""

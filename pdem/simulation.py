@@ -1,7 +1,10 @@
 """The step loop: composes the enabled models and times every phase.
 
-Per step: kick + drift (+ wrap) -> neighbour rebuild when the skin is used up
-(spatial sort, history carried by id pairs) -> forces -> kick -> diagnostics/output.
+Per step: kick + drift -> one reduction (rebuild check, health guard, checkpoint and
+stop requests) -> neighbour rebuild when the skin is used up (wrap, migrate, sort,
+ghosts, list; every model adopts its declared state in the new layout) or a ghost
+update -> forces (each model's hook) -> kick -> each model's step hook (thermal,
+radiation inside it) -> diagnostics/output -> checkpoint when due.
 The decomposition plugs in at the rebuild (migrate, ghosts) and in the reductions.
 """
 import math
@@ -10,17 +13,22 @@ import time as _time
 import numpy as np
 
 from .box import Box, wrap_all
-from .contacts import collect_history, pair_forces, restore_history, wall_forces
+from . import faults
+from .contacts import ContactHistory, Walls
 from .diagnostics import sample
 from .errors import RunError
-from thermal.model import ThermalModel
+from .health import CHECKPOINT, STOP, Health
 from .integrator import kick, kick_drift
+from .models import Declared, Model, Timers
 from .neighbours import NeighbourList
 from .packing import lattice_positions, random_packing
 from .output import add_virtual_snapshot
 from .particles import ParticleState
+from radiation.model import RadiationModel
+from thermal.model import ThermalModel
 
-PHASES = ("neighbour", "force", "integrate", "communicate", "thermal", "diagnostics", "output")
+PHASES = ("neighbour", "force", "integrate", "communicate", "thermal", "radiation", "diagnostics", "output",
+          "checkpoint")
 
 
 def initial_state(scene, box):
@@ -50,110 +58,148 @@ def initial_state(scene, box):
 
 
 class Simulation:
-    """One rank's share of a run: owned particles (+ ghosts after rebuilds)."""
+    """One rank's share of a run: owned particles (+ ghosts after rebuilds), the enabled
+    models, and the clocks. `checkpoint` (pdem.checkpoint.Checkpoint): continue that run."""
 
-    def __init__(self, scene, domain, state=None):
+    def __init__(self, scene, domain, state=None, checkpoint=None):
         d = scene.derived
         self.scene, self.domain = scene, domain
         self.box = Box(d.box, scene.box.boundary, d.shear_rate, d.wall_velocity)
         if hasattr(domain, "attach"):
             domain.attach(self.box)
         self.walls = scene.box.boundary == "walls"
-        full = state if state is not None else initial_state(scene, self.box)
-        self.n_global = len(full)
-        self.state = domain.owned_part(full)
-        c = scene.contact
         self.k_n, self.k_t = d.k_n, d.k_t
-        self.zeta2 = 2.0 * d.damping_ratio
-        self.eta_t_ratio = c.tangential_damping_ratio
-        self.friction, self.wall_friction = c.friction, d.wall_friction
         self.dt = d.dt
         self.step_count, self.time = 0, 0.0
         self.nlist = NeighbourList(domain.frame, d.max_diameter, d.skin)
-        n = len(self.state)
-        self.force = np.zeros((n, 3))
-        self.torque = np.zeros((n, 3))
-        self.disp = np.zeros((n, 3))
-        self.hist = np.zeros((0, 3))
-        self.wall_hist = np.zeros((n, 2, 3)) if self.walls else np.zeros((0, 2, 3))
-        self.wall_force = np.zeros((2, 3))
-        self.contact_stress = np.zeros((3, 3))
-        self.n_pair_contacts = self.n_wall_contacts = 0
-        self.lost_history = 0
-        self.timers = dict.fromkeys(PHASES, 0.0)
+        self.timers = Timers(PHASES)
         self.balance_every = getattr(domain, "balance_interval", 0)
         self.initial_written = False
         self.rank_snapshots = None      # output.RankSnapshots for per-rank snapshot files
-        self.thermal = ThermalModel(scene, self.state.n_owned) if d.thermal is not None else None
-        if self.thermal is not None and scene.particles.arrangement == "file" and state is None:
-            start = scene.initial_state.temperatures_of(self.state.ids[:self.state.n_owned])
-            if start is not None:          # a T column: each particle's start temperature
-                self.thermal.T[:] = start[:, None]
-                self.thermal.T_surface[:self.state.n_owned] = start
+        self.checkpointer = None        # checkpoint.Checkpointer: interval, wall clock, signals
+        self.health = Health(scene)
+        self.fault = faults.from_environment()
         self.last_balance = 0
         self.offset_at_build = self.build_offset = self.time_since_build = 0.0
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
         self.stream_rate = d.shear_rate if scene.box.boundary != "periodic" else 0.0
-        self.rebuild()
-        self.rebuild()          # the second one compiles the history transfer too
-        self.compute_forces(with_stress=True)
+        if checkpoint is None:
+            full = state if state is not None else initial_state(scene, self.box)
+            self.n_global = len(full)
+            self.state = domain.owned_part(full)
+        else:
+            self.n_global = checkpoint.n_particles
+            self.state = checkpoint.particles(domain)
+        n = len(self.state)
+        self.force, self.torque, self.disp = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        # the models, in the order their hooks run
+        self.contacts = ContactHistory(self)
+        self.wall_model = Walls(self) if self.walls else None
+        self.thermal = ThermalModel(scene, n) if d.thermal is not None else None
+        self.radiation = RadiationModel(scene, self.thermal) if scene.radiation.model != "none" else None
+        self.models = [m for m in (self.contacts, self.wall_model, self.thermal, self.radiation) if m is not None]
+        self.contact_models = [m for m in (self.contacts, self.wall_model) if m is not None]
+        if checkpoint is None:
+            if self.thermal is not None and scene.particles.arrangement == "file" and state is None:
+                start = scene.initial_state.temperatures_of(self.state.ids[:self.state.n_owned])
+                if start is not None:          # a T column: each particle's start temperature
+                    self.thermal.T[:] = start[:, None]
+                    self.thermal.T_surface[:self.state.n_owned] = start
+            self.rebuild()
+            self.rebuild()          # the second one compiles the history transfer too
+            self.compute_forces(with_stress=True)
+        else:
+            self._resume(checkpoint)
         # compile (or load) the integrator now, not inside the timed loop: dt = 0 is a no-op
-        kick_drift(self.state.x, self.state.v, self.state.omega, self.force, self.torque, self.state.mass,
-                   self.state.inertia, self.state.n_owned, 0.0, self.disp, 0.0, 0.0)
-        kick(self.state.v, self.state.omega, self.force, self.torque, self.state.mass, self.state.inertia,
-             self.state.n_owned, 0.0)
+        st = self.state
+        kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0, self.disp, 0.0, 0.0,
+                   self.disp.view(np.int64), st.omega.view(np.int64))
+        kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0)
+
+    # --- declared state
+    def declarations(self):
+        """{name: Declared} of everything this rank's run state holds: the motion (forces,
+        clocks), the decomposition (slab faces) and every enabled model."""
+        n = self.state.n_owned
+        box = self.box
+        motion = Declared(
+            fields={"force": self.force[:n], "torque": self.torque[:n]},
+            scalars={"step": self.step_count, "time": self.time, "strain_offset": box.strain_offset,
+                     "time_since_build": self.time_since_build, "offset_at_build": self.offset_at_build,
+                     "build_offset": self.build_offset, "builds": self.nlist.builds,
+                     "last_balance": self.last_balance, "initial_written": int(self.initial_written)})
+        out = {"motion": motion, "decomposition": self.domain.declare()}
+        for model in self.models:
+            out[model.name] = model.declare(self)
+        return out
+
+    def _resume(self, checkpoint):
+        """The layout of the checkpoint's step on this rank: the scalars, then the
+        declared fields and tables through the second half of a rebuild."""
+        m = checkpoint.scalars("motion")
+        self.step_count, self.time = int(m["step"]), float(m["time"])
+        self.box.strain_offset = float(m["strain_offset"])
+        self.last_balance = int(m["last_balance"])
+        self.initial_written = bool(m["initial_written"])
+        self.domain.restore(checkpoint.scalars("decomposition"), checkpoint.accumulators("decomposition", self.domain))
+        self.nlist.set_frame(self.domain.frame)
+        for model in self.models:
+            model.restore(checkpoint.scalars(model.name), checkpoint.accumulators(model.name, self.domain))
+        fields, pairs = checkpoint.fields(), checkpoint.pairs(self.state, self.domain)
+        self.rebuild(carried=(self.state, fields, pairs))
+        # the checkpoint was written right after a rebuild: its clocks, not this one's
+        self.time_since_build = float(m["time_since_build"])
+        self.offset_at_build, self.build_offset = float(m["offset_at_build"]), float(m["build_offset"])
+        self.nlist.builds = int(m["builds"])
 
     # --- phases
-    def rebuild(self):
+    def rebuild(self, carried=None):
         """Wrap, (balance,) migrate, sort by cell, exchange ghosts, build the list and
-        put every contact spring back on its pair."""
-        st, box, domain = self.state, self.box, self.domain
-        n = st.n_owned
-        if self.hist.shape[0]:
-            saved = collect_history(self.nlist.start, self.nlist.partners, self.hist, st.ids)
-        else:
-            saved = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
-        wrap_all(st.x[:n], st.v[:n], box.lengths, box.periodic_y, box.offset, box.vshift)
+        let every model adopt its declared state in the new layout. `carried`: (state,
+        fields, pairs) already on their ranks (a restart) instead of this rank's."""
         t0 = _time.perf_counter()
-        if self.balance_every and self.step_count - self.last_balance >= self.balance_every:
-            self.last_balance = self.step_count
-            cost = (np.ones(n) if self.scene.decomposition.balance_weight == "count"
-                    else 1.0 + np.diff(self.nlist.start).astype(np.float64))
-            domain.balance(st, cost)
-            self.nlist.set_frame(domain.frame)
-        extras = {"force": self.force[:n], "torque": self.torque[:n], "disp": self.disp[:n]}
-        if self.walls:
-            extras["wall_hist"] = self.wall_hist[:n]
-        if self.thermal is not None:
-            extras.update({"thermal_" + k: v for k, v in self.thermal.carried(n).items()})
-        tables = [saved]
-        if self.thermal is not None:
-            tables += self.thermal.carried_pairs()
-        st, extras, tables = domain.migrate(st, extras, tables)
-        saved = tables[0]
-        if self.thermal is not None:
-            self.thermal.adopt_pairs(tables[1:])
+        domain = self.domain
+        if carried is None:
+            st, box = self.state, self.box
+            n = st.n_owned
+            declared = {model.name: model.declare(self) for model in self.models}
+            wrap_all(st.x[:n], st.v[:n], box.lengths, box.periodic_y, box.offset, box.vshift)
+            t0 = _time.perf_counter()
+            if self.balance_every and self.step_count - self.last_balance >= self.balance_every:
+                self.last_balance = self.step_count
+                cost = (np.ones(n) if self.scene.decomposition.balance_weight == "count"
+                        else 1.0 + np.diff(self.nlist.start).astype(np.float64))
+                domain.balance(st, cost)
+                self.nlist.set_frame(domain.frame)
+            fields = {("motion", "force"): self.force[:n], ("motion", "torque"): self.torque[:n]}
+            pairs = {}
+            for name, dcl in declared.items():
+                fields.update({(name, key): value for key, value in dcl.fields.items()})
+                pairs.update({(name, key): value for key, value in dcl.pairs.items()})
+            st, fields, pairs = domain.migrate(st, fields, pairs)
+        else:
+            st, fields, pairs = carried
         order = self.nlist.sort_order(st.x, st.n_owned)
         st.permute(order)
-        extras = {k: np.ascontiguousarray(v[order]) for k, v in extras.items()}
+        fields = {k: np.ascontiguousarray(v[order]) for k, v in fields.items()}
         domain.exchange_ghosts(st)
         self.timers["communicate"] += _time.perf_counter() - t0
         self.state = st
-        self.force, self.torque = extras["force"], extras["torque"]   # valid until the next force pass
-        self.disp = np.zeros_like(extras["disp"])
-        if self.walls:
-            self.wall_hist = extras["wall_hist"]
-        if self.thermal is not None:
-            self.thermal.adopt({k[8:]: v for k, v in extras.items() if k.startswith("thermal_")}, st, domain)
-        self.nlist.build(st.x, st.radius, st.n_owned, box.lengths, box.offset)
-        if self.hist.shape[0] != len(self.nlist.partners):
-            self.hist = np.zeros((len(self.nlist.partners), 3))
-        else:
-            self.hist[:] = 0.0
-        self.lost_history += restore_history(*saved, st.ids, self.nlist.start, self.nlist.partners, self.hist)
+        n = st.n_owned
+        self.force, self.torque = fields[("motion", "force")], fields[("motion", "torque")]   # until the next force pass
+        self.disp = np.zeros_like(self.force)
+        self.nlist.build(st.x, st.radius, n, self.box.lengths, self.box.offset)
+        for model in self.models:
+            own = {key: value for (name, key), value in fields.items() if name == model.name}
+            for key in model.ghost_fields:          # ghost copies from their owners
+                full = np.empty((len(st.radius),) + own[key].shape[1:])
+                full[:n] = own[key]
+                domain.update_ghost_values(full)
+                own[key] = full
+            model.adopt(self, own, {key: value for (name, key), value in pairs.items() if name == model.name})
         self.time_since_build = 0.0
-        self.offset_at_build = box.strain_offset
-        self.build_offset = box.offset
+        self.offset_at_build = self.box.strain_offset
+        self.build_offset = self.box.offset
 
     def rebuild_measure(self, worst_disp2):
         """Upper bound of how much closer any two particles got since the rebuild:
@@ -169,42 +215,37 @@ class Simulation:
         return self.build_offset + (self.box.strain_offset - self.offset_at_build)
 
     def compute_forces(self, with_stress):
-        st, box = self.state, self.box
         self.force[:] = 0.0
         self.torque[:] = 0.0
-        if with_stress:
-            self.contact_stress[:] = 0.0
-            self.wall_force[:] = 0.0
-        self.n_pair_contacts = pair_forces(
-            st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, self.nlist.start, self.nlist.partners, self.nlist.images,
-            self.hist, self.force, self.torque, box.lengths, self.pair_offset, box.vshift,
-            self.k_n, self.zeta2, self.k_t, self.eta_t_ratio, self.friction, self.dt,
-            self.contact_stress, with_stress)
-        if self.walls:
-            self.n_wall_contacts = wall_forces(
-                st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, self.wall_hist, self.force, self.torque,
-                box.lengths[1], box.wall_velocity, self.k_n, self.zeta2, self.k_t, self.eta_t_ratio,
-                self.wall_friction, self.dt, self.wall_force if with_stress else np.zeros((2, 3)),
-                self.contact_stress, with_stress)
+        for model in self.contact_models:
+            model.forces(self, with_stress)
 
     def step(self, with_stress=False):
         box, t = self.box, self.timers
         st = self.state
+        if self.fault is not None:
+            self.fault.before_step(self)
         t0 = _time.perf_counter()
         box.advance(self.dt)
         worst2 = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned,
-                            self.dt, self.disp, self.stream_rate, 0.5 * box.lengths[1])
+                            self.dt, self.disp, self.stream_rate, 0.5 * box.lengths[1],
+                            self.disp.view(np.int64), st.omega.view(np.int64))
         t1 = _time.perf_counter()
         self.time_since_build += self.dt
-        measure = self.domain.max(self.rebuild_measure(worst2))
+        requests = self.checkpointer.requests() if self.checkpointer is not None else (0.0, 0.0)
+        reduced = self.health.reduce(self, self.rebuild_measure(worst2), requests)
+        self.requested = reduced[CHECKPOINT] > 0.0, reduced[STOP] > 0.0
         t2 = _time.perf_counter()
+        if self.health.broken(reduced):
+            self.health.fail(self, reduced)
+        measure = reduced[0]
         comm_before = t["communicate"]
-        rebuilt = not measure <= self.nlist.skin  # NaN included
+        rebuilt = not measure <= self.nlist.skin
         if rebuilt:
-            if not math.isfinite(measure) or self.time_since_build == self.dt:
+            if self.time_since_build == self.dt:
                 raise RunError(f"unstable at step {self.step_count + 1}: particles moved more than half the "
                                f"neighbour skin in one step; lower integration.time_step (now {self.dt:.3g} s) "
-                               "or raise integration.steps_per_contact")
+                               "or raise integration.steps_per_contact", collective=True)
             self.rebuild()
             st = self.state
         else:
@@ -215,7 +256,7 @@ class Simulation:
         kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned, self.dt)
         t5 = _time.perf_counter()
         t["integrate"] += (t1 - t0) + (t5 - t4)
-        t["communicate"] += t2 - t1                       # the rebuild check's reduction
+        t["communicate"] += t2 - t1                       # the step's one reduction
         if rebuilt:
             t["neighbour"] += (t3 - t2) - (t["communicate"] - comm_before - (t2 - t1))
         else:
@@ -223,10 +264,10 @@ class Simulation:
         t["force"] += t4 - t3
         self.step_count += 1
         self.time += self.dt
-        if self.thermal is not None and self.step_count % self.thermal.interval == 0:
-            t6 = _time.perf_counter()
-            self.thermal.step(self)
-            t["thermal"] += _time.perf_counter() - t6
+        for model in self.models:
+            if type(model).after_step is not Model.after_step:
+                with t.phase(model.phase):
+                    model.after_step(self)
 
     def wrapped_owned(self):
         """ids, x, v, omega, radius of the owned particles with x wrapped into the box
@@ -240,8 +281,8 @@ class Simulation:
     def snapshot_fields(self):
         ids, x, v, omega, radius = self.wrapped_owned()
         fields = {"id": ids, "x": x, "v": v, "omega": omega, "radius": radius}
-        if self.thermal is not None:
-            fields.update(self.thermal.snapshot_fields(self.state))
+        for model in self.models:
+            fields.update(model.snapshot_fields(self))
         return fields
 
     # --- driving
@@ -253,7 +294,9 @@ class Simulation:
 
     def run(self, steps, writer=None, progress=None, record=None):
         """Advance `steps` steps. With `record` (default: when a writer is given) every
-        rank samples the series and snapshots; the root's `writer` stores them."""
+        rank samples the series and snapshots; the root's `writer` stores them. With a
+        checkpointer, checkpoints are written when due; a stop request (a signal)
+        writes one and raises checkpoint.Stopped."""
         record = writer is not None if record is None else record
         out = self.scene.output
         series_every, snap_every = out.series_interval, out.snapshot_interval
@@ -267,6 +310,9 @@ class Simulation:
             if record and sample_now:
                 snap = upcoming == last or (snap_every and upcoming % snap_every == 0)
                 self._write(writer, snapshot=snap)
+            if self.checkpointer is not None and upcoming != last:
+                with self.timers.phase("checkpoint"):
+                    self.checkpointer.after_step(self, writer)
             if progress is not None:
                 progress(self.step_count - first)
 
@@ -292,4 +338,3 @@ class Simulation:
                 if writer is not None:
                     add_virtual_snapshot(writer, self.step_count, self.time, counts[0], writer.path, fields)
         self.timers["output"] += _time.perf_counter() - t0
-

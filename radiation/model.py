@@ -20,6 +20,8 @@ from pdem.box import image_shifts, minimum_image
 from pdem.jit import kernel
 from pdem.neighbours import NeighbourList
 from pdem.errors import RunError
+from pdem.ids import split_pair_key, unordered_pair_key
+from pdem.models import Declared, Model
 from thermal.kernels import branch_share_in_region
 
 from .pair_system import gather_pairs, pair_weight_sums, solve_pair_system
@@ -88,8 +90,14 @@ def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo,
         flux[2] += w * heat * dz
 
 
-class RadiationModel:
-    def __init__(self, scene):
+class RadiationModel(Model):
+    """A heat source of the thermal model (which it requires and attaches to), with its
+    own declared state: pair factors by id pair, the wall factors per particle, and
+    the counters that set when factors and rates are due."""
+    name = phase = "radiation"
+
+    def __init__(self, scene, thermal):
+        thermal.attach(self)
         r, d = scene.radiation, scene.derived
         self.eps = r.emissivity
         points = equal_area_points(r.surface_points)
@@ -163,10 +171,9 @@ class RadiationModel:
         keys = self._keys(st.ids, self.pairs[0], self.pairs[1])
         order = np.argsort(keys)
         self.stored = (keys[order], self.pairs[2][order])          # by id pair, to outlive rebuilds
-        # a box under two cutoffs (one id pair, several images) or ids beyond the 32 bits a
-        # key holds: recompute at every rebuild instead; decided alike on every rank, since
-        # a fresh computation exchanges values between ranks
-        unusable = bool(np.any(np.diff(self.stored[0]) == 0)) or (len(st.ids) > 0 and int(st.ids.max()) >= 2 ** 32)
+        # a box under two cutoffs (one id pair, several images): recompute at every rebuild
+        # instead; decided alike on every rank, since a fresh computation exchanges values
+        unusable = bool(np.any(np.diff(self.stored[0]) == 0))
         if domain.max(float(unusable)) > 0.0:
             self.stored = None
 
@@ -179,29 +186,15 @@ class RadiationModel:
         st, box = sim.state, sim.box
         stored_keys, stored_af = self.stored
         order = np.argsort(st.ids, kind="stable")
-        rows, cols, codes, af = _remap_pairs(stored_keys >> 32, stored_keys & (2 ** 32 - 1), stored_af,
+        rows, cols, codes, af = _remap_pairs(*split_pair_key(stored_keys), stored_af,
                                              st.ids[order], order, st.n_owned, st.x, st.radius,
                                              self.list_args[1], box.lengths,
                                              sim.domain.frame.periodic, sim.pair_offset)
         self._keep_pairs(sim, rows, cols, af, codes)
 
-    def carried_pairs(self):
-        """The stored pair factors as (id_lo, id_hi, AF): they migrate with particles."""
-        if self.stored is None:
-            return []
-        keys, af = self.stored
-        return [(keys >> 32, keys & (2 ** 32 - 1), af)]
-
-    def adopt_pairs(self, tables):
-        if tables:
-            lo, hi, af = tables[0]
-            keys, first = np.unique(lo * (2 ** 32) + hi, return_index=True)   # a pair a rank got twice
-            self.stored = (keys, af[first])
-
     @staticmethod
     def _keys(ids, rows, cols):
-        a, b = ids[rows].astype(np.int64), ids[cols].astype(np.int64)
-        return np.minimum(a, b) * (2 ** 32) + np.maximum(a, b)
+        return unordered_pair_key(ids[rows], ids[cols])
 
     def _keep_pairs(self, sim, rows, cols, af, codes):
         st, box, domain = sim.state, sim.box, sim.domain
@@ -259,7 +252,7 @@ class RadiationModel:
                 self.iterations = bounce
                 return J
         raise RunError(f"the reflection iteration did not fall below radiation.reflection_tolerance = {self.i_break:g} "
-                       f"in {MAX_BOUNCES} bounces; raise it or set radiation.reflection = 'exact'")
+                       f"in {MAX_BOUNCES} bounces; raise it or set radiation.reflection = 'exact'", collective=True)
 
     def _from_walls(self, n):
         """sum over the walls of A_i F_i,wall J_wall (zero without radiating walls)."""
@@ -275,7 +268,7 @@ class RadiationModel:
         due = self.updates % self.update_interval == 0
         if due or rebuilt:
             fresh = due and (self.updates // self.update_interval) % self.view_factor_interval == 0
-            if self.pairs is None or fresh or (rebuilt and self.stored is None):
+            if fresh or self.stored is None:
                 self._pair_factors(sim)
             elif rebuilt:
                 self._carried_pair_factors(sim)
@@ -347,10 +340,28 @@ class RadiationModel:
             self.wall_heat = self.wall_heat_explicit + float(np.sum(from_walls))
         return increment
 
-    def carried(self, n_owned):
-        """Per-particle arrays that migrate with their particles."""
-        return {"wall_af": self.wall_af[:n_owned]} if self.walls and self.wall_af is not None else {}
+    # ----- declared state
+    def declare(self, sim):
+        fields = {}
+        if self.walls and self.wall_af is not None:
+            fields["wall_af"] = self.wall_af[:sim.state.n_owned]
+        pairs = {"pair_factors": self.stored} if self.stored is not None else {}
+        return Declared(fields=fields, pairs=pairs,
+                        scalars={"updates": self.updates, "builds_seen": self.builds_seen, "escaping": self.escaping},
+                        accumulators={"flux": self.flux, "flux_implicit": self.flux_implicit,
+                                      "wall_heat": self.wall_heat, "wall_heat_explicit": self.wall_heat_explicit})
 
-    def adopt(self, carried):
-        if "wall_af" in carried:
-            self.wall_af = np.ascontiguousarray(carried["wall_af"])
+    def restore(self, scalars, accumulators):
+        self.updates, self.builds_seen = int(scalars["updates"]), int(scalars["builds_seen"])
+        self.escaping = float(scalars["escaping"])
+        a = accumulators
+        self.flux, self.flux_implicit = np.array(a["flux"], dtype=np.float64), np.array(a["flux_implicit"], dtype=np.float64)
+        self.wall_heat, self.wall_heat_explicit = float(a["wall_heat"]), float(a["wall_heat_explicit"])
+
+    def adopt(self, sim, fields, pairs):
+        if "wall_af" in fields:
+            self.wall_af = np.ascontiguousarray(fields["wall_af"][:sim.state.n_owned])
+        if "pair_factors" in pairs:
+            keys, af = pairs["pair_factors"]
+            keys, first = np.unique(keys, return_index=True)      # a pair a rank got twice
+            self.stored = (keys, af[first])

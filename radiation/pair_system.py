@@ -73,4 +73,4 @@ def solve_pair_system(domain, pairs, diag, rhs, n_total, x0, tolerance, what, ma
         rz, rz_old = domain.sum(float(r @ z)), rz
         work[:n] = z + (rz / rz_old) * work[:n]
     raise RunError(f"{what} did not converge to {tolerance:g} in {max_iterations} iterations; "
-                   "raise radiation.radiosity_tolerance")
+                   "raise radiation.radiosity_tolerance", collective=True)     # reduced residuals: alike on every rank

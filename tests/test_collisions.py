@@ -24,7 +24,7 @@ def test_head_on_restitution_and_duration(e):
     sim = simulation(_pair_tables(e), x=[[0.0044, 0.005, 0.005], [0.0056, 0.005, 0.005]],
                      v=[[0.1, 0, 0], [-0.1, 0, 0]], radius=[R, R])
     d = sim.scene.derived
-    eta = sim.zeta2 * np.sqrt(sim.k_n * sim.state.mass[0] / 2)
+    eta = (2.0 * sim.scene.derived.damping_ratio) * np.sqrt(sim.k_n * sim.state.mass[0] / 2)
     times, overlap, force = [], [], []
     for _ in range(int((0.0002 / 0.2 + 2 * d.t_contact) / d.dt)):
         sim.step()
@@ -58,7 +58,7 @@ def _wall_impact(vt, vn, mu, e, kt_ratio, eta_ratio):
               "contact": {"stiffness": 1000.0, "restitution": e, "friction": mu,
                           "tangential_stiffness_ratio": kt_ratio, "tangential_damping_ratio": eta_ratio}}
     sim = simulation(tables, x=[[0.005, R + 1e-5, 0.005]], v=[[vt, -vn, 0.0]], radius=[R])
-    while sim.state.v[0, 1] < 0 or sim.n_wall_contacts:
+    while sim.state.v[0, 1] < 0 or sim.wall_model.n_contacts:
         sim.step()
     return sim.state.v[0].copy(), sim.state.omega[0].copy()
 

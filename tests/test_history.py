@@ -26,10 +26,10 @@ def test_forced_rebuilds_change_nothing():
         plain.step()
         forced.rebuild()
         forced.step()
-    assert forced.lost_history == 0
+    assert forced.contacts.lost == 0
     assert forced.nlist.builds > plain.nlist.builds + 50
-    sliding_springs = np.abs(forced.hist).sum()
-    assert sliding_springs > 0 and forced.n_pair_contacts > 100
+    sliding_springs = np.abs(forced.contacts.hist).sum()
+    assert sliding_springs > 0 and forced.contacts.n_contacts > 100
     for a, b in zip(_by_id(plain), _by_id(forced)):
         scale = np.abs(a).max()
         assert np.allclose(a, b, rtol=0, atol=1e-9 * scale)
@@ -41,7 +41,7 @@ def test_losing_the_history_would_show():
     plain.run(300)
     wiped.run(300)
     wiped.rebuild()
-    wiped.hist[:] = 0.0
+    wiped.contacts.hist[:] = 0.0
     for _ in range(60):
         plain.step()
         wiped.step()

@@ -95,7 +95,7 @@ def test_lumped_cools_as_exp_minus_three_bi_fo():
     assert abs(theta - np.exp(-3 * bi_r * fo)) < 1e-8
     radial = _one_sphere("radial", bi_r, shells=8)
     radial.run(5000)
-    theta_r = (radial.thermal.snapshot_fields(radial.state)["T_vol"][0] - 300.0) / 500.0
+    theta_r = (radial.thermal.snapshot_fields(radial)["T_vol"][0] - 300.0) / 500.0
     assert abs(theta_r - theta) < 1e-7       # at small Bi the shells stay uniform
 
 

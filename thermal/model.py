@@ -8,13 +8,19 @@ import numpy as np
 
 from pdem.box import image_shifts
 from pdem.errors import RunError
+from pdem.models import Declared, Model
 
 from .kernels import (advance_shells, contact_heat, hold_regions, largest_ratio, shell_energy, volume_mean,
                       wall_heat)
 from .setup import nusselt
 
 
-class ThermalModel:
+class ThermalModel(Model):
+    """Shell temperatures of every particle; a heat source such as radiation attaches
+    itself (`attach`) and is asked for its rates at each thermal step."""
+    name = phase = "thermal"
+    ghost_fields = ("T_surface",)
+
     def __init__(self, scene, n_owned):
         th = scene.derived.thermal
         self.th = th
@@ -22,10 +28,7 @@ class ThermalModel:
         self.shells = th.shells
         self.lam, self.cp = th.conductivity, th.heat_capacity
         self.interval, self.dt = th.interval, th.dt
-        self.radiation = None
-        if scene.radiation.model != "none":
-            from radiation.model import RadiationModel
-            self.radiation = RadiationModel(scene)
+        self.radiation = None        # the stiff heat source (radiation.model.RadiationModel), if enabled
         self.walls = scene.box.boundary == "walls"
         self.height = scene.derived.box[1]
         self.T = np.full((n_owned, self.shells), th.initial)
@@ -38,33 +41,37 @@ class ThermalModel:
         self._cache = {}
         self.q_trans_local = 0.0
         self.energy0 = None
-        b = scene.output.profile_bins
-        self.bins = b
+        self.bins = scene.output.profile_bins
 
-    # ----- layout changes (rebuild: migration, sorting, ghosts)
-    def carried(self, n_owned):
-        carried = {"T": self.T[:n_owned], "T_surface": self.T_surface[:n_owned]}
-        if self.radiation is not None:
-            carried.update({"radiation_" + k: v for k, v in self.radiation.carried(n_owned).items()})
-        return carried
+    def attach(self, source):
+        self.radiation = source
 
-    def carried_pairs(self):
-        """Per-pair tables (id_a, id_b, values) that travel with migrating particles."""
-        return self.radiation.carried_pairs() if self.radiation is not None else []
+    # ----- declared state
+    def declare(self, sim):
+        n = sim.state.n_owned
+        energy0 = math.nan if self.energy0 is None else self.energy0
+        return Declared(fields={"T": self.T[:n], "T_surface": self.T_surface[:n]},
+                        scalars={"steps": self.steps},
+                        accumulators={"transferred": self.transferred, "boundary": self.boundary,
+                                      "energy0": energy0, "flux_cond": self.flux_cond,
+                                      "q_trans": self.q_trans_local})
 
-    def adopt_pairs(self, tables):
-        if self.radiation is not None:
-            self.radiation.adopt_pairs(tables)
+    def restore(self, scalars, accumulators):
+        self.steps = int(scalars["steps"])
+        a = accumulators
+        self.transferred, self.boundary = float(a["transferred"]), float(a["boundary"])
+        self.energy0 = None if math.isnan(a["energy0"]) else float(a["energy0"])
+        self.flux_cond = np.array(a["flux_cond"], dtype=np.float64)
+        self.q_trans_local = float(a["q_trans"])
 
-    def adopt(self, carried, state, domain):
+    def adopt(self, sim, fields, pairs):
         self._cache = {}                       # per-particle constants follow the new layout
-        self.T = np.ascontiguousarray(carried["T"])
-        if self.radiation is not None:
-            self.radiation.adopt({k[10:]: v for k, v in carried.items() if k.startswith("radiation_")})
-        surface = np.empty(len(state.radius))
-        surface[:state.n_owned] = carried["T_surface"]
-        self.T_surface = surface
-        domain.update_ghost_values(self.T_surface)
+        self.T = np.ascontiguousarray(fields["T"])
+        self.T_surface = np.ascontiguousarray(fields["T_surface"])     # owned and ghosts
+
+    def after_step(self, sim):
+        if sim.step_count % self.interval == 0:
+            self.step(sim)
 
     # ----- helpers
     def region_b(self, x, n):
@@ -90,7 +97,12 @@ class ThermalModel:
             if "alpha" not in self._cache:
                 self._cache["alpha"] = np.full(n, self.th.alpha)
             return self._cache["alpha"]
-        # local volume fraction from y bins: Gunn depends on it; Ranz-Marshall does not
+        if self.th.nusselt == "ranz_marshall":       # a single sphere: no dependence on the bed
+            if "alpha" not in self._cache:
+                nu = nusselt("ranz_marshall", self.th.reynolds, self.th.prandtl, 1.0)
+                self._cache["alpha"] = nu * self.th.fluid_conductivity / (2.0 * state.radius[:n])
+            return self._cache["alpha"]
+        # Gunn: the local volume fraction from y bins
         index = np.clip((np.mod(state.x[:n, 1], self.height) / self.height * self.bins).astype(np.int64), 0, self.bins - 1)
         eps = 1.0 - volume_fraction_of_bins[index]
         nu = np.array([nusselt(self.th.nusselt, self.th.reynolds, self.th.prandtl, e) for e in eps])
@@ -110,7 +122,8 @@ class ThermalModel:
         if self.energy0 is None:
             self.energy0 = self.energy(st)
         if self.radiation is not None:
-            domain.update_ghosts(st, deep=True)      # the radiation halo moves only now
+            with sim.timers.phase("radiation"):
+                domain.update_ghosts(st, deep=True)      # the radiation halo moves only now
         domain.update_ghost_values(self.T_surface)
         b_lo, b_hi = (self.th.region, self.height - self.th.region) if not self.walls else (-1.0, 2 * self.height)
         shifts = np.empty((27, 3))
@@ -125,8 +138,9 @@ class ThermalModel:
             from_walls = wall_heat(st.x, st.radius, n, self.height, self.lam, self.th.bottom, self.th.top,
                                    self.T_surface, q, conductance)
         if self.radiation is not None:
-            self.radiation.heat(sim, self, self.T_surface, q, b_lo, b_hi)
-        self._check_coupling(st, n, conductance)
+            with sim.timers.phase("radiation"):
+                self.radiation.heat(sim, self, self.T_surface, q, b_lo, b_hi)
+        self._check_coupling(st, n, conductance, domain)
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
         self.transfer = np.zeros(n)
@@ -137,7 +151,8 @@ class ThermalModel:
             response = np.empty(n)
             advance_shells(self.T.copy(), n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
                            self.transfer, response)
-            q += self.radiation.implicit_heat(sim, self, surface, response, b_lo, b_hi)
+            with sim.timers.phase("radiation"):
+                q += self.radiation.implicit_heat(sim, self, surface, response, b_lo, b_hi)
         advance_shells(self.T, n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
                        self.transfer, np.empty(0))
         added = 0.0
@@ -151,26 +166,30 @@ class ThermalModel:
             from_walls += self.radiation.wall_heat           # radiating walls (explicit + implicit part)
         self.boundary += self.dt * from_walls + added
         self.steps += 1
+        if n and not np.all(np.isfinite(surface)):
+            sim.health.flag_temperature()       # reduced with the next step's check: no extra message
 
-    def _check_coupling(self, st, n, conductance):
+    def _check_coupling(self, st, n, conductance, domain):
         """Explicit contact exchange stays monotone (no overshoot) while
-        dt * sum(G) <= heat capacity of the surface shell; beyond that, refuse."""
-        if n == 0:
-            return
-        if self.shells > 1:
+        dt * sum(G) <= heat capacity of the surface shell; beyond that, refuse, on every
+        rank alike (the limits are reduced, so no rank waits for one that stopped)."""
+        thin = 0.0
+        if self.shells > 1 and n:
             # the surface node has no capacity: T_s = T_last + Q / (A g), g = 2 lambda n / R; an
             # exchange conductance above A g would make it overshoot whatever the step
             if "surface_conductance" not in self._cache:
                 self._cache["surface_conductance"] = (4.0 * math.pi * st.radius[:n] ** 2
                                                       * 2.0 * self.lam * self.shells / st.radius[:n])
-            ratio = largest_ratio(conductance, self._cache["surface_conductance"])
-            if ratio > 1.0:
-                raise RunError(f"the surface shell is too thin for the heat exchanged through it ({ratio:.2f}x "
-                               f"its conductance): lower thermal.shells (now {self.shells}) or use thermal.model = 'lumped'")
-        worst = self.dt * largest_ratio(conductance, self.surface_capacity(st, n))
+            thin = largest_ratio(conductance, self._cache["surface_conductance"])
+        worst = self.dt * largest_ratio(conductance, self.surface_capacity(st, n)) if n else 0.0
+        thin, worst = domain.max(np.array([thin, worst]))
+        if thin > 1.0:
+            raise RunError(f"the surface shell is too thin for the heat exchanged through it ({thin:.2f}x "
+                           f"its conductance): lower thermal.shells (now {self.shells}) or use thermal.model = 'lumped'",
+                           collective=True)
         if worst > 1.0:
             raise RunError(f"the thermal step {self.dt:.3g} s is above the contact coupling limit "
-                           f"({worst:.2f}x); lower thermal.coupling_interval (now {self.interval})")
+                           f"({worst:.2f}x); lower thermal.coupling_interval (now {self.interval})", collective=True)
 
     # ----- diagnostics
     def energy(self, st):
@@ -178,6 +197,7 @@ class ThermalModel:
         return shell_energy(self.T, n, st.radius, self.rho_c(st, n))
 
     def sample(self, sim):
+        """The thermal series (5.43-5.47); radiation adds its own columns."""
         st, domain, box = sim.state, sim.domain, sim.box
         n = st.n_owned
         rho_c = self.rho_c(st, n)
@@ -220,8 +240,8 @@ class ThermalModel:
             row["radiation_escaping"] = self.radiation.escaping
         return row
 
-    def snapshot_fields(self, st):
-        n = st.n_owned
+    def snapshot_fields(self, sim):
+        n = sim.state.n_owned
         return {"T": self.T[:n], "T_surface": self.T_surface[:n], "T_vol": volume_mean(self.T, n)}
 
     def shell_radii(self):

@@ -87,7 +87,7 @@ def cooling_accuracy(model, shells):
     worst_shell = worst_mean = 0.0
     for t in (2, 5, 8, 10):
         sim.run(int(round(t / sim.dt)) - sim.step_count)
-        fields = sim.thermal.snapshot_fields(sim.state)
+        fields = sim.thermal.snapshot_fields(sim)
         exact, exact_mean = sphere_theta(sim.thermal.shell_radii(), a * t / R ** 2, bi)
         worst_shell = max(worst_shell, float(np.max(np.abs((fields["T"][0] - 300) / 500 - exact))))
         worst_mean = max(worst_mean, abs((fields["T_vol"][0] - 300) / 500 - exact_mean))

@@ -83,7 +83,7 @@ def run_pdem(scene, warmup, steps):
         "other_seconds": round(wall - sum(sim.timers.values()), 4),
         "setup_and_compile_seconds": round(compile_s, 3),
         "neighbour_builds": sim.nlist.builds - builds0,
-        "contacts_per_particle": 2 * sim.n_pair_contacts / n,
+        "contacts_per_particle": 2 * sim.contacts.n_contacts / n,
     }
 
 
