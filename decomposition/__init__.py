@@ -26,6 +26,14 @@ def world():
     return comm, comm.Get_size(), comm.Get_rank()
 
 
+def abort_job(code):
+    """End every rank of the job now (a failure seen by one rank only)."""
+    comm, size, _ = world()
+    if size > 1:
+        comm.Abort(code)
+    raise SystemExit(code)
+
+
 def max_ranks(length, halo):
     """Slabs must be at least a halo thick."""
     return max(1, int(math.floor(length / halo * (1 + 1e-12))))

@@ -28,6 +28,9 @@ class SerialDomain:
     def restore(self, scalars, accumulators):
         pass
 
+    def owns(self, x):
+        return np.ones(len(x), dtype=bool)
+
     def owned_part(self, state):
         return state
 

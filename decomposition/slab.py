@@ -83,6 +83,10 @@ class SlabDomain:
     def owner(self, coordinate):
         return np.clip(np.searchsorted(self.bounds[1:-1], coordinate, side="right"), 0, self.size - 1)
 
+    def owns(self, x):
+        """Which of these positions (wrapped into the box) this rank owns."""
+        return self.owner(x[:, self.axis]) == self.rank
+
     def owned_part(self, state):
         """This rank's share of a full state that every rank built identically."""
         mine = self.owner(state.x[:, self.axis]) == self.rank

@@ -61,8 +61,29 @@ class _Progress:
             self.bar.close()
 
 
+def _resume_scene(args, extra):
+    """The checkpoint and its scene, with the overrides that may change on resume."""
+    from .checkpoint import Checkpoint, check_resume_scene
+    from .scene import load_scene
+    if getattr(args, "scene", None):
+        raise SceneError("SCENE", args.scene, "--resume takes the scene from the checkpoint; give one or the other")
+    checkpoint = Checkpoint(args.resume)
+    original = load_scene(text=checkpoint.scene_text, source_dir=checkpoint.scene_dir)
+    if args.out is None and os.path.abspath(original.output.file) != checkpoint.results_file:
+        extra.append(f"output.file={json.dumps(checkpoint.results_file)}")     # the run's own file, from anywhere
+    scene = load_scene(text=checkpoint.scene_text, overrides=list(args.set or []) + extra,
+                       source_dir=checkpoint.scene_dir)
+    check_resume_scene(original, scene)
+    if scene.integration.steps < checkpoint.step:
+        raise SceneError("integration.steps", scene.integration.steps,
+                         f"is the whole length of the run; the checkpoint is at step {checkpoint.step} already")
+    return checkpoint, scene
+
+
 def cmd_run(args):
     from decomposition import make_domain
+    from .checkpoint import Checkpointer
+    from .errors import CheckpointError
     from .output import RankSnapshots, ResultsWriter
     from .simulation import Simulation
     extra = []
@@ -70,28 +91,42 @@ def cmd_run(args):
         extra.append(f"integration.steps={args.steps}")
     if args.out is not None:
         extra.append(f"output.file={json.dumps(args.out)}")
-    scene = _load(args, extra)
+    checkpoint = None
+    if args.resume:
+        checkpoint, scene = _resume_scene(args, extra)
+    else:
+        scene = _load(args, extra)
     _check_output_path(scene)
     domain = make_domain(scene)
+    per_rank = scene.decomposition.snapshots == "per_rank"
+    if checkpoint is not None and per_rank and domain.size != checkpoint.n_ranks:
+        raise CheckpointError(f"{checkpoint.path}: per_rank snapshots resume on the rank count that wrote them "
+                              f"({checkpoint.n_ranks}); or --set decomposition.snapshots=gathered")
     d = scene.derived
     steps = scene.integration.steps
+    start = checkpoint.step if checkpoint is not None else 0
     if domain.is_root:
+        resumed = f", resumed at step {start} from {checkpoint.path}" if checkpoint is not None else ""
         print(f"pdem {__version__}: {d.n_particles} particles on {domain.size} rank(s), {scene.box.boundary} box "
-              f"{' x '.join(f'{v:.4g}' for v in d.box)} m, dt = {d.dt:.4g} s, {steps} steps", flush=True)
+              f"{' x '.join(f'{v:.4g}' for v in d.box)} m, dt = {d.dt:.4g} s, {steps} steps{resumed}", flush=True)
     t_setup = time.perf_counter()
-    sim = Simulation(scene, domain)
-    writer = ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size) if domain.is_root else None
+    sim = Simulation(scene, domain, checkpoint=checkpoint)
+    writer = (ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size, resume=checkpoint)
+              if domain.is_root else None)
     if writer is not None and sim.thermal is not None:
         writer.add_group("thermal", {"shell_radii": sim.thermal.shell_radii()})
         writer.xdmf_scalars = ("T_surface", "T_vol")
-    if scene.decomposition.snapshots == "per_rank":
-        sim.rank_snapshots = RankSnapshots(scene.output.file, domain.rank)
-    sim.write_initial(writer)
-    progress = _Progress(steps) if (domain.is_root and steps >= 1000) else None
+    if per_rank:
+        sim.rank_snapshots = RankSnapshots(scene.output.file, domain.rank, resume_step=start if checkpoint else None)
+    sim.checkpointer = Checkpointer(scene, domain)
+    sim.checkpointer.install_signal_handlers()
+    if checkpoint is None:
+        sim.write_initial(writer)
+    progress = _Progress(steps - start) if (domain.is_root and steps - start >= 1000) else None
     t_run = time.perf_counter()
     ok = False
     try:
-        sim.run(steps, writer, progress, record=True)
+        sim.run(steps - start, writer, progress, record=True)
         ok = True
     finally:
         if progress:
@@ -105,8 +140,9 @@ def cmd_run(args):
     wall = time.perf_counter() - t_run
     last = sim.sample()
     if domain.is_root:
-        rate = d.n_particles * steps / max(wall, 1e-9)
-        print(f"done: {steps} steps in {wall:.2f} s ({rate:.3g} particle-steps/s; setup and compilation {t_run - t_setup:.2f} s), "
+        done = steps - start
+        rate = d.n_particles * done / max(wall, 1e-9)
+        print(f"done: {done} steps in {wall:.2f} s ({rate:.3g} particle-steps/s; setup and compilation {t_run - t_setup:.2f} s), "
               f"{sim.nlist.builds} neighbour builds")
         print(f"  strain {last['strain']:.4g}, contacts {int(last['n_contacts'])}, coordination "
               f"{last['coordination']:.3f}, pressure {last['pressure']:.4g} Pa, "
@@ -157,6 +193,8 @@ def build_parser():
     run.add_argument("scene", nargs="?", help="scene file (TOML)")
     run.add_argument("--steps", type=int, help="number of steps (integration.steps)")
     run.add_argument("--out", help="results file (output.file)")
+    run.add_argument("--resume", metavar="CHECKPOINT",
+                     help="continue the run of a checkpoint (<results>.ckpt-<step>.h5); --steps is the total length")
     run.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help=set_help)
     run.set_defaults(func=cmd_run)
     val = sub.add_parser("validate", help="check a scene file")
@@ -176,32 +214,54 @@ def _rank():
     return world()[2]
 
 
+EXIT_RUN_ERROR = 1        # the run stopped: RunError, the health guard (partial results kept)
+EXIT_OUTPUT_ERROR = 74    # EX_IOERR: the output folder became unwritable or full
+
+
+def _stop(message, collective, code):
+    """One line, printed once: by the root when every rank stopped alike, else by the
+    failing rank, which then ends the whole job (nothing waits in a collective)."""
+    from decomposition import abort_job, world
+    _, size, rank = world()
+    if collective:
+        if rank == 0:
+            print(f"pdem: {message}", file=sys.stderr, flush=True)
+        return code
+    where = f" (rank {rank})" if size > 1 else ""
+    print(f"pdem: {message}{where}", file=sys.stderr, flush=True)
+    if size > 1:
+        abort_job(code)
+    return code
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     from decomposition import UnsupportedRankCount
+    from .checkpoint import EXIT_STOPPED, Stopped
+    from .errors import CheckpointError, OutputError
     try:
         return args.func(args)
-    except SceneError as err:
-        if _rank() == 0:      # every rank reads the same scene and stops alike
-            print(f"pdem: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    except (SceneError, CheckpointError) as err:     # every rank reads the same input and stops alike
+        return _stop(str(err), True, EXIT_BAD_INPUT)
     except UnsupportedRankCount as err:
         if err.rank == 0:       # every rank stops on its own: nothing waits, nothing hangs
             print(f"pdem: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except Stopped as err:
+        return _stop(str(err), True, EXIT_STOPPED)
     except RunError as err:
-        if _rank() == 0:
-            print(f"pdem: {err}; partial results kept in <output.file>.partial", file=sys.stderr)
-        return 1
+        return _stop(f"{err}; partial results kept in <output.file>.partial", err.collective, EXIT_RUN_ERROR)
+    except OutputError as err:
+        return _stop(str(err), err.collective, EXIT_OUTPUT_ERROR)
     except KeyboardInterrupt:
         print("pdem: interrupted", file=sys.stderr)
         return 130
     except Exception:
-        from decomposition import world
-        comm, size, rank = world()
+        from decomposition import abort_job, world
+        _, size, rank = world()
         if size > 1:   # one rank failed: end the whole job with its message, never hang
             print(f"pdem: rank {rank} failed:\n{traceback.format_exc()}", file=sys.stderr, flush=True)
-            comm.Abort(1)
+            abort_job(1)
         raise
 
 

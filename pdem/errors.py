@@ -26,7 +26,12 @@ class RunError(Exception):
 
 
 class OutputError(Exception):
-    """The output folder became unwritable or full; the last checkpoint is intact."""
+    """The output folder became unwritable or full; the last checkpoint is intact.
+    `collective` as for RunError (a checkpoint failure is; a root-only write is not)."""
+
+    def __init__(self, message, collective=False):
+        super().__init__(message)
+        self.collective = collective
 
 
 class CheckpointError(Exception):

@@ -5,13 +5,15 @@ job with its message. KIND:
     exception   an unexpected exception (RuntimeError)
     nan         a NaN in one owned velocity (the health guard must stop the run)
     disk_full   the next write of results or checkpoints fails with ENOSPC
+    kill        SIGKILL to this process (a node lost at a known step)
 Unset (the normal case) it costs one attribute test per step."""
 import errno
 import os
+import signal
 
-from .errors import RunError
+from .errors import RunError, SceneError
 
-KINDS = ("run_error", "exception", "nan", "disk_full")
+KINDS = ("run_error", "exception", "nan", "disk_full", "kill")
 
 
 class Fault:
@@ -30,6 +32,8 @@ class Fault:
             sim.state.v[0, 0] = float("nan")
         if self.kind == "disk_full":
             self.disk_full = True
+        if self.kind == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
 
 
 _ACTIVE = None
@@ -44,7 +48,7 @@ def from_environment():
         return None
     parts = text.split(":")
     if len(parts) != 3 or not parts[0].isdigit() or not parts[1].isdigit() or parts[2] not in KINDS:
-        raise ValueError(f"PDEM_FAIL_AT = {text!r}: must be RANK:STEP:KIND with KIND one of {', '.join(KINDS)}")
+        raise SceneError("PDEM_FAIL_AT", text, "must be RANK:STEP:KIND with KIND one of " + ", ".join(KINDS))
     _ACTIVE = Fault(int(parts[0]), int(parts[1]), parts[2])
     return _ACTIVE
 

@@ -4,16 +4,44 @@ The file is written as `<name>.partial` and renamed when the run ends well, so a
 failed run never clobbers earlier results and a finished file is never half written.
 """
 import os
+import sys
+from contextlib import contextmanager
 
 import h5py
 import numpy as np
 
+from . import faults
+from .errors import OutputError
+
+
+@contextmanager
+def _writing(path):
+    """A full disk or an unwritable folder: one line naming the file (OutputError)."""
+    try:
+        faults.check_disk()
+        yield
+    except OSError as err:
+        raise OutputError(f"cannot write {path}: {err}") from None
+
 
 class ResultsWriter:
-    def __init__(self, path, scene_text, version, n_ranks, flush_every=256):
+    """The root's results file. `resume` (a checkpoint.Checkpoint): continue the run's
+    file: the series up to the checkpoint's step from the checkpoint, the snapshots up
+    to it from the results file the run left (finished or .partial), if it left one."""
+
+    def __init__(self, path, scene_text, version, n_ranks, flush_every=256, resume=None):
         self.path = os.path.abspath(path)
         self.partial = self.path + ".partial"
-        self.file = h5py.File(self.partial, "w")
+        source = None
+        if resume is not None:        # this file as the run left it, or the run's own (with --out elsewhere)
+            run_file = resume.results_file
+            candidates = [self.partial, self.path, run_file + ".partial", run_file]
+            source = next((c for c in candidates if os.path.exists(c)), None)
+            if source == self.partial:
+                source = self.partial + ".resumed"           # opening .partial anew would truncate it
+                os.replace(self.partial, source)
+        with _writing(self.partial):
+            self.file = h5py.File(self.partial, "w")
         self.file.attrs["scene"] = scene_text
         self.file.attrs["pdem_version"] = version
         self.file.attrs["n_ranks"] = n_ranks
@@ -24,6 +52,45 @@ class ResultsWriter:
         self.flush_every = flush_every
         self.rows = 0          # rows appended (written + pending)
         self.pending = []
+        if resume is not None:
+            with _writing(self.partial):
+                self._continue(resume, source)
+
+    def _continue(self, checkpoint, source):
+        for key, values in checkpoint.series.items():
+            self._create_series(key, values)
+            self.series[key].resize(len(values), axis=0)
+            self.series[key][:] = values
+        self.rows = min((len(v) for v in checkpoint.series.values()), default=0)
+        copied = False
+        if source is not None:
+            try:
+                with h5py.File(source, "r") as old:
+                    for name in sorted(old.get("snapshots", {}), key=int):
+                        if int(name) <= checkpoint.step:
+                            old.copy(old["snapshots"][name], self.snapshots, name=name)
+                            group = self.snapshots[name]
+                            self.snapshot_times.append((int(name), float(group.attrs["time"]), len(group["id"])))
+                copied = True
+            except (OSError, KeyError, ValueError) as err:
+                print(f"pdem: warning: the snapshots before step {checkpoint.step} are lost ({source} is "
+                      f"unreadable: {err})", file=sys.stderr)
+        elif checkpoint.step > 0:
+            print(f"pdem: warning: no results file of the interrupted run: the snapshots before step "
+                  f"{checkpoint.step} are lost (the series are in the checkpoint)", file=sys.stderr)
+        self.file.flush()
+        if copied and source.endswith(".resumed"):
+            os.remove(source)
+
+    def _create_series(self, key, block):
+        dtype = block.dtype if block.dtype.kind in "iu" else np.float64
+        self.series.create_dataset(key, shape=(0,) + block.shape[1:], maxshape=(None,) + block.shape[1:],
+                                   dtype=dtype, chunks=(256,) + block.shape[1:])
+
+    def series_so_far(self):
+        """Every series row appended so far (for a checkpoint)."""
+        self.flush()
+        return {key: self.series[key][()] for key in self.series}
 
     def add_group(self, name, arrays, attrs=None):
         group = self.file.require_group(name)
@@ -42,32 +109,40 @@ class ResultsWriter:
     def flush(self):
         if not self.pending:
             return
-        start = self.rows - len(self.pending)
-        for key in self.pending[0]:
-            block = np.asarray([row[key] for row in self.pending])
-            if key not in self.series:
-                dtype = block.dtype if block.dtype.kind in "iu" else np.float64
-                self.series.create_dataset(key, shape=(0,) + block.shape[1:], maxshape=(None,) + block.shape[1:],
-                                           dtype=dtype, chunks=(256,) + block.shape[1:])
-            dset = self.series[key]
-            dset.resize(start + len(block), axis=0)
-            dset[start:] = block
-        self.pending = []
-        self.file.flush()
+        with _writing(self.partial):
+            start = self.rows - len(self.pending)
+            for key in self.pending[0]:
+                block = np.asarray([row[key] for row in self.pending])
+                if key not in self.series:
+                    self._create_series(key, block)
+                dset = self.series[key]
+                dset.resize(start + len(block), axis=0)
+                dset[start:] = block
+            self.pending = []
+            self.file.flush()
 
     def snapshot(self, step, time, fields):
         """fields: id, x, v, omega, radius (+ model fields such as T), written in id order."""
         order = np.argsort(fields["id"])
-        group = self.snapshots.create_group(str(step))
-        group.attrs["time"] = time
-        for name, value in fields.items():
-            group[name] = value[order]
+        with _writing(self.partial):
+            group = self.snapshots.create_group(str(step))
+            group.attrs["time"] = time
+            for name, value in fields.items():
+                group[name] = value[order]
         self.snapshot_times.append((step, time, len(order)))
 
     def close(self, success=True):
+        """success: flush and rename into place; otherwise keep what is there as .partial."""
+        if not success:
+            try:
+                self.flush()
+            except OutputError:
+                pass
+            self.file.close()
+            return
         self.flush()
-        self.file.close()
-        if success:
+        with _writing(self.path):
+            self.file.close()
             os.replace(self.partial, self.path)
             write_xdmf(self.path, self.snapshot_times, self.xdmf_scalars)
 
@@ -114,21 +189,39 @@ class RankSnapshots:
     the root's results file joins them with HDF5 virtual datasets (same layout as
     gathered snapshots, rows in rank order instead of id order)."""
 
-    def __init__(self, path, rank):
+    def __init__(self, path, rank, resume_step=None):
+        """resume_step: keep the snapshots up to that step of this rank's earlier file."""
         self.path = rank_file_name(path, rank)
         self.partial = self.path + ".partial"
-        self.file = h5py.File(self.partial, "w")
+        source = None
+        if resume_step is not None:
+            source = self.partial if os.path.exists(self.partial) else (self.path if os.path.exists(self.path) else None)
+            if source == self.partial:
+                os.replace(self.partial, self.partial + ".resumed")
+                source = self.partial + ".resumed"
+        with _writing(self.partial):
+            self.file = h5py.File(self.partial, "w")
+            if source is not None:
+                try:
+                    with h5py.File(source, "r") as old:
+                        for name in old.get("snapshots", {}):
+                            if int(name) <= resume_step:
+                                old.copy(old["snapshots"][name], self.file.require_group("snapshots"), name=name)
+                except (OSError, KeyError, ValueError):
+                    pass            # the root's warning says which snapshots are lost
 
     def write(self, step, time, fields):
-        group = self.file.create_group(f"snapshots/{step}")
-        group.attrs["time"] = time
-        for name, value in fields.items():
-            group[name] = value
+        with _writing(self.partial):
+            group = self.file.create_group(f"snapshots/{step}")
+            group.attrs["time"] = time
+            for name, value in fields.items():
+                group[name] = value
 
     def close(self, success=True):
         self.file.close()
         if success:
-            os.replace(self.partial, self.path)
+            with _writing(self.path):
+                os.replace(self.partial, self.path)
 
 
 def add_virtual_snapshot(writer, step, time, counts, results_path, fields):

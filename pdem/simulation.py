@@ -77,6 +77,7 @@ class Simulation:
         self.initial_written = False
         self.rank_snapshots = None      # output.RankSnapshots for per-rank snapshot files
         self.checkpointer = None        # checkpoint.Checkpointer: interval, wall clock, signals
+        self.requested = (False, 0)     # (checkpoint, stop signal) agreed in the last step
         self.health = Health(scene)
         self.fault = faults.from_environment()
         self.last_balance = 0
@@ -234,7 +235,7 @@ class Simulation:
         self.time_since_build += self.dt
         requests = self.checkpointer.requests() if self.checkpointer is not None else (0.0, 0.0)
         reduced = self.health.reduce(self, self.rebuild_measure(worst2), requests)
-        self.requested = reduced[CHECKPOINT] > 0.0, reduced[STOP] > 0.0
+        self.requested = reduced[CHECKPOINT] > 0.0, int(reduced[STOP])     # STOP: the signal number
         t2 = _time.perf_counter()
         if self.health.broken(reduced):
             self.health.fail(self, reduced)

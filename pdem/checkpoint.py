@@ -1,0 +1,286 @@
+"""Checkpoints: the declared run state at a step boundary, in one HDF5 file
+`<results file>.ckpt-<step>.h5`, and the resume from one.
+
+A checkpoint is taken right after a neighbour rebuild (the checkpoint forces one):
+then every layout-bound array (neighbour list, pair images, ghosts, radiation pair
+rows) is a function of the declared state alone, and a resumed run rebuilds the very
+same layout. That makes the continuation bit for bit on the same rank count, since a
+run checkpointing at the same steps rebuilds at the same steps too.
+
+Gathered, not parallel: every rank sends its declarations to the root, which writes
+one file (h5py from PyPI has no MPI-IO; one file is readable on any rank count and
+is renamed into place atomically as a whole). Rows are stored in rank order with
+their rank, so the same rank count gets back exactly its own rows in its own order;
+another rank count takes the particles by slab and the pair rows by id.
+
+Written atomically: `<name>.tmp`, flush, fsync, rename, fsync of the folder; the
+older ones are pruned only after the new one is in place, so a kill -9 at any moment
+leaves every earlier checkpoint complete.
+"""
+import glob
+import os
+import re
+import signal
+import time
+
+import h5py
+import numpy as np
+
+from . import faults
+from .errors import CheckpointError, OutputError
+from .ids import split_pair_key
+from .particles import ParticleState
+
+FORMAT = "pdem-checkpoint"
+FORMAT_VERSION = 1
+# what may differ on resume: how long the run is and where and how often it writes
+RESUME_MAY_CHANGE = ("integration.steps", "output.*", "checkpoint.*")
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
+EXIT_STOPPED = 75         # EX_TEMPFAIL: stopped on a signal after writing a checkpoint; resume it
+
+
+class Stopped(Exception):
+    """A signal asked the run to stop: the checkpoint is written, the run ends."""
+
+    def __init__(self, signum, path, step):
+        self.signum, self.path, self.step = signum, path, step
+        name = signal.Signals(signum).name if signum else "a signal"
+        super().__init__(f"stopped by {name} at step {step}; checkpoint {path}; "
+                         f"resume with: pdem run --resume {path}")
+
+
+def checkpoint_path(results_path, step):
+    return f"{os.path.abspath(results_path)}.ckpt-{step}.h5"
+
+
+def list_checkpoints(results_path):
+    """[(step, path)] of the finished checkpoints of a results file, oldest first."""
+    base = os.path.abspath(results_path)
+    pattern = re.compile(re.escape(base) + r"\.ckpt-(\d+)\.h5$")
+    found = []
+    for path in glob.glob(glob.escape(base) + ".ckpt-*.h5"):
+        match = pattern.match(path)
+        if match:
+            found.append((int(match.group(1)), path))
+    return sorted(found)
+
+
+class Checkpointer:
+    """When to write: every `interval` steps, every `wall_interval` minutes (the root's
+    clock, agreed in the step's reduction), and once on SIGTERM/SIGUSR1 before stopping."""
+
+    def __init__(self, scene, domain):
+        c = scene.checkpoint
+        self.interval, self.wall_seconds, self.keep = c.interval, 60.0 * c.wall_interval, c.keep
+        self.results = os.path.abspath(scene.output.file)
+        self.scene_text, self.scene_dir = scene.toml_text(), scene.source_dir
+        self.domain = domain
+        self.last_wall = time.monotonic()
+        self.stop_signal = 0
+        self.last_path = None
+        self.pruned_future = False
+
+    def install_signal_handlers(self):
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, self._on_signal)
+
+    def _on_signal(self, signum, frame):
+        self.stop_signal = signum        # acted on at the next step boundary, on every rank
+
+    def requests(self):
+        """(checkpoint wanted, stop wanted) of this rank, for the step's reduction."""
+        wall = (self.wall_seconds > 0.0 and self.domain.is_root
+                and time.monotonic() - self.last_wall >= self.wall_seconds)
+        return float(wall), float(self.stop_signal)
+
+    def after_step(self, sim, writer):
+        wanted, stop = sim.requested
+        if wanted or stop or (self.interval and sim.step_count % self.interval == 0):
+            self.write(sim, writer)
+        if stop:
+            raise Stopped(stop, self.last_path, sim.step_count)
+
+    def write(self, sim, writer):
+        """Collective: every rank rebuilds and sends its declarations; the root writes."""
+        sim.rebuild()
+        declared = sim.declarations()
+        st = sim.state
+        n = st.n_owned
+        payload = ({name: getattr(st, name)[:n] for name in ParticleState.FIELDS},
+                   {model: (d.fields, d.pairs, d.accumulators) for model, d in declared.items()})
+        scalars = {model: d.scalars for model, d in declared.items()}
+        parts = sim.domain.gather_objects(payload)
+        path = checkpoint_path(self.results, sim.step_count)
+        failure = None
+        if parts is not None:
+            try:
+                faults.check_disk()
+                series = writer.series_so_far() if writer is not None else {}
+                self._write_file(path, parts, scalars, series, sim)
+                self._prune(sim.step_count)
+            except OSError as err:
+                failure = f"cannot write checkpoint {path}: {err}"
+        failure = sim.domain.broadcast(failure)
+        if failure:
+            previous = f"; the last checkpoint {self.last_path} is intact" if self.last_path else ""
+            raise OutputError(failure + previous, collective=True)
+        self.last_path = path
+        self.last_wall = time.monotonic()
+
+    def _write_file(self, path, parts, scalars, series, sim):
+        from . import __version__
+        tmp = path + ".tmp"
+        try:
+            with h5py.File(tmp, "w") as f:
+                f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "pdem_version": __version__,
+                                "scene": self.scene_text, "scene_dir": self.scene_dir, "results_file": self.results,
+                                "n_ranks": len(parts), "step": sim.step_count, "time": sim.time,
+                                "n_particles": sim.n_global})
+                counts = [len(p[0]["ids"]) for p in parts]
+                group = f.create_group("particles")
+                group["rank"] = np.repeat(np.arange(len(parts), dtype=np.int32), counts)
+                for name in ParticleState.FIELDS:
+                    group[name] = np.concatenate([p[0][name] for p in parts])
+                for model in parts[0][1]:
+                    _write_model(f, model, [p[1][model] for p in parts], scalars[model])
+                group = f.create_group("series")
+                for name, values in series.items():
+                    group[name] = values
+                f.attrs["complete"] = True           # last: a file without it was cut short
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+            folder = os.open(os.path.dirname(path), os.O_RDONLY)
+            try:
+                os.fsync(folder)
+            finally:
+                os.close(folder)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+
+    def _prune(self, step):
+        """Keep the newest `keep`; checkpoints beyond this step belong to a run this one
+        was resumed from before they were written: they are removed at the first write."""
+        found = list_checkpoints(self.results)
+        older = [p for s, p in found if s <= step]
+        stale = [p for s, p in found if s > step] if not self.pruned_future else []
+        self.pruned_future = True
+        for path in older[:-self.keep] + stale:
+            os.remove(path)
+
+
+def _write_model(f, model, per_rank, scalars):
+    """One model's declarations: fields and pair tables in rank order with their rank,
+    accumulators stacked over ranks, scalars (alike on every rank) as attributes."""
+    fields = f.require_group(f"fields/{model}")
+    for name in per_rank[0][0]:
+        fields[name] = np.concatenate([np.asarray(r[0][name]) for r in per_rank])
+    for name in per_rank[0][1]:
+        group = f.require_group(f"pairs/{model}/{name}")
+        group["key"] = np.concatenate([r[1][name][0] for r in per_rank]).astype(np.int64)
+        group["value"] = np.concatenate([r[1][name][1] for r in per_rank])
+        group["rank"] = np.repeat(np.arange(len(per_rank), dtype=np.int32), [len(r[1][name][0]) for r in per_rank])
+    accumulators = f.require_group(f"accumulators/{model}")
+    for name in per_rank[0][2]:
+        accumulators[name] = np.stack([np.asarray(r[2][name], dtype=np.float64) for r in per_rank])
+    group = f.require_group(f"scalars/{model}")
+    for name, value in scalars.items():
+        group.attrs[name] = value
+
+
+class Checkpoint:
+    """A checkpoint read into memory (every rank reads it; one rank's rows are picked)."""
+
+    def __init__(self, path):
+        self.path = os.path.abspath(path)
+        try:
+            with h5py.File(self.path, "r") as f:
+                attrs = dict(f.attrs)
+                if attrs.get("format") != FORMAT:
+                    raise CheckpointError(f"{path}: not a pdem checkpoint")
+                if attrs.get("format_version") != FORMAT_VERSION:
+                    raise CheckpointError(f"{path}: checkpoint format version {attrs.get('format_version')}, this "
+                                          f"pdem reads version {FORMAT_VERSION}; resume it with the pdem that wrote it")
+                if not attrs.get("complete"):
+                    raise CheckpointError(f"{path}: incomplete checkpoint (cut short while written)")
+                self.data = _read_group(f)
+        except CheckpointError:
+            raise
+        except (OSError, KeyError, ValueError, TypeError) as err:
+            raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({err})") from None
+        self.scene_text, self.scene_dir = str(attrs["scene"]), str(attrs["scene_dir"])
+        self.results_file = str(attrs["results_file"])
+        self.n_ranks, self.step, self.time = int(attrs["n_ranks"]), int(attrs["step"]), float(attrs["time"])
+        self.n_particles = int(attrs["n_particles"])
+        self.series = self.data.get("series", {})
+        self._rows = None
+
+    def _mine(self, domain, rank_column, default):
+        if domain.size == self.n_ranks:
+            return rank_column == domain.rank
+        return default
+
+    def particles(self, domain):
+        """This rank's particles: its own rows, in their order, on the same rank count;
+        by slab otherwise."""
+        p = self.data["particles"]
+        by_slab = domain.owns(p["x"]) if domain.size != self.n_ranks else None
+        self._rows = self._mine(domain, p["rank"], by_slab)
+        return ParticleState.from_fields({name: p[name][self._rows] for name in ParticleState.FIELDS})
+
+    def fields(self):
+        return {(model, name): values[self._rows]
+                for model, group in self.data.get("fields", {}).items() for name, values in group.items()}
+
+    def pairs(self, state, domain):
+        """Each table's rows for this rank: its own on the same rank count; otherwise
+        every row with an end among its particles (both ranks of a split pair get it)."""
+        out = {}
+        ids = state.ids[:state.n_owned]
+        for model, tables in self.data.get("pairs", {}).items():
+            for name, table in tables.items():
+                keys = table["key"]
+                if domain.size == self.n_ranks:
+                    rows = table["rank"] == domain.rank
+                else:
+                    lo, hi = split_pair_key(keys)
+                    rows = np.isin(lo, ids) | np.isin(hi, ids)
+                out[(model, name)] = (keys[rows], table["value"][rows])
+        return out
+
+    def scalars(self, model):
+        return self.data["scalar_attrs"].get(model, {})
+
+    def accumulators(self, model, domain):
+        """This rank's share: its own on the same rank count; otherwise the sums over
+        the old ranks on the root and zeros elsewhere (they are additive)."""
+        out = {}
+        for name, stacked in self.data.get("accumulators", {}).get(model, {}).items():
+            if domain.size == self.n_ranks:
+                value = stacked[domain.rank]
+            else:
+                value = stacked.sum(axis=0) if domain.rank == 0 else np.zeros_like(stacked[0])
+            out[name] = value if np.ndim(value) else float(value)
+        return out
+
+
+def _read_group(f):
+    def read(group):
+        return {k: (read(v) if isinstance(v, h5py.Group) else v[()]) for k, v in group.items()}
+    data = {k: read(v) if isinstance(v, h5py.Group) else v[()] for k, v in f.items() if k != "scalars"}
+    data["scalar_attrs"] = {model: dict(group.attrs) for model, group in f["scalars"].items()}
+    return data
+
+
+def check_resume_scene(original, resumed):
+    """Refuse overrides that change the physics (one line naming the first such key)."""
+    for section, values in original.sections.items():
+        for key, value in vars(values).items():
+            if section in ("output", "checkpoint") or f"{section}.{key}" == "integration.steps":
+                continue
+            new = getattr(resumed.sections[section], key)
+            if new != value:
+                raise CheckpointError(f"{section}.{key} = {new!r} differs from the checkpoint's {value!r}: on resume "
+                                      f"only {', '.join(RESUME_MAY_CHANGE)} may change")
