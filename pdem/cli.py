@@ -83,7 +83,7 @@ def _resume_scene(args, extra):
 def cmd_run(args):
     from decomposition import make_domain
     from .checkpoint import Checkpointer
-    from .errors import CheckpointError
+    from .errors import CheckpointError, OutputError
     from .output import RankSnapshots, ResultsWriter
     from .simulation import Simulation
     extra = []
@@ -128,6 +128,10 @@ def cmd_run(args):
     try:
         sim.run(steps - start, writer, progress, record=True)
         ok = True
+    except OutputError as err:
+        newest = sim.checkpointer.last_path or (checkpoint.path if checkpoint is not None else None)
+        kept = f"; the newest checkpoint {newest} is intact" if newest and newest not in str(err) else ""
+        raise OutputError(f"{err}{kept}", err.collective) from None
     finally:
         if progress:
             progress.close()

@@ -129,6 +129,7 @@ class ResultsWriter:
             group.attrs["time"] = time
             for name, value in fields.items():
                 group[name] = value[order]
+            self.file.flush()          # a kill -9 later leaves the file readable up to here
         self.snapshot_times.append((step, time, len(order)))
 
     def close(self, success=True):
@@ -207,8 +208,9 @@ class RankSnapshots:
                         for name in old.get("snapshots", {}):
                             if int(name) <= resume_step:
                                 old.copy(old["snapshots"][name], self.file.require_group("snapshots"), name=name)
-                except (OSError, KeyError, ValueError):
-                    pass            # the root's warning says which snapshots are lost
+                except (OSError, KeyError, ValueError) as err:
+                    print(f"pdem: warning: the snapshots before step {resume_step} in {self.path} are lost "
+                          f"({source} is unreadable: {err})", file=sys.stderr)
 
     def write(self, step, time, fields):
         with _writing(self.partial):
@@ -216,6 +218,7 @@ class RankSnapshots:
             group.attrs["time"] = time
             for name, value in fields.items():
                 group[name] = value
+            self.file.flush()          # a kill -9 later leaves the file readable up to here
 
     def close(self, success=True):
         self.file.close()
