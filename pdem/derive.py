@@ -7,8 +7,14 @@ import numpy as np
 
 from . import contact_law
 from .errors import InputFileError, SceneError
+from .ids import ID_LIMIT
 from .packing import draw_diameters
-from .particles import read_state_file
+from .particles import check_placement, read_state_file
+
+# particles.overlap_tolerance when not given: generated packings are made to it; saved
+# states of dense sheared flow (pdem results, LAMMPS data) carry real contact overlaps
+OVERLAP_TOLERANCE_PACKING = 1e-3
+OVERLAP_TOLERANCE_FILE = 0.05
 
 
 def _size_moments(p):
@@ -53,6 +59,18 @@ def derive(scene):
     d = SimpleNamespace()
 
     # --- particle sizes and the start-state file
+    # resolved here, so the packing and the file check read one value; never above the
+    # health guard's limit, which would stop the run at its first step
+    guard = getattr(it, "max_overlap", None)
+    if p.overlap_tolerance is None:
+        p.overlap_tolerance = OVERLAP_TOLERANCE_FILE if p.arrangement == "file" else OVERLAP_TOLERANCE_PACKING
+        if guard is not None:
+            p.overlap_tolerance = min(p.overlap_tolerance, guard)
+    elif guard is not None and p.overlap_tolerance > guard:
+        raise SceneError("particles.overlap_tolerance", p.overlap_tolerance,
+                         f"above integration.max_overlap = {guard:g}, which would stop the run at its first step; "
+                         "raise integration.max_overlap too")
+    d.overlap_tolerance = p.overlap_tolerance
     if p.arrangement == "file":
         if p.file is None:
             raise SceneError("particles.file", None, "required with arrangement = 'file'")
@@ -68,7 +86,8 @@ def derive(scene):
             raise SceneError("particles.file", p.file, str(err)) from None
         scene.initial_state = state
         diam = 2 * state.radius
-        d.mean_diameter, mean_d3 = float(diam.mean()), float(np.mean(diam ** 3))
+        with np.errstate(over="ignore"):    # absurd radii: refused below by the box, not by a warning
+            d.mean_diameter, mean_d3 = float(diam.mean()), float(np.mean(diam ** 3))
         d.min_diameter, d.max_diameter = float(diam.min()), float(diam.max())
         if p.density is None and state.density is None:
             raise SceneError("particles.density", None, "required: the particle file gives no density")
@@ -102,10 +121,22 @@ def derive(scene):
             raise SceneError("particles.count", p.count, "give exactly one of particles.count or particles.volume_fraction")
         rng = np.random.default_rng([p.seed, 0])     # sizes: their own stream of the seed
         if p.count is not None:
+            # refused before anything is drawn: ids must stay below ID_LIMIT, and no
+            # draw of the sizes can pack more than phi = 0.64 of the smallest ones
+            if p.count >= ID_LIMIT:
+                raise SceneError("particles.count", p.count, f"at most {ID_LIMIT - 1} particles are supported (ids below 2**31)")
+            lowest = p.count * math.pi / 6.0 * d.min_diameter ** 3 / volume
+            if lowest > 0.64:
+                raise SceneError("particles.count", p.count, f"gives volume fraction at least {lowest:.3g}; at most 0.64 can be packed")
             diameters = draw_diameters(p, p.count, rng)
         else:
             # draw until the solid volume reaches the target (exact phi for any distribution)
-            guess = int(1.2 * p.volume_fraction * volume / mean_volume) + 10
+            expected = p.volume_fraction * volume / mean_volume
+            if not expected < ID_LIMIT:
+                raise SceneError("particles.volume_fraction", p.volume_fraction,
+                                 f"gives about {expected:.3g} particles in this box; at most {ID_LIMIT - 1} are supported "
+                                 "(ids below 2**31): shrink the box or lower the volume fraction")
+            guess = int(1.2 * expected) + 10
             diameters = draw_diameters(p, guess, rng)
             solid = np.cumsum(np.pi / 6.0 * diameters ** 3)
             n = max(1, int(np.searchsorted(solid, p.volume_fraction * volume * (1 + 1e-12), side="right")))
@@ -178,6 +209,11 @@ def derive(scene):
         raise SceneError("box.size", d.box, f"a Lees-Edwards box needs Ly >= 3 x (largest diameter + skin) = {3 * d.cutoff:.4g} m")
     if walls and d.box[1] < 2.0 * d.max_diameter:
         raise SceneError("box.size", d.box, f"the wall gap must hold at least two diameters ({2 * d.max_diameter:.4g} m)")
+    if p.arrangement == "file":
+        problem = check_placement(scene.initial_state, d.box, walls, p.overlap_tolerance,
+                                  lees_edwards=b.boundary == "lees_edwards")
+        if problem:
+            raise SceneError("particles.file", p.file, problem)
     from thermal.setup import derive_thermal
     d.thermal = derive_thermal(scene, d)
     rad = scene.radiation

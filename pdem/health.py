@@ -30,7 +30,9 @@ class Health:
         broken temperatures, checkpoint wanted, stop wanted], each the max over ranks."""
         v = self.local
         v[MEASURE] = measure if measure == measure else math.inf
-        v[OVERLAP] = max(m.worst_overlap for m in sim.contact_models)
+        walls = sim.wall_model
+        v[OVERLAP] = sim.contacts.worst_overlap if walls is None else max(sim.contacts.worst_overlap,
+                                                                          walls.worst_overlap)
         v[TEMPERATURE] = float(self.temperature_broken)
         v[CHECKPOINT], v[STOP] = requests
         return sim.domain.max(v)

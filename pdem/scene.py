@@ -9,6 +9,7 @@ import tomllib
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
+import numpy as np
 import tomli_w
 
 from . import contact_law
@@ -58,7 +59,7 @@ SCHEMA = {
         "diameters": Key("floats", None, "diameters [m] (discrete)"),
         "number_fractions": Key("floats", None, "number fraction of each of `diameters` (discrete; normalised)"),
         "seed": Key("int", 1, "random seed of the packing and the initial velocities", _range(0, 2**63 - 1)),
-        "overlap_tolerance": Key("float", 1e-3, "largest initial overlap of a random packing, as a fraction of the smaller diameter of the pair", _range(1e-6, 0.1)),
+        "overlap_tolerance": Key("float", None, "largest initial overlap, as a fraction of the smaller diameter of the pair (and of the diameter against a wall): what a random packing is made to, and what a `file` state may hold (coincident or deeper-overlapping pairs are refused); default 1e-3 for a packing, 0.05 for a file (saved dense sheared states overlap more); at most integration.max_overlap", _range(1e-6, 0.5)),
         "velocity_fluctuation": Key("float", 0.0, "rms of random initial velocity components added to the profile [m/s]", _nonneg),
     },
     "box": {
@@ -86,12 +87,18 @@ SCHEMA = {
         "time_step": Key("float", None, "DEM step [s] (default t_contact / steps_per_contact)", _positive),
         "steps_per_contact": Key("float", 64.0, "steps per contact duration of the smallest pair (Table 3.5: 64)", _range(5.0, 1e6)),
         "neighbour_skin": Key("float", 0.1, "neighbour-list skin in mean diameters; the list is rebuilt when particles moved half of it", _range(0.0, 2.0, lo_open=True)),
+        "max_overlap": Key("float", 0.5, "health guard: an overlap beyond this fraction of the smaller diameter of a pair (or of the diameter at a wall) stops the run", _range(0.0, 1.0, lo_open=True)),
     },
     "output": {
         "file": Key("str", "pdem_results.h5", "HDF5 results file (an XDMF file is written beside it)"),
         "series_interval": Key("int", 100, "steps between time-series samples", _range(1, None)),
         "snapshot_interval": Key("int", 0, "steps between particle snapshots (0: first and last step only)", _range(0, None)),
         "profile_bins": Key("int", 15, "bins across y of the mean x-velocity profile", _range(1, 10000)),
+    },
+    "checkpoint": {
+        "interval": Key("int", 0, "DEM steps between checkpoints <output.file>.ckpt-<step>.h5 (0: none)", _range(0, None)),
+        "wall_interval": Key("float", 0.0, "minutes of wall-clock time between checkpoints (0: none)", _nonneg),
+        "keep": Key("int", 2, "how many of the newest checkpoints to keep", _range(1, None)),
     },
     "decomposition": {
         "axis": Key("str", "z", "slab axis; z (vorticity) keeps the Lees-Edwards images on each rank; y only without Lees-Edwards",
@@ -178,14 +185,20 @@ def _typed(key, spec, value):
     return value
 
 
+def _name(text):
+    """A section or key name as the user wrote it, quoted where it holds line breaks,
+    control characters or outer blanks (the refusal must stay one readable line)."""
+    return text if text and text.isprintable() and text == text.strip() else repr(text)
+
+
 def parse_override(text):
     """`section.key=value` with the value parsed as TOML (a bare word is a string)."""
     if "=" not in text:
-        raise SceneError(text, text, "--set needs section.key=value")
+        raise SceneError(_name(text), text, "--set needs section.key=value")
     path, raw = text.split("=", 1)
     parts = path.strip().split(".")
     if len(parts) != 2 or not all(parts):
-        raise SceneError(path, raw, "--set needs section.key=value, e.g. contact.friction=0.3")
+        raise SceneError(_name(path), raw, "--set needs section.key=value, e.g. contact.friction=0.3")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
@@ -213,8 +226,9 @@ class Scene:
         return tomli_w.dumps(self.raw)
 
 
-def load_scene(path=None, overrides=(), text=None):
-    """Read, override, validate and derive. Raises SceneError with one-line messages."""
+def load_scene(path=None, overrides=(), text=None, source_dir=None):
+    """Read, override, validate and derive. Raises SceneError with one-line messages.
+    source_dir: where relative paths of a scene given as text lead (default: here)."""
     if text is None:
         try:
             with open(path, "rb") as fh:
@@ -223,36 +237,76 @@ def load_scene(path=None, overrides=(), text=None):
             raise SceneError("SCENE", path, "file not found") from None
         except tomllib.TOMLDecodeError as err:
             raise SceneError("SCENE", path, f"not valid TOML ({err})") from None
+        except UnicodeDecodeError as err:     # tomllib decodes UTF-8 itself: not a TOMLDecodeError
+            raise SceneError("SCENE", path, f"not valid TOML (not UTF-8 text: {err.reason} at byte {err.start})") from None
+        except OSError as err:                # a folder, no permission: no traceback either
+            raise SceneError("SCENE", path, f"cannot be read ({err.strerror or err})") from None
         source_dir = os.path.dirname(os.path.abspath(path))
     else:
         try:
             raw = tomllib.loads(text)
         except tomllib.TOMLDecodeError as err:
             raise SceneError("SCENE", "<embedded>", f"not valid TOML ({err})") from None
-        source_dir = os.getcwd()
+        source_dir = source_dir or os.getcwd()
     for item in overrides:
         section, key, value = parse_override(item)
         raw.setdefault(section, {})
         if not isinstance(raw[section], dict):
-            raise SceneError(section, raw[section], "must be a table [section]")
+            raise SceneError(_name(section), raw[section], "must be a table [section]")
         raw[section][key] = value
     scene = Scene(raw=raw, source_dir=source_dir)
     scene.sections = validate(raw)
     from .derive import derive   # late import: derive needs the particle readers
-    derive(scene)
+    try:
+        # every value passed its range, but products of extreme ones (d = 1e300 m,
+        # rate = 1e200 /s) overflow or vanish in the derived quantities: refused as a
+        # scene error naming the extreme keys, not a traceback (numpy warnings raise
+        # here too, so none is printed beside the one line)
+        with np.errstate(over="raise", divide="raise", invalid="raise", under="ignore"):
+            derive(scene)
+    except (OverflowError, ZeroDivisionError, FloatingPointError, ValueError) as err:
+        if isinstance(err, ValueError) and not isinstance(err, FloatingPointError) and "math domain" not in str(err):
+            extreme = _extreme_values(raw)
+            if not extreme:
+                raise          # a ValueError from ordinary values is a bug: keep its traceback
+        else:
+            extreme = _extreme_values(raw)
+        key, value = extreme[0] if extreme else (
+            ("particles.file", raw.get("particles", {}).get("file")) if scene.particles.arrangement == "file"
+            else ("SCENE", path or "<embedded>"))
+        others = f" (also {', '.join(k for k, _ in extreme[1:])})" if len(extreme) > 1 else ""
+        reason = ("overflow" if isinstance(err, OverflowError) or "overflow" in str(err)
+                  else "division by zero" if isinstance(err, ZeroDivisionError) or "divide" in str(err)
+                  else " ".join(str(err).split()))
+        raise SceneError(key, value, f"out of range: the derived quantities{others} fail ({reason}); "
+                         "give values of physical size in SI units") from None
     return scene
+
+
+def _extreme_values(raw):
+    """(key, value) of the given numbers far outside any physical scale, |v| beyond [1e-30, 1e30]."""
+    found = []
+    for section, table in raw.items():
+        for key, value in table.items():
+            spec = SCHEMA.get(section, {}).get(key)
+            if spec is None or spec.kind not in ("float", "vec3", "floats"):
+                continue
+            values = value if isinstance(value, list) else [value]
+            if any(isinstance(v, (int, float)) and v != 0 and not 1e-30 <= abs(v) <= 1e30 for v in values):
+                found.append((f"{section}.{key}", value))
+    return found
 
 
 def validate(raw):
     """Types, choices and ranges of every key; unknown sections and keys are refused."""
     for section, table in raw.items():
         if section not in SCHEMA:
-            raise SceneError(section, "[...]", "unknown section; sections are: " + ", ".join(SCHEMA))
+            raise SceneError(_name(section), "[...]", "unknown section; sections are: " + ", ".join(SCHEMA))
         if not isinstance(table, dict):
             raise SceneError(section, table, "must be a table [section]")
         for key in table:
             if key not in SCHEMA[section]:
-                raise SceneError(f"{section}.{key}", table[key],
+                raise SceneError(f"{section}.{_name(key)}", table[key],
                                  f"unknown key; keys of [{section}] are: " + ", ".join(SCHEMA[section]))
     sections = {}
     for section, keys in SCHEMA.items():

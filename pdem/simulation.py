@@ -100,6 +100,7 @@ class Simulation:
         self.radiation = RadiationModel(scene, self.thermal) if scene.radiation.model != "none" else None
         self.models = [m for m in (self.contacts, self.wall_model, self.thermal, self.radiation) if m is not None]
         self.contact_models = [m for m in (self.contacts, self.wall_model) if m is not None]
+        self.stepping_models = [m for m in self.models if type(m).after_step is not Model.after_step]
         if checkpoint is None:
             if self.thermal is not None and scene.particles.arrangement == "file" and state is None:
                 start = scene.initial_state.temperatures_of(self.state.ids[:self.state.n_owned])
@@ -265,10 +266,9 @@ class Simulation:
         t["force"] += t4 - t3
         self.step_count += 1
         self.time += self.dt
-        for model in self.models:
-            if type(model).after_step is not Model.after_step:
-                with t.phase(model.phase):
-                    model.after_step(self)
+        for model in self.stepping_models:
+            with t.phase(model.phase):
+                model.after_step(self)
 
     def wrapped_owned(self):
         """ids, x, v, omega, radius of the owned particles with x wrapped into the box

@@ -82,7 +82,12 @@ def assert_bitwise(a, b):
     assert sorted(a) == sorted(b)
     differ = [k for k in a if a[k].dtype != b[k].dtype or a[k].shape != b[k].shape
               or a[k].tobytes() != b[k].tobytes()]
-    assert not differ, differ
+    where = ""
+    if differ and "series/step" in a:
+        first = [int(a["series/step"][np.nonzero(np.any((a[k] != b[k]).reshape(len(a[k]), -1), axis=1))[0][0]])
+                 for k in differ if k.startswith("series/") and a[k].shape == b[k].shape]
+        where = f" (series first differ at steps {sorted(set(first))[:5]})"
+    assert not differ, f"{differ}{where}"
 
 
 def killed_and_resumed(tmp_path, scene, ranks, kill_at, resume_ranks=None):

@@ -13,6 +13,7 @@ before its first step). Prints one JSON object (on the root).
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -59,38 +60,41 @@ def main():
     parser.add_argument("--arrangement", choices=("random", "lattice"), default="random",
                         help="random: a dense bed with contacts (slow to pack); lattice: instant, no contacts")
     args = parser.parse_args()
-    side = round(args.n ** (1 / 3))                # a simple-cubic lattice, phi = 0.51
+    side = round(args.n ** (1 / 3))                # box edge in diameters (phi 0.49 lattice, 0.48 random)
     text = SCENE.format(edge=side * 1.02, count=side ** 3 if args.arrangement == "lattice" else int(0.98 * side ** 3),
                         arrangement=args.arrangement)
     if args.thermal != "none":
         text += THERMAL.format(model=args.thermal, shells=args.shells)
-    with tempfile.TemporaryDirectory() as folder:
-        scene = load_scene(text=text, overrides=[f"output.file={json.dumps(os.path.join(folder, 'bench.h5'))}"])
-        domain = make_domain(scene)
-        sim = Simulation(scene, domain)
-        sim.run(10)                                     # compile and settle
-        t0 = time.perf_counter()
-        sim.run(args.steps)
-        step = domain.max((time.perf_counter() - t0) / args.steps)
-        checkpointer = Checkpointer(scene, domain)
-        t0 = time.perf_counter()
-        checkpointer.write(sim, None)
-        write = domain.max(time.perf_counter() - t0)
-        path = checkpointer.last_path
-        t0 = time.perf_counter()
-        resumed = Simulation(scene, domain, checkpoint=Checkpoint(path))
-        read = domain.max(time.perf_counter() - t0)
-        size = os.path.getsize(path)
-        if domain.is_root:
-            n = sim.n_global
-            print(json.dumps({
-                "n_particles": n, "ranks": domain.size, "thermal": args.thermal,
-                "shells": args.shells if args.thermal == "radial" else (1 if args.thermal == "lumped" else 0),
-                "bytes_per_particle": round(size / n, 1), "seconds_per_step": step,
-                "write_seconds": write, "read_seconds": read,
-                "write_in_steps": round(write / step, 1), "read_in_steps": round(read / step, 1),
-                "resumed_step": resumed.step_count,
-            }, indent=1))
+    # one folder for all ranks of this launch (they share the launcher as parent)
+    folder = os.path.join(tempfile.gettempdir(), f"pdem-checkpoint-cost-{os.getppid()}")
+    os.makedirs(folder, exist_ok=True)
+    scene = load_scene(text=text, overrides=[f"output.file={json.dumps(os.path.join(folder, 'bench.h5'))}"])
+    domain = make_domain(scene)
+    sim = Simulation(scene, domain)
+    sim.run(10)                                     # compile and settle
+    t0 = time.perf_counter()
+    sim.run(args.steps)
+    step = domain.max((time.perf_counter() - t0) / args.steps)
+    checkpointer = Checkpointer(scene, domain)
+    t0 = time.perf_counter()
+    checkpointer.write(sim, None)
+    write = domain.max(time.perf_counter() - t0)
+    path = checkpointer.last_path
+    t0 = time.perf_counter()
+    resumed = Simulation(scene, domain, checkpoint=Checkpoint(path))
+    read = domain.max(time.perf_counter() - t0)
+    size = os.path.getsize(path)
+    if domain.is_root:
+        n = sim.n_global
+        print(json.dumps({
+            "n_particles": n, "ranks": domain.size, "thermal": args.thermal,
+            "shells": args.shells if args.thermal == "radial" else (1 if args.thermal == "lumped" else 0),
+            "bytes_per_particle": round(size / n, 1), "seconds_per_step": step,
+            "write_seconds": write, "read_seconds": read,
+            "write_in_steps": round(write / step, 1), "read_in_steps": round(read / step, 1),
+            "resumed_step": resumed.step_count,
+        }, indent=1))
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 if __name__ == "__main__":
