@@ -14,7 +14,7 @@ import warnings
 import pytest
 import tomli_w
 from hypothesis import HealthCheck, assume, event, given, settings, strategies as st
-from hypothesis.control import currently_in_test_context
+from hypothesis.errors import InvalidArgument
 
 from pdem.cli import main
 from pdem.scene import SCHEMA
@@ -141,8 +141,10 @@ def invoke(argv):
 def assert_clean(argv, folder=None, run=False):
     """The property. `folder`: where a run's results would go (must stay empty on refusal)."""
     code, stdout, stderr, caught = invoke(argv)
-    if currently_in_test_context():
+    try:
         event(f"{argv[0]}: exit {code}")     # --hypothesis-show-statistics shows the mix
+    except InvalidArgument:                  # a plain test, outside @given
+        pass
     assert not caught, (argv, caught)
     assert "Traceback" not in stderr, (argv, stderr)
     lines = stderr.splitlines()
