@@ -2,6 +2,7 @@
 periodic images are found by the neighbour list), reductions are identities."""
 import numpy as np
 
+from pdem.models import Declared
 from pdem.neighbours import Frame
 
 
@@ -22,7 +23,6 @@ class SerialDomain:
             self.frame = Frame.whole_box(box)
 
     def declare(self):
-        from pdem.models import Declared
         return Declared(scalars={"axis": -1, "bounds": np.zeros(2)}, accumulators={"migrated": 0.0})
 
     def restore(self, scalars, accumulators):

@@ -13,6 +13,7 @@ from mpi4py import MPI
 
 from pdem.ids import pair_key, split_pair_key
 from pdem.jit import kernel
+from pdem.models import Declared
 from pdem.neighbours import Frame
 from pdem.particles import ParticleState
 
@@ -89,12 +90,10 @@ class SlabDomain:
 
     def owned_part(self, state):
         """This rank's share of a full state that every rank built identically."""
-        mine = self.owner(state.x[:, self.axis]) == self.rank
-        return ParticleState.from_fields(state.fields(mine))
+        return ParticleState.from_fields(state.fields(self.owns(state.x)))
 
     # ----- declared state (checkpoints)
     def declare(self):
-        from pdem.models import Declared
         return Declared(scalars={"axis": self.axis, "bounds": self.bounds.copy()},
                         accumulators={"migrated": float(self.migrated)})
 

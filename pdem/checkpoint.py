@@ -93,10 +93,15 @@ class Checkpointer:
                 and time.monotonic() - self.last_wall >= self.wall_seconds)
         return float(wall), float(self.stop_signal)
 
-    def after_step(self, sim, writer):
+    def due(self, sim):
+        """Whether the step just done ends with a checkpoint (a cheap test every step)."""
         wanted, stop = sim.requested
-        if wanted or stop or (self.interval and sim.step_count % self.interval == 0):
-            self.write(sim, writer)
+        return bool(wanted or stop or (self.interval and sim.step_count % self.interval == 0))
+
+    def write_due(self, sim, writer):
+        """The due checkpoint; after a stop request, the end of the run (Stopped)."""
+        self.write(sim, writer)
+        stop = sim.requested[1]
         if stop:
             raise Stopped(stop, self.last_path, sim.step_count)
 
@@ -217,17 +222,11 @@ class Checkpoint:
         self.series = self.data.get("series", {})
         self._rows = None
 
-    def _mine(self, domain, rank_column, default):
-        if domain.size == self.n_ranks:
-            return rank_column == domain.rank
-        return default
-
     def particles(self, domain):
         """This rank's particles: its own rows, in their order, on the same rank count;
         by slab otherwise."""
         p = self.data["particles"]
-        by_slab = domain.owns(p["x"]) if domain.size != self.n_ranks else None
-        self._rows = self._mine(domain, p["rank"], by_slab)
+        self._rows = p["rank"] == domain.rank if domain.size == self.n_ranks else domain.owns(p["x"])
         return ParticleState.from_fields({name: p[name][self._rows] for name in ParticleState.FIELDS})
 
     def fields(self):

@@ -213,11 +213,6 @@ def build_parser():
     return parser
 
 
-def _rank():
-    from decomposition import world
-    return world()[2]
-
-
 EXIT_RUN_ERROR = 1        # the run stopped: RunError, the health guard (partial results kept)
 EXIT_OUTPUT_ERROR = 74    # EX_IOERR: the output folder became unwritable or full
 

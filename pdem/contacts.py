@@ -258,7 +258,7 @@ def restore_history(id_a, id_b, u, ids, nbr_start, nbr_j, hist):
     u of (j, i) is -u of (i, j)). Returns how many pairs were not found."""
     n_rows = nbr_start.shape[0] - 1
     lowest, index_of = _id_lookup(ids)
-    dense = index_of.shape[0] > 0 or ids.shape[0] == 0
+    dense = index_of.shape[0] > 0
     order = np.empty(0, dtype=np.int64)
     sorted_ids = np.empty(0, dtype=np.int64)
     if not dense:
@@ -359,6 +359,7 @@ class Walls(Model):
         self.params = (d.k_n, 2.0 * d.damping_ratio, d.k_t, c.tangential_damping_ratio, d.wall_friction)
         self.hist = np.zeros((sim.state.n_owned, 2, 3))
         self.force = np.zeros((2, 3))
+        self._unsampled = np.zeros((2, 3))      # where the wall force goes between samples
         self.n_contacts = 0
         self.worst_overlap = 0.0
 
@@ -366,7 +367,7 @@ class Walls(Model):
         return Declared(fields={"springs": self.hist[:sim.state.n_owned]})
 
     def adopt(self, sim, fields, pairs):
-        self.hist = np.ascontiguousarray(fields["springs"][:sim.state.n_owned])
+        self.hist = fields["springs"]
 
     def forces(self, sim, with_stress):
         st, box = sim.state, sim.box
@@ -376,4 +377,4 @@ class Walls(Model):
         self.n_contacts, self.worst_overlap = wall_forces(
             st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, self.hist, sim.force, sim.torque,
             box.lengths[1], box.wall_velocity, k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt,
-            self.force if with_stress else np.zeros((2, 3)), sim.contacts.stress, with_stress)
+            self.force if with_stress else self._unsampled, sim.contacts.stress, with_stress)

@@ -61,12 +61,11 @@ def derive(scene):
     # --- particle sizes and the start-state file
     # resolved here, so the packing and the file check read one value; never above the
     # health guard's limit, which would stop the run at its first step
-    guard = getattr(it, "max_overlap", None)
+    guard = it.max_overlap
     if p.overlap_tolerance is None:
-        p.overlap_tolerance = OVERLAP_TOLERANCE_FILE if p.arrangement == "file" else OVERLAP_TOLERANCE_PACKING
-        if guard is not None:
-            p.overlap_tolerance = min(p.overlap_tolerance, guard)
-    elif guard is not None and p.overlap_tolerance > guard:
+        default = OVERLAP_TOLERANCE_FILE if p.arrangement == "file" else OVERLAP_TOLERANCE_PACKING
+        p.overlap_tolerance = min(default, guard)
+    elif p.overlap_tolerance > guard:
         raise SceneError("particles.overlap_tolerance", p.overlap_tolerance,
                          f"above integration.max_overlap = {guard:g}, which would stop the run at its first step; "
                          "raise integration.max_overlap too")

@@ -24,6 +24,34 @@ def _writing(path):
         raise OutputError(f"cannot write {path}: {err}") from None
 
 
+def _resume_source(partial, candidates):
+    """The first existing file of `candidates` to continue from; a `.partial` that is
+    about to be opened anew is moved aside first (opening it would truncate it)."""
+    source = next((c for c in candidates if os.path.exists(c)), None)
+    if source == partial:
+        source = partial + ".resumed"
+        os.replace(partial, source)
+    return source
+
+
+def _copy_snapshots(source, into, last_step, what):
+    """Copy the snapshot groups up to `last_step` of the file `source` into the group
+    `into`; returns the copied step names, or None (with a warning) if it is unreadable.
+    A `.resumed` file is removed once copied."""
+    try:
+        with h5py.File(source, "r") as old:
+            names = sorted((name for name in old.get("snapshots", {}) if int(name) <= last_step), key=int)
+            for name in names:
+                old.copy(old["snapshots"][name], into, name=name)
+    except (OSError, KeyError, ValueError) as err:
+        print(f"pdem: warning: the snapshots before step {last_step} in {what} are lost ({source} is unreadable: "
+              f"{err})", file=sys.stderr)
+        return None
+    if source.endswith(".resumed"):
+        os.remove(source)
+    return names
+
+
 class ResultsWriter:
     """The root's results file. `resume` (a checkpoint.Checkpoint): continue the run's
     file: the series up to the checkpoint's step from the checkpoint, the snapshots up
@@ -35,11 +63,7 @@ class ResultsWriter:
         source = None
         if resume is not None:        # this file as the run left it, or the run's own (with --out elsewhere)
             run_file = resume.results_file
-            candidates = [self.partial, self.path, run_file + ".partial", run_file]
-            source = next((c for c in candidates if os.path.exists(c)), None)
-            if source == self.partial:
-                source = self.partial + ".resumed"           # opening .partial anew would truncate it
-                os.replace(self.partial, source)
+            source = _resume_source(self.partial, [self.partial, self.path, run_file + ".partial", run_file])
         with _writing(self.partial):
             self.file = h5py.File(self.partial, "w")
         self.file.attrs["scene"] = scene_text
@@ -62,25 +86,14 @@ class ResultsWriter:
             self.series[key].resize(len(values), axis=0)
             self.series[key][:] = values
         self.rows = min((len(v) for v in checkpoint.series.values()), default=0)
-        copied = False
         if source is not None:
-            try:
-                with h5py.File(source, "r") as old:
-                    for name in sorted(old.get("snapshots", {}), key=int):
-                        if int(name) <= checkpoint.step:
-                            old.copy(old["snapshots"][name], self.snapshots, name=name)
-                            group = self.snapshots[name]
-                            self.snapshot_times.append((int(name), float(group.attrs["time"]), len(group["id"])))
-                copied = True
-            except (OSError, KeyError, ValueError) as err:
-                print(f"pdem: warning: the snapshots before step {checkpoint.step} are lost ({source} is "
-                      f"unreadable: {err})", file=sys.stderr)
+            for name in _copy_snapshots(source, self.snapshots, checkpoint.step, self.path) or ():
+                group = self.snapshots[name]
+                self.snapshot_times.append((int(name), float(group.attrs["time"]), len(group["id"])))
         elif checkpoint.step > 0:
             print(f"pdem: warning: no results file of the interrupted run: the snapshots before step "
                   f"{checkpoint.step} are lost (the series are in the checkpoint)", file=sys.stderr)
         self.file.flush()
-        if copied and source.endswith(".resumed"):
-            os.remove(source)
 
     def _create_series(self, key, block):
         dtype = block.dtype if block.dtype.kind in "iu" else np.float64
@@ -194,23 +207,11 @@ class RankSnapshots:
         """resume_step: keep the snapshots up to that step of this rank's earlier file."""
         self.path = rank_file_name(path, rank)
         self.partial = self.path + ".partial"
-        source = None
-        if resume_step is not None:
-            source = self.partial if os.path.exists(self.partial) else (self.path if os.path.exists(self.path) else None)
-            if source == self.partial:
-                os.replace(self.partial, self.partial + ".resumed")
-                source = self.partial + ".resumed"
+        source = _resume_source(self.partial, [self.partial, self.path]) if resume_step is not None else None
         with _writing(self.partial):
             self.file = h5py.File(self.partial, "w")
             if source is not None:
-                try:
-                    with h5py.File(source, "r") as old:
-                        for name in old.get("snapshots", {}):
-                            if int(name) <= resume_step:
-                                old.copy(old["snapshots"][name], self.file.require_group("snapshots"), name=name)
-                except (OSError, KeyError, ValueError) as err:
-                    print(f"pdem: warning: the snapshots before step {resume_step} in {self.path} are lost "
-                          f"({source} is unreadable: {err})", file=sys.stderr)
+                _copy_snapshots(source, self.file.require_group("snapshots"), resume_step, self.path)
 
     def write(self, step, time, fields):
         with _writing(self.partial):

@@ -265,12 +265,9 @@ def load_scene(path=None, overrides=(), text=None, source_dir=None):
         with np.errstate(over="raise", divide="raise", invalid="raise", under="ignore"):
             derive(scene)
     except (OverflowError, ZeroDivisionError, FloatingPointError, ValueError) as err:
-        if isinstance(err, ValueError) and not isinstance(err, FloatingPointError) and "math domain" not in str(err):
-            extreme = _extreme_values(raw)
-            if not extreme:
-                raise          # a ValueError from ordinary values is a bug: keep its traceback
-        else:
-            extreme = _extreme_values(raw)
+        extreme = _extreme_values(raw)
+        if isinstance(err, ValueError) and "math domain" not in str(err) and not extreme:
+            raise          # a ValueError from ordinary values is a bug: keep its traceback
         key, value = extreme[0] if extreme else (
             ("particles.file", raw.get("particles", {}).get("file")) if scene.particles.arrangement == "file"
             else ("SCENE", path or "<embedded>"))

@@ -17,7 +17,7 @@ from . import faults
 from .contacts import ContactHistory, Walls
 from .diagnostics import sample
 from .errors import RunError
-from .health import CHECKPOINT, STOP, Health
+from .health import CHECKPOINT, MEASURE, STOP, Health
 from .integrator import kick, kick_drift
 from .models import Declared, Model, Timers
 from .neighbours import NeighbourList
@@ -240,7 +240,7 @@ class Simulation:
         t2 = _time.perf_counter()
         if self.health.broken(reduced):
             self.health.fail(self, reduced)
-        measure = reduced[0]
+        measure = reduced[MEASURE]
         comm_before = t["communicate"]
         rebuilt = not measure <= self.nlist.skin
         if rebuilt:
@@ -311,9 +311,9 @@ class Simulation:
             if record and sample_now:
                 snap = upcoming == last or (snap_every and upcoming % snap_every == 0)
                 self._write(writer, snapshot=snap)
-            if self.checkpointer is not None and upcoming != last:
+            if self.checkpointer is not None and upcoming != last and self.checkpointer.due(self):
                 with self.timers.phase("checkpoint"):
-                    self.checkpointer.after_step(self, writer)
+                    self.checkpointer.write_due(self, writer)
             if progress is not None:
                 progress(self.step_count - first)
 

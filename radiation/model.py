@@ -360,7 +360,7 @@ class RadiationModel(Model):
 
     def adopt(self, sim, fields, pairs):
         if "wall_af" in fields:
-            self.wall_af = np.ascontiguousarray(fields["wall_af"][:sim.state.n_owned])
+            self.wall_af = fields["wall_af"]
         if "pair_factors" in pairs:
             keys, af = pairs["pair_factors"]
             keys, first = np.unique(keys, return_index=True)      # a pair a rank got twice

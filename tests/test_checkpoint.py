@@ -191,6 +191,20 @@ def test_refusals_of_resume(tmp_path):
         assert f["series/step"][-1] == 200 and f["series/step"][-2] == 190
 
 
+def test_wall_clock_checkpoints_resume(tmp_path):
+    """checkpoint.wall_interval: the root's clock, agreed by every rank in the step's
+    reduction; 0.0002 min = 12 ms, so a 600-step run writes many at no fixed step."""
+    scene = write_scene(tmp_path, {**SHEARED, "checkpoint": {"interval": 0, "wall_interval": 0.0002, "keep": 1000}})
+    assert pdem(1, "run", scene, "--out", str(tmp_path / "a.h5")).returncode == 0
+    steps = sorted(int(p.name.split("-")[-1][:-3]) for p in tmp_path.glob("a.h5.ckpt-*.h5"))
+    assert len(steps) >= 3 and any(s % 25 for s in steps), steps
+    result = pdem(1, "run", "--resume", str(tmp_path / f"a.h5.ckpt-{steps[0]}.h5"), "--out", str(tmp_path / "b.h5"),
+                  "--set", "checkpoint.wall_interval=0")
+    assert result.returncode == 0, result.stderr
+    with h5py.File(tmp_path / "b.h5") as f:
+        assert f["series/step"][-1] == 600 and np.all(np.diff(f["series/step"][()]) > 0)
+
+
 def test_keep_prunes_old_checkpoints(tmp_path):
     scene = write_scene(tmp_path, {**SHEARED, "checkpoint": {"interval": 100, "keep": 2}})
     assert pdem(1, "run", scene, "--out", str(tmp_path / "a.h5")).returncode == 0
@@ -257,11 +271,11 @@ def test_health_guard_names_the_overlapping_pair(tmp_path):
     tables = {"particles": {"arrangement": "file", "file": str(csv), "density": 2500.0},
               "box": {"boundary": "periodic", "size": [0.008, 0.008, 0.008]},
               "shear": {"rate": 0.0}, "contact": {"stiffness": 1.0, "restitution": 0.9},
-              "integration": {"steps": 5000, "time_step": 1e-5}}
+              "integration": {"steps": 5000, "time_step": 1e-5, "max_overlap": 0.3}}
     scene = write_scene(tmp_path, tables)
     result = pdem(1, "run", scene, "--out", str(tmp_path / "a.h5"))
     assert result.returncode == 1 and result.stderr.count("\n") == 1
-    assert "particles 7 and 9 overlap" in result.stderr and "integration.max_overlap" in result.stderr
+    assert "particles 7 and 9 overlap" in result.stderr and "integration.max_overlap = 0.3;" in result.stderr
     assert (tmp_path / "a.h5.partial").exists() and not (tmp_path / "a.h5").exists()
 
 

@@ -6,6 +6,8 @@ against the time of one DEM step of the same run, on the ranks it is started on.
     mpiexec -n 2 python jobs/bench/checkpoint_cost.py    # the same on two ranks
     python jobs/bench/checkpoint_cost.py --n 20000 --thermal radial
 
+The scene is the peers' sheared box (throughput.py, thermal_cost.py) with N particles.
+
 The write includes the neighbour rebuild a checkpoint forces; the read is
 `Checkpoint(path)` plus building the Simulation from it (what `--resume` does
 before its first step). Prints one JSON object (on the root).
@@ -18,53 +20,25 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(os.path.dirname(HERE)))
+sys.path.insert(0, HERE)
 
 from decomposition import make_domain                  # noqa: E402
 from pdem.checkpoint import Checkpoint, Checkpointer   # noqa: E402
 from pdem.scene import load_scene                      # noqa: E402
 from pdem.simulation import Simulation                 # noqa: E402
-
-SCENE = """
-[particles]
-arrangement = "{arrangement}"
-diameter = 1.0e-3
-density = 2500.0
-count = {count}
-velocity_fluctuation = 0.005
-[box]
-boundary = "lees_edwards"
-size_in_diameters = [{edge}, {edge}, {edge}]
-[shear]
-rate = 10.0
-gdot_star = 1.0e-3
-"""
-THERMAL = """
-[thermal]
-model = "{model}"
-shells = {shells}
-peclet = 1.0
-biot = 1.0
-conductivity = 1.0
-top_temperature = 400.0
-bottom_temperature = 300.0
-"""
+from thermal_cost import scene_text                    # noqa: E402  (the peers' sheared box, N particles)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n", type=int, default=100000, help="about this many particles")
+    parser.add_argument("--n", type=int, default=100000, help="particles (a random packing at phi = 0.55)")
     parser.add_argument("--steps", type=int, default=50, help="DEM steps timed")
     parser.add_argument("--thermal", choices=("none", "lumped", "radial"), default="none")
     parser.add_argument("--shells", type=int, default=10)
-    parser.add_argument("--arrangement", choices=("random", "lattice"), default="random",
-                        help="random: a dense bed with contacts (slow to pack); lattice: instant, no contacts")
     args = parser.parse_args()
-    side = round(args.n ** (1 / 3))                # box edge in diameters (phi 0.49 lattice, 0.48 random)
-    text = SCENE.format(edge=side * 1.02, count=side ** 3 if args.arrangement == "lattice" else int(0.98 * side ** 3),
-                        arrangement=args.arrangement)
-    if args.thermal != "none":
-        text += THERMAL.format(model=args.thermal, shells=args.shells)
+    text = scene_text(None, args.n, args.thermal, args.shells)
     # one folder for all ranks of this launch (they share the launcher as parent)
     folder = os.path.join(tempfile.gettempdir(), f"pdem-checkpoint-cost-{os.getppid()}")
     os.makedirs(folder, exist_ok=True)
