@@ -39,7 +39,7 @@ class SerialDomain:
         return np.asarray(value, dtype=np.float64).copy() if np.ndim(value) else value
 
     def max(self, value):
-        return np.array(value, dtype=np.float64) if np.ndim(value) else value
+        return [float(v) for v in value] if isinstance(value, (list, tuple, np.ndarray)) else value
 
     def gather_objects(self, value):
         return [value]

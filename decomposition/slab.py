@@ -116,14 +116,14 @@ class SlabDomain:
         return self.comm.allreduce(value, op=MPI.SUM)
 
     def max(self, value):
-        """Largest value over ranks of a float or, elementwise, of a small array (every
-        step: the buffer form, no pickling). NaN is not ordered: callers that must see
-        a NaN on any rank pass it as +inf."""
-        if np.ndim(value):
-            value = np.ascontiguousarray(value, dtype=np.float64)
+        """Largest value over ranks of a float or, elementwise (as a list), of a short
+        sequence (every step: the buffer form, no pickling). NaN is not ordered: callers
+        that must see a NaN on any rank pass it as +inf."""
+        if isinstance(value, (list, tuple, np.ndarray)):
+            value = np.asarray(value, dtype=np.float64)
             out = np.empty_like(value)
             self.comm.Allreduce(value, out, op=MPI.MAX)
-            return out
+            return out.tolist()
         self._one[0] = value
         self.comm.Allreduce(self._one, self._one_out, op=MPI.MAX)
         return float(self._one_out[0])

@@ -1,9 +1,10 @@
-"""The health guard: non-finite positions, velocities, forces, spins or temperatures,
+"""The health guard: non-finite positions, velocities, forces or temperatures,
 or an overlap beyond `integration.max_overlap` of the smaller diameter, stop the run
 on every rank with one line naming the step, the particle ids and the knob to turn.
 
-It costs nothing measurable: the integrator already returns the largest displacement
-(inf when anything is non-finite), the force pass the largest overlap, and all of it
+It costs nothing measurable: the integrator returns the sum of the squared
+displacements besides their largest (non-finite when anything is), the force pass
+the largest overlap, and all of it
 travels in the one small reduction that every step makes for the rebuild check,
 together with the checkpoint and stop requests."""
 import math
@@ -20,7 +21,6 @@ class Health:
     def __init__(self, scene):
         self.max_overlap = scene.integration.max_overlap
         self.temperature_broken = False
-        self.local = np.zeros(5)
 
     def flag_temperature(self):
         self.temperature_broken = True
@@ -28,14 +28,11 @@ class Health:
     def reduce(self, sim, measure, requests=(0.0, 0.0)):
         """The step's one reduction: [rebuild measure (inf if not finite), largest overlap,
         broken temperatures, checkpoint wanted, stop wanted], each the max over ranks."""
-        v = self.local
-        v[MEASURE] = measure if measure == measure else math.inf
         walls = sim.wall_model
-        v[OVERLAP] = sim.contacts.worst_overlap if walls is None else max(sim.contacts.worst_overlap,
-                                                                          walls.worst_overlap)
-        v[TEMPERATURE] = float(self.temperature_broken)
-        v[CHECKPOINT], v[STOP] = requests
-        return sim.domain.max(v)
+        overlap = sim.contacts.worst_overlap if walls is None else max(sim.contacts.worst_overlap,
+                                                                        walls.worst_overlap)
+        return sim.domain.max([measure if measure == measure else math.inf, overlap,
+                               float(self.temperature_broken), *requests])
 
     def broken(self, reduced):
         return (not math.isfinite(reduced[MEASURE]) or reduced[OVERLAP] > self.max_overlap

@@ -1,6 +1,4 @@
 """Velocity Verlet for translation and rotation (spheres: torque-free rotation is trivial)."""
-import numpy as np
-
 from .jit import inline, kernel
 
 
@@ -13,26 +11,23 @@ def _half_kick(v, omega, force, torque, mass, inertia, i, half):
         omega[i, c] += b * torque[i, c]
 
 
-_EXPONENT = 0x7FF0000000000000     # all exponent bits set: inf or NaN
-
-
 @kernel
-def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp, stream_rate, y_mid,
-               disp_bits, omega_bits):
+def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp, stream_rate, y_mid):
     """Half kick and full drift. Positions are wrapped into the box only at rebuilds,
     so the pair images stored in the neighbour list stay valid in between.
 
     disp accumulates each particle's displacement relative to the streaming flow
-    vx = stream_rate (y - y_mid) since the last rebuild; returns the largest squared one.
+    vx = stream_rate (y - y_mid) since the last rebuild; returns the largest squared one
+    and the sum of them.
     Neighbours drift apart affinely by at most stream_rate |dy| dt, which the
     rebuild check adds separately, so sheared boxes rebuild far less often.
 
-    The health guard rides along: a non-finite position, velocity, force (through
-    the displacement) or spin makes the result inf. disp_bits and omega_bits are int64
-    views of disp and omega: the exponent test on the bits survives fastmath, which
-    may assume that no float is NaN."""
+    The sum is the health guard's probe, free of charge: a non-finite position,
+    velocity or force (through the displacement) makes it non-finite. The caller tests
+    it outside this kernel, where fastmath cannot assume it finite, and a max would
+    drop a NaN where a sum keeps it."""
     worst = 0.0
-    broken = False
+    probe = 0.0
     for i in range(n_owned):
         _half_kick(v, omega, force, torque, mass, inertia, i, 0.5 * dt)
         for c in range(3):
@@ -43,12 +38,8 @@ def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp, str
         d2 = disp[i, 0] ** 2 + disp[i, 1] ** 2 + disp[i, 2] ** 2
         if d2 > worst:
             worst = d2
-        for c in range(3):
-            if (disp_bits[i, c] & _EXPONENT) == _EXPONENT or (omega_bits[i, c] & _EXPONENT) == _EXPONENT:
-                broken = True
-    if broken:
-        return np.inf
-    return worst
+        probe += d2
+    return worst, probe
 
 
 @kernel

@@ -114,8 +114,7 @@ class Simulation:
             self._resume(checkpoint)
         # compile (or load) the integrator now, not inside the timed loop: dt = 0 is a no-op
         st = self.state
-        kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0, self.disp, 0.0, 0.0,
-                   self.disp.view(np.int64), st.omega.view(np.int64))
+        kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0, self.disp, 0.0, 0.0)
         kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0)
 
     # --- declared state
@@ -229,13 +228,13 @@ class Simulation:
             self.fault.before_step(self)
         t0 = _time.perf_counter()
         box.advance(self.dt)
-        worst2 = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned,
-                            self.dt, self.disp, self.stream_rate, 0.5 * box.lengths[1],
-                            self.disp.view(np.int64), st.omega.view(np.int64))
+        worst2, probe = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned,
+                                   self.dt, self.disp, self.stream_rate, 0.5 * box.lengths[1])
         t1 = _time.perf_counter()
         self.time_since_build += self.dt
+        measure = self.rebuild_measure(worst2) if math.isfinite(probe) else math.inf
         requests = self.checkpointer.requests() if self.checkpointer is not None else (0.0, 0.0)
-        reduced = self.health.reduce(self, self.rebuild_measure(worst2), requests)
+        reduced = self.health.reduce(self, measure, requests)
         self.requested = reduced[CHECKPOINT] > 0.0, int(reduced[STOP])     # STOP: the signal number
         t2 = _time.perf_counter()
         if self.health.broken(reduced):
