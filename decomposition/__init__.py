@@ -39,12 +39,17 @@ def max_ranks(length, halo):
     return max(1, int(math.floor(length / halo * (1 + 1e-12))))
 
 
-def make_domain(scene):
-    """The domain for this process: serial on one rank, slabs on several."""
+def make_domain(scene, comm=None):
+    """The domain for this process: serial on one rank, slabs on several. comm: a
+    sub-communicator to run on (a sweep packs points on parts of the job), default all
+    ranks of the launcher."""
     from pdem.box import Box
     d = scene.derived
     box = Box(d.box, scene.box.boundary, d.shear_rate, d.wall_velocity)
-    comm, size, rank = world()
+    if comm is None:
+        comm, size, rank = world()
+    else:
+        size, rank = comm.Get_size(), comm.Get_rank()
     if size == 1:
         return SerialDomain(box)
     dec = scene.decomposition

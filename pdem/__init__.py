@@ -25,3 +25,18 @@ def _numba_cache_dir():
 
 if "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = _numba_cache_dir()
+
+
+_API = {"load_scene": "api", "Simulation": "api", "open_results": "results", "Results": "results"}
+
+
+def __getattr__(name):
+    """pdem.load_scene, pdem.Simulation, pdem.open_results: imported on first use, so
+    `import pdem` stays cheap (and sets the numba cache folder before numba loads)."""
+    if name in _API:
+        import importlib
+        return getattr(importlib.import_module(f".{_API[name]}", __name__), name)
+    raise AttributeError(f"module 'pdem' has no attribute {name!r}")
+
+
+__all__ = ["load_scene", "Simulation", "open_results", "Results", "__version__"]

@@ -1,4 +1,4 @@
-"""The `pdem` command: run, validate, info."""
+"""The `pdem` command: run, validate, info, sweep, average, plot."""
 import argparse
 import json
 import os
@@ -63,29 +63,33 @@ class _Progress:
 
 def _resume_scene(args, extra):
     """The checkpoint and its scene, with the overrides that may change on resume."""
-    from .checkpoint import Checkpoint, check_resume_scene
-    from .scene import load_scene
+    from .checkpoint import Checkpoint
     if getattr(args, "scene", None):
         raise SceneError("SCENE", args.scene, "--resume takes the scene from the checkpoint; give one or the other")
     checkpoint = Checkpoint(args.resume)
+    return checkpoint, _resume_scene_from(checkpoint, list(args.set or []) + extra, args.out is not None)
+
+
+def _resume_scene_from(checkpoint, overrides, out_given=None):
+    """The scene of `checkpoint` with `overrides` (only those that may change on resume)."""
+    from .checkpoint import check_resume_scene
+    from .scene import load_scene
     original = load_scene(text=checkpoint.scene_text, source_dir=checkpoint.scene_dir)
-    if args.out is None and os.path.abspath(original.output.file) != checkpoint.results_file:
+    extra = []
+    if out_given is None:
+        out_given = any(item.startswith("output.file=") for item in overrides)
+    if not out_given and os.path.abspath(original.output.file) != checkpoint.results_file:
         extra.append(f"output.file={json.dumps(checkpoint.results_file)}")     # the run's own file, from anywhere
-    scene = load_scene(text=checkpoint.scene_text, overrides=list(args.set or []) + extra,
+    scene = load_scene(text=checkpoint.scene_text, overrides=list(overrides) + extra,
                        source_dir=checkpoint.scene_dir)
     check_resume_scene(original, scene)
     if scene.integration.steps < checkpoint.step:
         raise SceneError("integration.steps", scene.integration.steps,
                          f"is the whole length of the run; the checkpoint is at step {checkpoint.step} already")
-    return checkpoint, scene
+    return scene
 
 
 def cmd_run(args):
-    from decomposition import make_domain
-    from .checkpoint import Checkpointer
-    from .errors import CheckpointError, OutputError
-    from .output import RankSnapshots, ResultsWriter
-    from .simulation import Simulation
     extra = []
     if args.steps is not None:
         extra.append(f"integration.steps={args.steps}")
@@ -96,58 +100,53 @@ def cmd_run(args):
         checkpoint, scene = _resume_scene(args, extra)
     else:
         scene = _load(args, extra)
+    return run_scene(scene, checkpoint)
+
+
+def run_scene(scene, checkpoint=None, comm=None, quiet=False):
+    """`pdem run` of a loaded scene (from its start or a checkpoint) on this process or
+    the ranks of `comm`: results file, checkpoints, signals, the summary lines."""
+    from decomposition import world
+    from .api import Simulation
+    from .errors import CheckpointError, OutputError
     _check_output_path(scene)
-    domain = make_domain(scene)
-    per_rank = scene.decomposition.snapshots == "per_rank"
-    if checkpoint is not None and per_rank and domain.size != checkpoint.n_ranks:
+    n_ranks = comm.Get_size() if comm is not None else world()[1]
+    if (checkpoint is not None and scene.decomposition.snapshots == "per_rank" and n_ranks != checkpoint.n_ranks):
         raise CheckpointError(f"{checkpoint.path}: per_rank snapshots resume on the rank count that wrote them "
                               f"({checkpoint.n_ranks}); or --set decomposition.snapshots=gathered")
     d = scene.derived
     steps = scene.integration.steps
     start = checkpoint.step if checkpoint is not None else 0
-    if domain.is_root:
+    root = (comm.Get_rank() if comm is not None else world()[2]) == 0
+    say = root and not quiet
+    if say:
         resumed = f", resumed at step {start} from {checkpoint.path}" if checkpoint is not None else ""
-        print(f"pdem {__version__}: {d.n_particles} particles on {domain.size} rank(s), {scene.box.boundary} box "
+        print(f"pdem {__version__}: {d.n_particles} particles on {n_ranks} rank(s), {scene.box.boundary} box "
               f"{' x '.join(f'{v:.4g}' for v in d.box)} m, dt = {d.dt:.4g} s, {steps} steps{resumed}", flush=True)
     t_setup = time.perf_counter()
-    sim = Simulation(scene, domain, checkpoint=checkpoint)
-    writer = (ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size, resume=checkpoint)
-              if domain.is_root else None)
-    if writer is not None and sim.thermal is not None:
-        writer.add_group("thermal", {"shell_radii": sim.thermal.shell_radii()})
-        writer.xdmf_scalars = ("T_surface", "T_vol")
-    if per_rank:
-        sim.rank_snapshots = RankSnapshots(scene.output.file, domain.rank, resume_step=start if checkpoint else None)
-    sim.checkpointer = Checkpointer(scene, domain)
-    sim.checkpointer.install_signal_handlers()
-    if checkpoint is None:
-        sim.write_initial(writer)
-    progress = _Progress(steps - start) if (domain.is_root and steps - start >= 1000) else None
+    sim = Simulation(scene, output=True, resume=checkpoint, comm=comm, signals=True)
+    engine = sim.engine
+    progress = _Progress(steps - start) if (say and steps - start >= 1000) else None
     t_run = time.perf_counter()
     ok = False
     try:
-        sim.run(steps - start, writer, progress, record=True)
+        sim.run(steps - start, progress)
         ok = True
     except OutputError as err:
-        newest = sim.checkpointer.last_path or (checkpoint.path if checkpoint is not None else None)
+        newest = engine.checkpointer.last_path or (checkpoint.path if checkpoint is not None else None)
         kept = f"; the newest checkpoint {newest} is intact" if newest and newest not in str(err) else ""
         raise OutputError(f"{err}{kept}", err.collective) from None
     finally:
         if progress:
             progress.close()
-        if sim.rank_snapshots is not None:
-            sim.rank_snapshots.close(success=ok)
-        if writer is not None:
-            writer.add_group("run", {}, {"wall_seconds": time.perf_counter() - t_run,
-                                         **{f"seconds_{k}": v for k, v in sim.timers.items()}})
-            writer.close(success=ok)
+        sim.close(success=ok)
     wall = time.perf_counter() - t_run
     last = sim.sample()
-    if domain.is_root:
+    if say:
         done = steps - start
         rate = d.n_particles * done / max(wall, 1e-9)
         print(f"done: {done} steps in {wall:.2f} s ({rate:.3g} particle-steps/s; setup and compilation {t_run - t_setup:.2f} s), "
-              f"{sim.nlist.builds} neighbour builds")
+              f"{engine.nlist.builds} neighbour builds")
         print(f"  strain {last['strain']:.4g}, contacts {int(last['n_contacts'])}, coordination "
               f"{last['coordination']:.3f}, pressure {last['pressure']:.4g} Pa, "
               f"fluctuation KE {last['kinetic_energy']:.4g} J")
@@ -188,6 +187,88 @@ def cmd_info(args):
     return 0
 
 
+def cmd_sweep(args):
+    from decomposition import world
+    from .sweep import load_sweep, run_local, run_packed, write_slurm, write_table
+    sweep = load_sweep(args.sweep)          # every point validated before anything runs
+    out = os.path.abspath(args.out or os.path.join(os.path.dirname(sweep.path), "sweep_" + os.path.splitext(
+        os.path.basename(sweep.path))[0]))
+    comm, size, rank = world()
+    if rank == 0:
+        parent = os.path.dirname(out)
+        if not os.path.isdir(parent):
+            raise SceneError("--out", args.out, f"folder {parent} does not exist")
+        os.makedirs(out, exist_ok=True)
+    if args.slurm:
+        script = write_slurm(sweep, out, args.time)
+        print(f"pdem sweep: {len(sweep.points)} points; wrote {script} (submit with: sbatch {script})")
+        return 0
+    if args.table_only:
+        csv_path, h5_path, rows = write_table(sweep, out)
+        print(f"pdem sweep: wrote {csv_path} and {h5_path} ({len(rows)} rows)")
+        return 0
+    points = sweep.points
+    if args.point is not None:
+        if not 0 <= args.point < len(points):
+            raise SceneError("--point", args.point, f"the sweep has points 0..{len(points) - 1}")
+        points = [points[args.point]]
+    if size > 1:
+        if args.point is not None:
+            sweep.ranks = size          # one point (an array task) on all the job's ranks
+        sweep.points, all_points = points, sweep.points
+        failed, stopped = run_packed(sweep, out, comm)
+        sweep.points = all_points
+    else:
+        failed, stopped = run_local(sweep, out, max(1, args.jobs), points)
+    if rank == 0:
+        csv_path, h5_path, rows = write_table(sweep, out)
+        done = sum(1 for r in rows if r["status"].startswith("done"))
+        print(f"pdem sweep: {done} of {len(rows)} points done; wrote {csv_path} and {h5_path}")
+        if failed:
+            names = ", ".join(f"{p.name} ({p.label})" for p in failed)
+            print(f"pdem: sweep: {len(failed)} point(s) failed: {names}; see {out}/points/<point>.log",
+                  file=sys.stderr)
+    if stopped:
+        return 75
+    return EXIT_RUN_ERROR if failed else 0
+
+
+def cmd_average(args):
+    from .results import open_results
+    res = open_results(args.results)
+    names = args.quantity or None
+    averages = res.averages(names, args.start_step)
+    if args.json:
+        print(json.dumps({k: v.as_dict() for k, v in averages.items()}, indent=2))
+        return 0
+    print(f"{args.results}: {len(res.series['step'])} samples, steps 0..{int(res.series['step'][-1])}; "
+          "steady state from MSER-5, errors from batch means")
+    print(f"{'quantity':>22} {'start step':>10} {'mean':>14} {'std. error':>12} {'n_indep':>8}  steady")
+    for name, a in averages.items():
+        print(f"{name:>22} {a.start_step:>10d} {a.mean:>14.6g} {a.error:>12.3g} {a.n_independent:>8.1f}  "
+              f"{'yes' if a.steady else 'NO (run longer)'}")
+    return 0
+
+
+def cmd_plot(args):
+    from . import plot
+    if args.source.endswith((".csv",)) or args.x or args.y:
+        if not (args.x and args.y):
+            raise SceneError("--x/--y", None, "a table plot needs --x COLUMN and --y COLUMN")
+        out = args.o or os.path.splitext(args.source)[0] + f"_{args.y}_vs_{args.x}.png"
+        fits = plot.plot_table(args.source, args.x, args.y, out, by=args.by, logx=args.logx, logy=args.logy,
+                               fit=args.fit)
+        for label, fit in fits.items():
+            print(f"{label}: {args.y} ~ {fit['prefactor']:.4g} {args.x}^{fit['exponent']:.4g} "
+                  f"(95 % interval of the exponent {fit['low']:.4g} .. {fit['high']:.4g}, {fit['n']} points)")
+        print(f"wrote {out}")
+        return 0
+    out = args.o or os.path.splitext(args.source)[0] + "_plots"
+    for path in plot.plot_results(args.source, out):
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(prog="pdem", description="Discrete element simulation of granular flows.")
     parser.add_argument("--version", action="version", version=f"pdem {__version__}")
@@ -210,6 +291,31 @@ def build_parser():
     info.add_argument("--json", action="store_true", help="one JSON object")
     info.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help=set_help)
     info.set_defaults(func=cmd_info)
+    sweep = sub.add_parser("sweep", help="run a sweep over scene keys and tabulate steady-state averages")
+    sweep.add_argument("sweep", help="sweep file (TOML): scene, [set], [axes], zip, ranks")
+    sweep.add_argument("--jobs", type=int, default=1, help="points run at once on this machine (default 1)")
+    sweep.add_argument("--out", help="results folder (default: sweep_<name> beside the sweep file)")
+    sweep.add_argument("--slurm", action="store_true", help="write DIR/sweep.slurm, an array job, and run nothing")
+    sweep.add_argument("--time", default="24:00:00", help="--slurm: time limit per array task")
+    sweep.add_argument("--point", type=int, help="run only this point (an array task)")
+    sweep.add_argument("--table-only", action="store_true", help="only rebuild DIR/table.csv and table.h5")
+    sweep.set_defaults(func=cmd_sweep)
+    avg = sub.add_parser("average", help="steady-state averages with standard errors of a results file")
+    avg.add_argument("results")
+    avg.add_argument("--json", action="store_true", help="one JSON object")
+    avg.add_argument("--quantity", action="append", help="only this quantity (repeatable; any scalar series)")
+    avg.add_argument("--start-step", type=int, help="average from this step instead of the detected start")
+    avg.set_defaults(func=cmd_average)
+    plt = sub.add_parser("plot", help="figures of a results file, or of a sweep table (needs the plot extra)")
+    plt.add_argument("source", help="RESULTS.h5, or TABLE.csv / table.h5 with --x and --y")
+    plt.add_argument("-o", help="output folder (results) or PNG file (table)")
+    plt.add_argument("--x", help="table column on the x axis")
+    plt.add_argument("--y", help="table column on the y axis (its _err column gives the error bars)")
+    plt.add_argument("--by", help="one curve per value of this column")
+    plt.add_argument("--logx", action="store_true")
+    plt.add_argument("--logy", action="store_true")
+    plt.add_argument("--fit", choices=("power",), help="fit y = a x^b per curve; b and its 95 % interval")
+    plt.set_defaults(func=cmd_plot)
     return parser
 
 
