@@ -97,7 +97,9 @@ class Simulation:
 
     @property
     def _sink(self):
-        return self.writer if self.writer is not None else (self.memory if self.domain.is_root else None)
+        # in memory every rank keeps the (reduced, hence equal) rows: sample() then needs no
+        # collective on one rank that another skips
+        return self.writer if self.writer is not None else self.memory
 
     def run(self, steps, progress=None):
         """Advance `steps` DEM steps (collective: every rank calls it)."""
@@ -140,7 +142,8 @@ class Simulation:
 
     @property
     def series(self):
-        """The series recorded so far (in memory, or read back from the writer), on the root."""
+        """The series recorded so far: in memory on every rank, or read back from the results
+        file on the root."""
         if self.memory is not None:
             return self.memory.series_so_far()
         return self.writer.series_so_far() if self.writer is not None else {}
@@ -169,7 +172,9 @@ class Simulation:
 
 
 class _MemorySeries:
-    """The series kept in memory (output=None); snapshots are not kept."""
+    """The series kept in memory (output=None), on every rank; snapshots are not kept."""
+
+    keeps_snapshots = False
 
     def __init__(self):
         self.rows = []

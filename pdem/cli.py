@@ -189,7 +189,7 @@ def cmd_info(args):
 
 def cmd_sweep(args):
     from decomposition import world
-    from .sweep import load_sweep, run_local, run_packed, write_slurm, write_table
+    from .sweep import load_sweep, run_local, run_packed, run_point, write_slurm, write_table
     sweep = load_sweep(args.sweep)          # every point validated before anything runs
     out = os.path.abspath(args.out or os.path.join(os.path.dirname(sweep.path), "sweep_" + os.path.splitext(
         os.path.basename(sweep.path))[0]))
@@ -207,19 +207,17 @@ def cmd_sweep(args):
         csv_path, h5_path, rows = write_table(sweep, out)
         print(f"pdem sweep: wrote {csv_path} and {h5_path} ({len(rows)} rows)")
         return 0
-    points = sweep.points
-    if args.point is not None:
-        if not 0 <= args.point < len(points):
-            raise SceneError("--point", args.point, f"the sweep has points 0..{len(points) - 1}")
-        points = [points[args.point]]
-    if size > 1:
-        if args.point is not None:
-            sweep.ranks = size          # one point (an array task) on all the job's ranks
-        sweep.points, all_points = points, sweep.points
+    if args.point is not None:         # one point on all of this job's ranks (a SLURM array task)
+        if not 0 <= args.point < len(sweep.points):
+            raise SceneError("--point", args.point, f"the sweep has points 0..{len(sweep.points) - 1}")
+        if rank == 0:
+            os.makedirs(os.path.join(out, "points"), exist_ok=True)
+        run_point(sweep, sweep.points[args.point], out, comm)
+        failed, stopped = [], False
+    elif size > 1:
         failed, stopped = run_packed(sweep, out, comm)
-        sweep.points = all_points
     else:
-        failed, stopped = run_local(sweep, out, max(1, args.jobs), points)
+        failed, stopped = run_local(sweep, out, max(1, args.jobs))
     if rank == 0:
         csv_path, h5_path, rows = write_table(sweep, out)
         done = sum(1 for r in rows if r["status"].startswith("done"))
@@ -257,7 +255,7 @@ def cmd_plot(args):
             raise SceneError("--x/--y", None, "a table plot needs --x COLUMN and --y COLUMN")
         out = args.o or os.path.splitext(args.source)[0] + f"_{args.y}_vs_{args.x}.png"
         fits = plot.plot_table(args.source, args.x, args.y, out, by=args.by, logx=args.logx, logy=args.logy,
-                               fit=args.fit)
+                               fit=args.fit, where=args.where, fit_range=args.fit_range)
         for label, fit in fits.items():
             print(f"{label}: {args.y} ~ {fit['prefactor']:.4g} {args.x}^{fit['exponent']:.4g} "
                   f"(95 % interval of the exponent {fit['low']:.4g} .. {fit['high']:.4g}, {fit['n']} points)")
@@ -315,6 +313,8 @@ def build_parser():
     plt.add_argument("--logx", action="store_true")
     plt.add_argument("--logy", action="store_true")
     plt.add_argument("--fit", choices=("power",), help="fit y = a x^b per curve; b and its 95 % interval")
+    plt.add_argument("--fit-range", nargs=2, type=float, metavar=("LO", "HI"), help="fit only LO <= x <= HI")
+    plt.add_argument("--where", action="append", metavar="COLUMN=VALUE", help="only these rows (repeatable)")
     plt.set_defaults(func=cmd_plot)
     return parser
 

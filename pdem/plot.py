@@ -188,11 +188,33 @@ def _error_column(table, column):
     return table.get(base + "_err")
 
 
-def plot_table(path, x, y, out, by=None, logx=False, logy=False, fit=None):
-    """y against x with error bars, one curve per value of `by`; returns {label: fit}."""
+def _select(table, where, path):
+    """Rows where every COLUMN=VALUE of `where` holds (numbers compared to 1e-9 relative)."""
+    mask = None
+    for item in where or ():
+        if "=" not in item:
+            raise SceneError("--where", item, "give COLUMN=VALUE")
+        name, value = item.split("=", 1)
+        column = table[_column(table, name.strip(), path)]
+        try:
+            keep = np.isclose(np.asarray(column, float), float(value), rtol=1e-9, atol=0.0)
+        except ValueError:
+            keep = column == value.strip()
+        mask = keep if mask is None else mask & keep
+    if mask is None:
+        return table
+    if not mask.any():
+        raise SceneError("--where", " ".join(where), "selects no row of the table")
+    return {k: np.asarray(v)[mask] for k, v in table.items()}
+
+
+def plot_table(path, x, y, out, by=None, logx=False, logy=False, fit=None, where=None, fit_range=None,
+               table=None, title=None):
+    """y against x with error bars, one curve per value of `by`; returns {label: fit}.
+    where: ["COLUMN=VALUE", ...] selects rows; fit_range: (lo, hi) of x for the fit."""
     from .sweep import read_table
     plt = _pyplot()
-    table = read_table(path)
+    table = _select(table if table is not None else read_table(path), where, path)
     xc, yc = _column(table, x, path), _column(table, y, path)
     xv, yv = np.asarray(table[xc], float), np.asarray(table[yc], float)
     xe, ye = _error_column(table, xc), _error_column(table, yc)
@@ -210,12 +232,14 @@ def plot_table(path, x, y, out, by=None, logx=False, logy=False, fit=None):
         yerr = None if ye is None else np.asarray(ye, float)[mask][order]
         xerr = None if xe is None else np.asarray(xe, float)[mask][order]
         if fit == "power":
-            result = power_fit(xs, ys, yerr)
+            in_range = np.ones(len(xs), bool) if fit_range is None else (xs >= fit_range[0]) & (xs <= fit_range[1])
+            result = power_fit(xs[in_range], ys[in_range], None if yerr is None else yerr[in_range])
             if result is not None:
                 fits[label] = result
                 label += (f": exponent {result['exponent']:.3g} "
                           f"[{result['low']:.3g}, {result['high']:.3g}] (95 %)")
-                grid = np.geomspace(np.nanmin(xs[xs > 0]), np.nanmax(xs), 50)
+                fitted = xs[in_range & (xs > 0)]
+                grid = np.geomspace(np.nanmin(fitted), np.nanmax(fitted), 50)
                 ax.plot(grid, result["prefactor"] * grid ** result["exponent"], "--", lw=1)
         ax.errorbar(xs, ys, yerr=yerr, xerr=xerr, fmt="o", capsize=3, label=label)
     if logx:
@@ -225,6 +249,8 @@ def plot_table(path, x, y, out, by=None, logx=False, logy=False, fit=None):
     ax.set_xlabel(xc)
     ax.set_ylabel(yc)
     ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title, fontsize=9)
     fig.tight_layout()
     folder = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(folder):

@@ -127,6 +127,8 @@ SCHEMA = {
         "slip_velocity": Key("float", None, "particle-fluid slip speed [m/s] for the Reynolds number of a nusselt correlation", _nonneg),
         "fluid_temperature": Key("float", None, "T_f [K] (default: mean of top and bottom temperature)", _range(0.0, None)),
         "initial_temperature": Key("float", None, "T_0 of every particle and shell [K] (default: T_f)", _range(0.0, None)),
+        "initial_profile": Key("str", "uniform", "start temperatures: uniform (initial_temperature), or linear across y from bottom_temperature to top_temperature (between the held regions; the conduction profile, which shortens the transient of weakly cooled beds); a particle file's T column takes precedence",
+                               choices=("uniform", "linear")),
         "top_temperature": Key("float", None, "T_top [K]: region A (sheared box) or the top wall", _range(0.0, None)),
         "bottom_temperature": Key("float", None, "T_bot [K]: region C (sheared box) or the bottom wall", _range(0.0, None)),
         "fixed_region_thickness": Key("float", 0.0, "sheared box: particles within this distance [m] of y = 0 and y = Ly are held at T_bot and T_top (Fig. 3.7); 0: none", _nonneg),

@@ -102,6 +102,8 @@ class Simulation:
         self.contact_models = [m for m in (self.contacts, self.wall_model) if m is not None]
         self.stepping_models = [m for m in self.models if type(m).after_step is not Model.after_step]
         if checkpoint is None:
+            if self.thermal is not None:
+                self.thermal.start_profile(self.state.x[:self.state.n_owned, 1])
             if self.thermal is not None and scene.particles.arrangement == "file" and state is None:
                 start = scene.initial_state.temperatures_of(self.state.ids[:self.state.n_owned])
                 if start is not None:          # a T column: each particle's start temperature
@@ -326,7 +328,7 @@ class Simulation:
         t0 = _time.perf_counter()
         if writer is not None:
             writer.append_series(row)
-        if snapshot:
+        if snapshot and getattr(writer, "keeps_snapshots", True):     # an in-memory series keeps none
             fields = self.snapshot_fields()
             if self.rank_snapshots is None:
                 gathered = self.domain.gather(tuple(fields.values()))

@@ -4,7 +4,7 @@ averages with standard errors (DIR/table.csv, DIR/table.h5).
 
 Sweep file (TOML):
     scene = "../../scenes/sheared_box.toml"     # relative to the sweep file
-    zip = false                                 # true: the axes advance together
+    zip = false             # true: all axes advance together; a list: those axes do (product with the rest)
     ranks = 1                                   # ranks per point
     [set]
     "integration.steps" = 200000
@@ -124,21 +124,34 @@ def load_sweep(path):
     if not isinstance(axes_raw, dict) or not axes_raw:
         raise _error(path, "axes", axes_raw, "required: a table of scene keys and their values")
     axes = {_full_key(path, k): _axis_values(path, k, v) for k, v in axes_raw.items()}
-    zipped = bool(raw.get("zip", False))
+    zipped = raw.get("zip", False)
+    if isinstance(zipped, list):
+        zipped = [_full_key(path, k) for k in zipped]
+        missing = [k for k in zipped if k not in axes]
+        if missing or len(zipped) < 2:
+            raise _error(path, "zip", raw["zip"], f"names axes to advance together (at least two); "
+                         f"not axes: {', '.join(missing) or '-'}")
+    elif not isinstance(zipped, bool):
+        raise _error(path, "zip", zipped, "true (all axes advance together), false (product), or a list of axes")
     ranks = raw.get("ranks", 1)
     if not isinstance(ranks, int) or ranks < 1:
         raise _error(path, "ranks", ranks, "ranks per point must be an integer >= 1")
     minutes = raw.get("checkpoint_minutes", DEFAULT_CHECKPOINT_MINUTES)
     if not isinstance(minutes, (int, float)) or minutes < 0:
         raise _error(path, "checkpoint_minutes", minutes, "minutes between checkpoints of a point, >= 0")
-    if zipped:
-        lengths = {k: len(v) for k, v in axes.items()}
-        if len(set(lengths.values())) > 1:
-            raise _error(path, "zip", True, f"zipped axes need equal lengths, got {lengths}")
-        combos = list(zip(*axes.values()))
-    else:
-        combos = list(itertools.product(*axes.values()))
-    sweep = Sweep(os.path.abspath(path), scene_path, axes, fixed, zipped, ranks, float(minutes), text=text)
+    together = list(axes) if zipped is True else (zipped or [])
+    lengths = {k: len(axes[k]) for k in together}
+    if len(set(lengths.values())) > 1:
+        raise _error(path, "zip", raw.get("zip"), f"zipped axes need equal lengths, got {lengths}")
+    # one compound axis of the zipped keys, the product with every other axis
+    compound = [dict(zip(together, values)) for values in zip(*(axes[k] for k in together))] if together else [{}]
+    others = [k for k in axes if k not in together]
+    combos = []
+    for first in compound:
+        for rest in itertools.product(*(axes[k] for k in others)):
+            merged = {**first, **dict(zip(others, rest))}
+            combos.append(tuple(merged[k] for k in axes))
+    sweep = Sweep(os.path.abspath(path), scene_path, axes, fixed, together, ranks, float(minutes), text=text)
     width = max(3, len(str(len(combos) - 1)))
     base = [_override_text(k, v) for k, v in fixed.items()]
     if minutes > 0 and "checkpoint.wall_interval" not in fixed:
@@ -197,7 +210,7 @@ def point_status(sweep, point, out_dir):
         return "extend", path
     checkpoints = list_checkpoints(path)
     if checkpoints:
-        return "resume", checkpoints[-1]
+        return "resume", checkpoints[-1][1]
     return ("partial" if os.path.exists(path + ".partial") else "new"), None
 
 
@@ -312,75 +325,86 @@ def _last_line(path):
         return ""
 
 
-def run_packed(sweep, out_dir, comm):
-    """Points on sub-communicators of `sweep.ranks` ranks of one mpiexec job (round-robin);
-    each group runs its points in-process, one after the other."""
-    from decomposition.groups import split_groups
+def run_point(sweep, point, out_dir, comm=None):
+    """One point in this process (on the ranks of `comm`, default all of the job's):
+    skipped when done, resumed from its newest checkpoint when there is one."""
     from .checkpoint import Checkpoint
     from .cli import _resume_scene_from, run_scene
+    status, ref = point_status(sweep, point, out_dir)
+    if status == "done":
+        return "done"
+    if status == "resume":
+        checkpoint = Checkpoint(ref)
+        scene = _resume_scene_from(checkpoint, [f"output.file={json.dumps(point_file(out_dir, point))}",
+                                                f"integration.steps={point.scene.integration.steps}"])
+    else:
+        checkpoint, scene = None, point_scene_text(sweep, point, out_dir)
+    run_scene(scene, checkpoint, comm=comm, quiet=True)
+    return "ran"
+
+
+def run_packed(sweep, out_dir, comm):
+    """Points on sub-communicators of `sweep.ranks` ranks of one mpiexec job (round-robin);
+    each group runs its points in-process, one after the other. A point that stops with a
+    RunError (collective within its group) is reported; the others go on."""
+    from decomposition.groups import split_groups
+    from .errors import RunError
     group_comm, group, n_groups = split_groups(comm, sweep.ranks)
     if comm.Get_rank() == 0:
         os.makedirs(os.path.join(out_dir, "points"), exist_ok=True)
     comm.Barrier()
     failed = []
     for point in sweep.points[group::n_groups] if group is not None else []:
-        status, ref = point_status(sweep, point, out_dir)
-        if status == "done":
-            continue
-        from .errors import RunError
         try:
-            if status == "resume":
-                checkpoint = Checkpoint(ref)
-                scene = _resume_scene_from(checkpoint, [f"output.file={json.dumps(point_file(out_dir, point))}",
-                                                        f"integration.steps={point.scene.integration.steps}"])
-            else:
-                checkpoint, scene = None, point_scene_text(sweep, point, out_dir)
-            run_scene(scene, checkpoint, comm=group_comm, quiet=True)
-            if group_comm.Get_rank() == 0:
-                print(f"pdem sweep: {point.name} done ({point.label}) on ranks of group {group}", file=sys.stderr)
-        except RunError as err:      # collective within the point: its group goes on
+            if run_point(sweep, point, out_dir, group_comm) == "ran" and group_comm.Get_rank() == 0:
+                print(f"pdem sweep: {point.name} done ({point.label}) on group {group} "
+                      f"({group_comm.Get_size()} ranks)", file=sys.stderr, flush=True)
+        except RunError as err:
             failed.append(point)
             if group_comm.Get_rank() == 0:
-                print(f"pdem sweep: {point.name} FAILED ({point.label}): {err}", file=sys.stderr)
+                print(f"pdem sweep: {point.name} FAILED ({point.label}): {err}", file=sys.stderr, flush=True)
     comm.Barrier()
     all_failed = comm.gather([p.index for p in failed], root=0)
-    return ([sweep.points[i] for part in all_failed for i in part] if comm.Get_rank() == 0 else []), False
+    by_index = {p.index: p for p in sweep.points}
+    return ([by_index[i] for part in all_failed for i in part] if comm.Get_rank() == 0 else []), False
 
 
 SLURM_TEMPLATE = """#!/bin/bash
 # pdem sweep as a SLURM array job: one array task per point ({n} points), each resumable.
-# Submit:   sbatch {script}
-# A task stopped by its time limit (SIGUSR1 300 s before it) checkpoints, exits with 75
-# and requeues itself; the next start resumes from the newest checkpoint. Every task
-# rebuilds {table} when its point is done (the last one to finish writes it complete).
+#   sbatch {script}
+# SLURM sends SIGUSR1 to the tasks 300 s before the time limit (--signal=USR1@300): the
+# point writes a checkpoint, exits with 75 and the task requeues itself; the next start
+# resumes from the newest checkpoint (a finished point is skipped). Each task rebuilds
+# {table} when its point is done (the last to finish writes it complete; or run
+# `pdem sweep {sweep} --out {out} --table-only`).
 #SBATCH --job-name={name}
 #SBATCH --array=0-{last}
 #SBATCH --ntasks={ranks}
+#SBATCH --cpus-per-task=1
 #SBATCH --time={time}
-#SBATCH --signal=B:USR1@300
+#SBATCH --signal=USR1@300
 #SBATCH --requeue
+#SBATCH --open-mode=append
 #SBATCH --output={out}/points/slurm-%A_%a.log
 set -uo pipefail
+module load python openmpi 2>/dev/null || true
+export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1
 cd {cwd}
-{launcher}{python} -m pdem sweep {sweep} --out {out} --point "$SLURM_ARRAY_TASK_ID" &
-child=$!
-trap 'kill -USR1 $child' USR1 TERM
-wait $child; status=$?
-if [ $status -eq 75 ]; then scontrol requeue "$SLURM_JOB_ID"; exit 0; fi
-exit $status
+srun --mpi=pmix -n {ranks} {python} -m pdem sweep {sweep} --out {out} --point "$SLURM_ARRAY_TASK_ID"
+status=$?
+if [ "$status" -eq 75 ]; then scontrol requeue "$SLURM_JOB_ID"; exit 0; fi
+exit "$status"
 """
 
 
 def write_slurm(sweep, out_dir, time_limit="24:00:00"):
     os.makedirs(os.path.join(out_dir, "points"), exist_ok=True)
     script = os.path.join(out_dir, "sweep.slurm")
-    launcher = f"srun -n {sweep.ranks} " if sweep.ranks > 1 else ""
     text = SLURM_TEMPLATE.format(
         n=len(sweep.points), script=shlex.quote(script), table=os.path.join(out_dir, "table.csv"),
         name=re.sub(r"[^A-Za-z0-9_.-]", "_", os.path.splitext(os.path.basename(sweep.path))[0]),
         last=len(sweep.points) - 1, ranks=sweep.ranks, time=time_limit, out=shlex.quote(out_dir),
-        cwd=shlex.quote(os.getcwd()), launcher=launcher, python=shlex.quote(sys.executable),
-        sweep=shlex.quote(sweep.path))
+        cwd=shlex.quote(os.getcwd()), python=shlex.quote(sys.executable), sweep=shlex.quote(sweep.path))
     with open(script, "w") as fh:
         fh.write(text)
     os.chmod(script, 0o755)
@@ -411,7 +435,8 @@ def point_row(sweep, point, out_dir):
     if os.path.exists(path):
         res = open_results(path)
         averages = res.averages()
-        row["status"] = "done" if all(a.steady for a in averages.values()) else "done (not steady)"
+        drifting = [name for name, a in averages.items() if not a.steady and not name.endswith("_star")]
+        row["status"] = "done" if not drifting else f"done (not steady: {' '.join(drifting)})"
         row["steps"] = int(res.series["step"][-1])
     else:
         row["status"] = "pending" if not os.path.exists(path + ".partial") else "incomplete"

@@ -28,6 +28,7 @@ class ThermalModel(Model):
         self.shells = th.shells
         self.lam, self.cp = th.conductivity, th.heat_capacity
         self.interval, self.dt = th.interval, th.dt
+        self.steps_per_contact = scene.integration.steps_per_contact
         self.radiation = None        # the stiff heat source (radiation.model.RadiationModel), if enabled
         self.walls = scene.box.boundary == "walls"
         self.height = scene.derived.box[1]
@@ -45,6 +46,18 @@ class ThermalModel(Model):
 
     def attach(self, source):
         self.radiation = source
+
+    def start_profile(self, y):
+        """initial_profile = linear: T from bottom to top temperature across y, held at the
+        ends within the fixed regions (the conduction profile of the bed)."""
+        th = self.th
+        if th.initial_profile != "linear":
+            return
+        span = self.height - 2 * th.region
+        frac = np.clip((y - th.region) / span, 0.0, 1.0)
+        start = th.bottom + (th.top - th.bottom) * frac
+        self.T[:] = start[:, None]
+        self.T_surface[:len(start)] = start
 
     # ----- declared state
     def declare(self, sim):
@@ -188,8 +201,15 @@ class ThermalModel(Model):
                            f"its conductance): lower thermal.shells (now {self.shells}) or use thermal.model = 'lumped'",
                            collective=True)
         if worst > 1.0:
+            if self.interval > 1:
+                fix = f"lower thermal.coupling_interval (now {self.interval})"
+            else:     # one DEM step already: only a shorter DEM step or a thicker surface shell helps
+                # checked every thermal step, this is the first excursion: deeper overlaps may follow
+                fix = (f"the thermal step is one DEM step already: raise integration.steps_per_contact (now "
+                       f"{self.steps_per_contact:g}; try {2 * self.steps_per_contact:g})"
+                       + (f", or use fewer thermal.shells (now {self.shells})" if self.shells > 1 else ""))
             raise RunError(f"the thermal step {self.dt:.3g} s is above the contact coupling limit "
-                           f"({worst:.2f}x); lower thermal.coupling_interval (now {self.interval})", collective=True)
+                           f"({worst:.2f}x); {fix}", collective=True)
 
     # ----- diagnostics
     def energy(self, st):

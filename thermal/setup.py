@@ -78,6 +78,13 @@ def derive_thermal(scene, d):
     else:
         raise SceneError("thermal.fluid_temperature", None, "required (or give top and bottom temperatures)")
     th.initial = t.initial_temperature if t.initial_temperature is not None else th.fluid
+    th.initial_profile = t.initial_profile
+    if t.initial_profile == "linear":
+        if th.top is None:
+            raise SceneError("thermal.initial_profile", "linear", "needs thermal.top_temperature and bottom_temperature")
+        if t.initial_temperature is not None:
+            raise SceneError("thermal.initial_temperature", t.initial_temperature,
+                             "a linear initial_profile runs from bottom to top temperature; remove one of them")
     th.region = t.fixed_region_thickness
     if scene.box.boundary == "walls":
         if th.region:
