@@ -231,6 +231,7 @@ def plot_table(path, x, y, out, by=None, logx=False, logy=False, fit=None, where
         xs, ys = xv[mask][order], yv[mask][order]
         yerr = None if ye is None else np.asarray(ye, float)[mask][order]
         xerr = None if xe is None else np.asarray(xe, float)[mask][order]
+        result = None
         if fit == "power":
             in_range = np.ones(len(xs), bool) if fit_range is None else (xs >= fit_range[0]) & (xs <= fit_range[1])
             result = power_fit(xs[in_range], ys[in_range], None if yerr is None else yerr[in_range])
@@ -238,10 +239,11 @@ def plot_table(path, x, y, out, by=None, logx=False, logy=False, fit=None, where
                 fits[label] = result
                 label += (f": exponent {result['exponent']:.3g} "
                           f"[{result['low']:.3g}, {result['high']:.3g}] (95 %)")
-                fitted = xs[in_range & (xs > 0)]
-                grid = np.geomspace(np.nanmin(fitted), np.nanmax(fitted), 50)
-                ax.plot(grid, result["prefactor"] * grid ** result["exponent"], "--", lw=1)
-        ax.errorbar(xs, ys, yerr=yerr, xerr=xerr, fmt="o", capsize=3, label=label)
+        drawn = ax.errorbar(xs, ys, yerr=yerr, xerr=xerr, fmt="o", capsize=3, label=label)
+        if result is not None:
+            fitted = xs[in_range & (xs > 0)]
+            grid = np.geomspace(np.nanmin(fitted), np.nanmax(fitted), 50)
+            ax.plot(grid, result["prefactor"] * grid ** result["exponent"], "--", lw=1, color=drawn[0].get_color())
     if logx:
         ax.set_xscale("log")
     if logy:

@@ -139,7 +139,7 @@ def test_three_point_sweep_with_two_jobs_tabulates_every_column(tmp_path):
 def test_a_stopped_sweep_resumes_its_points_from_checkpoints(tmp_path):
     """SIGTERM to the sweep: the running points checkpoint and stop (exit 75); the next
     run resumes them and finishes with every series sample in place."""
-    path = write_sweep(tmp_path, {"gdot_star": [1e-2, 2e-2]}, "checkpoint_minutes = 10", steps=6000)
+    path = write_sweep(tmp_path, {"gdot_star": [1e-2, 2e-2]}, "checkpoint_minutes = 10", steps=40000)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "pdem", "sweep", str(path), "--jobs", "2", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -147,7 +147,7 @@ def test_a_stopped_sweep_resumes_its_points_from_checkpoints(tmp_path):
     while time.time() < deadline and not all(
             (out / "points" / f"p00{i}.h5.partial").exists() for i in range(2)):
         time.sleep(0.2)
-    time.sleep(3.0)                    # inside the runs (past compilation)
+    time.sleep(1.0)                    # inside the runs (past compilation)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
     if proc.returncode == 0:
@@ -160,7 +160,7 @@ def test_a_stopped_sweep_resumes_its_points_from_checkpoints(tmp_path):
     for i in range(2):
         log = (out / "points" / f"p00{i}.log").read_text()
         steps = pdem.open_results(out / "points" / f"p00{i}.h5").series["step"]
-        np.testing.assert_array_equal(steps, np.arange(0, 6001, 10))
+        np.testing.assert_array_equal(steps, np.arange(0, 40001, 10))
         if f"p00{i}.h5.ckpt-" in " ".join(checkpoints):
             assert "--resume" in log
     rows = read_csv(out / "table.csv")
