@@ -30,6 +30,11 @@ def abort_job(code):
     """End every rank of the job now (a failure seen by one rank only)."""
     comm, size, _ = world()
     if size > 1:
+        import sys
+        import time
+        sys.stdout.flush()
+        sys.stderr.flush()
+        time.sleep(0.5)      # let the launcher forward this rank's last line before the job is torn down
         comm.Abort(code)
     raise SystemExit(code)
 

@@ -191,8 +191,8 @@ def cmd_sweep(args):
     from decomposition import world
     from .sweep import load_sweep, run_local, run_packed, run_point, write_slurm, write_table
     sweep = load_sweep(args.sweep)          # every point validated before anything runs
-    out = os.path.abspath(args.out or os.path.join(os.path.dirname(sweep.path), "sweep_" + os.path.splitext(
-        os.path.basename(sweep.path))[0]))
+    # default: a folder named after the sweep file, beside it (fig3_9/sweep_small.toml -> fig3_9/sweep_small/)
+    out = os.path.abspath(args.out or os.path.splitext(sweep.path)[0])
     comm, size, rank = world()
     if rank == 0:
         parent = os.path.dirname(out)
@@ -292,7 +292,7 @@ def build_parser():
     sweep = sub.add_parser("sweep", help="run a sweep over scene keys and tabulate steady-state averages")
     sweep.add_argument("sweep", help="sweep file (TOML): scene, [set], [axes], zip, ranks")
     sweep.add_argument("--jobs", type=int, default=1, help="points run at once on this machine (default 1)")
-    sweep.add_argument("--out", help="results folder (default: sweep_<name> beside the sweep file)")
+    sweep.add_argument("--out", help="results folder (default: beside the sweep file, named after it)")
     sweep.add_argument("--slurm", action="store_true", help="write DIR/sweep.slurm, an array job, and run nothing")
     sweep.add_argument("--time", default="24:00:00", help="--slurm: time limit per array task")
     sweep.add_argument("--point", type=int, help="run only this point (an array task)")

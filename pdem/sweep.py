@@ -14,7 +14,6 @@ Sweep file (TOML):
     "thermal.peclet" = {linspace = [0.1, 1.0, 4]}
 """
 import csv
-import hashlib
 import itertools
 import json
 import math

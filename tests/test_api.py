@@ -14,18 +14,11 @@ import tomli_w
 import pdem
 from conftest import ROOT
 from test_parallel import MPIEXEC
+from test_sweep import BASE
 
-SCENE = {
-    "particles": {"diameter": 1e-3, "density": 2500.0, "volume_fraction": 0.5, "seed": 2},
-    "box": {"boundary": "lees_edwards", "size_in_diameters": [6, 6, 7]},
-    "shear": {"rate": 10.0, "gdot_star": 2e-2},
-    "contact": {"friction": 0.3},
-    "integration": {"steps": 300},
-    "output": {"series_interval": 20, "snapshot_interval": 100, "profile_bins": 4},
-    "thermal": {"model": "lumped", "peclet": 1.0, "biot": 1.0, "conductivity": 1.0, "top_temperature": 400.0,
-                "bottom_temperature": 300.0, "initial_profile": "linear", "fixed_region_thickness": 1e-3,
-                "coupling_interval": 5},
-}
+# the sweep tests' box (lumped heat, held regions, linear start) without radiation
+SCENE = {**{k: v for k, v in BASE.items() if k != "radiation"}, "integration": {"steps": 300},
+         "output": {"series_interval": 20, "snapshot_interval": 100, "profile_bins": 4}}
 
 
 def test_readme_python_example_runs(tmp_path):

@@ -92,7 +92,7 @@ def fig4_5(out, png):
     import matplotlib.pyplot as plt
     table = _table(out)
     q, qe = table["q_cond_y_star_mean"], table["q_cond_y_star_err"]
-    p, bi, phi = table["pressure_star_mean"], table["biot"], table["particles.volume_fraction"]
+    p, bi = table["pressure_star_mean"], table["biot"]
     coord = table["coordination_mean"]
     result = {"dissertation": {"m": 0.82, "unjammed": "Bi^m q* = 0.010 p*", "jammed": "Bi^m q* = 0.314 p*"},
               "jammed_definition": "coordination >= 4 (mean contacts per particle; isostatic frictional bound)"}
