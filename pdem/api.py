@@ -80,6 +80,8 @@ class Simulation:
                 self.writer = ResultsWriter(scene.output.file, scene.toml_text(), __version__, domain.size,
                                             resume=resume)
                 self.writer.file.attrs["scene_dir"] = scene.source_dir
+                if scene.advice is not None:      # model = "auto": what it chose and why
+                    self.writer.file.attrs["advice"] = json.dumps(scene.advice, default=float)
                 if engine.thermal is not None:
                     self.writer.add_group("thermal", {"shell_radii": engine.thermal.shell_radii()})
                     self.writer.xdmf_scalars = ("T_surface", "T_vol")

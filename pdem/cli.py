@@ -123,6 +123,9 @@ def run_scene(scene, checkpoint=None, comm=None, quiet=False):
         resumed = f", resumed at step {start} from {checkpoint.path}" if checkpoint is not None else ""
         print(f"pdem {__version__}: {d.n_particles} particles on {n_ranks} rank(s), {scene.box.boundary} box "
               f"{' x '.join(f'{v:.4g}' for v in d.box)} m, dt = {d.dt:.4g} s, {steps} steps{resumed}", flush=True)
+    if say and scene.advice is not None:
+        from .advise import one_line
+        print(f"model = auto: {one_line(scene.advice)}", flush=True)
     t_setup = time.perf_counter()
     sim = Simulation(scene, output=True, resume=checkpoint, comm=comm, signals=True)
     engine = sim.engine
@@ -184,6 +187,8 @@ def cmd_info(args):
     print("# dimensionless groups")
     for key, value in info["groups"].items():
         print(f"{key:>16} = {value}")
+    from .advise import advise, one_line
+    print("# " + one_line(scene.advice or advise(scene)))
     return 0
 
 
@@ -267,6 +272,26 @@ def cmd_plot(args):
     return 0
 
 
+def cmd_advise(args):
+    from .advise import advise, one_line
+    scene = _load(args)
+    advice = scene.advice if scene.advice is not None and args.tolerance is None else advise(
+        scene, tolerance=args.tolerance if args.tolerance is not None else 0.01)
+    if args.json:
+        print(json.dumps(advice, indent=2, default=float))
+        return 0
+    print(one_line(advice))
+    for name in ("thermal", "radiation"):
+        part = advice[name]
+        print(f"  {name}: {part['model']}: {part['reason']}")
+        if part["expected_error"]:
+            errors = ", ".join(f"{k} {v:.2g}" for k, v in part["expected_error"].items())
+            print(f"    expected error: {errors}; cost {part['relative_cost']:.3g}x DEM alone")
+    for warning in advice["warnings"]:
+        print(f"  warning: {warning}")
+    return 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(prog="pdem", description="Discrete element simulation of granular flows.")
     parser.add_argument("--version", action="version", version=f"pdem {__version__}")
@@ -289,6 +314,12 @@ def build_parser():
     info.add_argument("--json", action="store_true", help="one JSON object")
     info.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help=set_help)
     info.set_defaults(func=cmd_info)
+    adv = sub.add_parser("advise", help="which thermal and radiation models a scene needs, from measurements")
+    adv.add_argument("scene", nargs="?")
+    adv.add_argument("--tolerance", type=float, help="relative error allowed (default 0.01, or the scene's)")
+    adv.add_argument("--json", action="store_true", help="one JSON object")
+    adv.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help=set_help)
+    adv.set_defaults(func=cmd_advise)
     sweep = sub.add_parser("sweep", help="run a sweep over scene keys and tabulate steady-state averages")
     sweep.add_argument("sweep", help="sweep file (TOML): scene, [set], [axes], zip, ranks")
     sweep.add_argument("--jobs", type=int, default=1, help="points run at once on this machine (default 1)")

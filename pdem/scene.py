@@ -110,8 +110,9 @@ SCHEMA = {
                          choices=("gathered", "per_rank")),
     },
     "thermal": {
-        "model": Key("str", "none", "heat inside particles: none, lumped (uniform temperature) or radial (shells)",
-                     choices=("none", "lumped", "radial")),
+        "model": Key("str", "none", "heat inside particles: none, lumped (uniform temperature), radial (shells), or auto (what `pdem advise` recommends for thermal.tolerance)",
+                     choices=("none", "lumped", "radial", "auto")),
+        "tolerance": Key("float", 0.01, "model = auto: the relative error the advised thermal model and shells may make (cooling sphere, sheared beds: jobs/bench/tradeoff.py)", _range(1e-6, 1.0)),
         "shells": Key("int", 16, "radial: number of spherical shells of equal thickness", _range(2, 1000)),
         "conductivity": Key("float", None, "particle thermal conductivity lambda_p [W/(m K)] (or from peclet with heat_capacity)", _positive),
         "heat_capacity": Key("float", None, "particle specific heat c_p [J/(kg K)] (or from peclet with conductivity)", _positive),
@@ -135,8 +136,9 @@ SCHEMA = {
         "coupling_interval": Key("int", None, "DEM steps per thermal step (default from the thermal time scales and the contact coupling limit)", _range(1, None)),
     },
     "radiation": {
-        "model": Key("str", "none", "radiative exchange between particles: none, or view_factor (5.2.2-5.2.3; needs a thermal model)",
-                     choices=("none", "view_factor")),
+        "model": Key("str", "none", "radiative exchange between particles: none, view_factor (5.2.2-5.2.3; needs a thermal model), or auto (view_factor with the advised cutoff, points and intervals where radiation carries more than radiation.tolerance of the heat flux, else none)",
+                     choices=("none", "view_factor", "auto")),
+        "tolerance": Key("float", 0.01, "model = auto: the relative error of the total heat flux radiation may cause (left out, or from its knobs)", _range(1e-6, 1.0)),
         "emissivity": Key("float", 1.0, "grey-diffuse emissivity eps of the particles", _range(0.0, 1.0, lo_open=True)),
         "surface_points": Key("int", 400, "N_p surface points per sphere for the shadowing (5.10-5.20)", _range(10, 100000)),
         "cutoff": Key("float", 3.0, "largest centre distance of exchanging pairs, in largest diameters (the halo follows)", _range(1.0, 20.0)),
@@ -217,6 +219,7 @@ class Scene:
     derived: SimpleNamespace = None
     initial_state: object = None   # pdem.particles.FileState read from particles.file
     diameters: object = None       # sizes drawn for a generated start state
+    advice: dict = None            # model = "auto": the advice it applied (pdem.advise)
 
     def __getattr__(self, name):
         sections = self.__dict__.get("sections", {})
@@ -256,7 +259,8 @@ def load_scene(path=None, overrides=(), text=None, source_dir=None):
         if not isinstance(raw[section], dict):
             raise SceneError(_name(section), raw[section], "must be a table [section]")
         raw[section][key] = value
-    scene = Scene(raw=raw, source_dir=source_dir)
+    raw, advice = _resolve_auto(raw, source_dir)
+    scene = Scene(raw=raw, source_dir=source_dir, advice=advice)
     scene.sections = validate(raw)
     from .derive import derive   # late import: derive needs the particle readers
     try:
@@ -280,6 +284,39 @@ def load_scene(path=None, overrides=(), text=None, source_dir=None):
         raise SceneError(key, value, f"out of range: the derived quantities{others} fail ({reason}); "
                          "give values of physical size in SI units") from None
     return scene
+
+
+def _resolve_auto(raw, source_dir):
+    """model = "auto": the scene with the models (and the knobs it leaves open) that
+    pdem.advise recommends for a provisional radial / view_factor scene, and that advice."""
+    import copy
+    thermal, radiation = raw.get("thermal", {}), raw.get("radiation", {})
+    if not isinstance(thermal, dict) or not isinstance(radiation, dict):
+        return raw, None
+    if thermal.get("model") != "auto" and radiation.get("model") != "auto":
+        return raw, None
+    from .advise import advise
+    provisional = copy.deepcopy(raw)
+    if thermal.get("model") == "auto":
+        provisional["thermal"]["model"] = "radial"
+    if radiation.get("model") == "auto":
+        provisional["radiation"]["model"] = "view_factor"
+    draft = load_scene(text=tomli_w.dumps(provisional), source_dir=source_dir)
+    tolerance = thermal.get("tolerance", radiation.get("tolerance", 0.01))
+    advice = advise(draft, tolerance=float(tolerance))
+    resolved = copy.deepcopy(raw)
+    if thermal.get("model") == "auto":
+        t = advice["thermal"]
+        resolved["thermal"]["model"] = t["model"]
+        if t["model"] == "radial":
+            resolved["thermal"].setdefault("shells", t["shells"])
+    if radiation.get("model") == "auto":
+        r = advice["radiation"]
+        resolved["radiation"]["model"] = r["model"]
+        if r["model"] == "view_factor":
+            for key in ("cutoff", "surface_points", "view_factor_interval", "update_interval"):
+                resolved["radiation"].setdefault(key, r[key])
+    return resolved, advice
 
 
 def _extreme_values(raw):

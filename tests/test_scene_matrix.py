@@ -82,6 +82,7 @@ RECIPES = {
     ("thermal.model", "none"): [],
     ("thermal.model", "lumped"): [THERMAL],
     ("thermal.model", "radial"): [THERMAL, {"thermal": {"shells": 4}}],
+    ("thermal.model", "auto"): [THERMAL],
     ("thermal.initial_profile", "uniform"): [THERMAL],
     ("thermal.initial_profile", "linear"): [THERMAL, {"thermal": {"initial_temperature": None, "top_temperature": 400.0,
                                                                "bottom_temperature": 300.0}}],
@@ -90,6 +91,12 @@ RECIPES = {
     ("thermal.nusselt", "gunn"): [THERMAL, FLUID],
     ("radiation.model", "none"): [],
     ("radiation.model", "view_factor"): [THERMAL, RADIATION],
+    # hot enough that the advice is view_factor; the cutoff fixed (the advised one is wider
+    # than two slabs of this box allow): a fixed key stays as given
+    ("radiation.model", "auto"): [THERMAL, RADIATION, {"thermal": {"initial_temperature": None,
+                                                                    "top_temperature": 1500.0,
+                                                                    "bottom_temperature": 1000.0},
+                                                        "radiation": {"cutoff": 3.0}}],
     ("radiation.reflection", "exact"): [THERMAL, RADIATION],
     ("radiation.reflection", "iterative"): [THERMAL, RADIATION],
 }
