@@ -38,7 +38,7 @@ CORNERS = {
     "Bi 1e3 radial": ([RADIAL, {"thermal": {"biot": 1e3}}], "runs"),
     "Pe 1e-2": ([{"thermal": {"peclet": 1e-2}}], "runs"),
     "Pe 1e2 radial": ([RADIAL, {"thermal": {"peclet": 1e2}}], "runs"),
-    "gdot* 1e-5": ([{"shear": {"gdot_star": 1e-5}}], "runs"),
+    "gdot* 1e-5": ([{"shear": {"gdot_star": 1e-5}, "thermal": {"coupling_interval": 200}}], "runs"),
     "gdot* 0.3": ([{"shear": {"gdot_star": 0.3}}], "runs"),
     "1 K": ([RAD, {"thermal": {"top_temperature": 1.0, "bottom_temperature": 0.5}}], "runs"),
     "3000 K radial": ([RAD, RADIAL, {"thermal": {"top_temperature": 3000.0, "bottom_temperature": 300.0}}], "runs"),
@@ -77,10 +77,25 @@ def merged(layers):
     return scene
 
 
+def corner_scene(name):
+    """The corner's tables, run long enough for at least 20 thermal steps."""
+    import pdem
+    from pdem.errors import SceneError
+    tables = merged(CORNERS[name][0])
+    try:
+        th = pdem.load_scene(tomli_w.dumps(tables)).derived.thermal
+    except SceneError:
+        return tables                     # refused: the run says so
+    if th is not None:
+        tables["integration"]["steps"] = int(min(20000, max(300, 20 * th.interval)))
+        tables["output"]["series_interval"] = max(1, tables["integration"]["steps"] // 30)
+        tables["output"]["snapshot_interval"] = tables["integration"]["steps"] // 2
+    return tables
+
+
 def run_corner(tmp_path, name):
-    layers, expected = CORNERS[name]
     path = tmp_path / "scene.toml"
-    path.write_text(tomli_w.dumps(merged(layers)))
+    path.write_text(tomli_w.dumps(corner_scene(name)))
     out = tmp_path / "out.h5"
     err = io.StringIO()
     t0 = time.perf_counter()
@@ -109,6 +124,8 @@ def check_run(out, scene):
     assert lo - 1e-9 * span <= t_min and t_max <= hi + 1e-9 * span, (t_min, t_max, lo, hi)
     energy = np.abs(series["thermal_energy"]).max()
     assert np.abs(series["thermal_energy_residual"]).max() <= 1e-9 * energy
+    # the thermal steps ran: heat went to the fluid or came through the held regions
+    assert series["thermal_energy_transferred"][-1] != 0.0 or series["thermal_energy_boundary"][-1] != 0.0
     return series
 
 
@@ -118,7 +135,7 @@ def test_corner_runs_cleanly_or_is_refused_in_one_line(tmp_path, name):
     code, err, out, _ = run_corner(tmp_path, name)
     if expected == "runs":
         assert code == 0, err
-        check_run(out, merged(layers))
+        check_run(out, corner_scene(name))
     else:
         assert code == 2, err
         lines = [line for line in err.splitlines() if line.strip()]
@@ -129,23 +146,22 @@ def test_corner_runs_cleanly_or_is_refused_in_one_line(tmp_path, name):
 @pytest.mark.skipif(MPIEXEC is None, reason="no mpiexec")
 @pytest.mark.parametrize("name", ["3000 K radial", "gdot* 0.3", "Pi2 1e6"])
 def test_corner_on_two_ranks(tmp_path, name):
-    layers, _ = CORNERS[name]
     path = tmp_path / "scene.toml"
-    path.write_text(tomli_w.dumps(merged(layers)))
+    path.write_text(tomli_w.dumps(corner_scene(name)))
     out = tmp_path / "out.h5"
     result = subprocess.run([MPIEXEC, "-n", "2", sys.executable, "-m", "pdem", "run", str(path), "--out", str(out)],
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
-    check_run(out, merged(layers))
+    check_run(out, corner_scene(name))
 
 
 if __name__ == "__main__":          # the table for jobs/bench/README.md
     import tempfile
     import pathlib
-    print("| corner | outcome | wall s |\n|---|---|---|")
+    print("| corner | steps | outcome | wall s |\n|---|---|---|---|")
     for name in CORNERS:
         with tempfile.TemporaryDirectory() as tmp:
             code, err, out, wall = run_corner(pathlib.Path(tmp), name)
             outcome = "runs" if code == 0 else f"refused (exit {code}): {err.strip().splitlines()[-1]}"
-            print(f"| {name} | {outcome} | {wall:.2f} |")
+            print(f"| {name} | {corner_scene(name)['integration']['steps']} | {outcome} | {wall:.2f} |")
             sys.stdout.flush()
