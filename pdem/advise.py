@@ -41,6 +41,16 @@ def _bed_errors(table, knob, value):
     return {r["quantity"]: r["error"] for r in rows}
 
 
+def _lumped_bed_errors(table, biot):
+    """The lumped model's flux errors in the sheared bed at this Bi (interpolated in log Bi)."""
+    rows = [r for r in table["bed"] if r["knob"] == "thermal.model=lumped"]
+    out = {}
+    for q in {r["quantity"] for r in rows}:
+        sub = sorted((r for r in rows if r["quantity"] == q), key=lambda r: float(r["value"]))
+        out[q] = _interp_log(max(biot, 1e-12), [float(r["value"]) for r in sub], [r["error"] for r in sub])
+    return out
+
+
 def _cost(table, name):
     return next((r["relative_cost"] for r in table.get("models", []) if r["value"] == name), math.nan)
 
@@ -99,7 +109,8 @@ def _advise_thermal(scene, tol, table, warnings):
                       "relative_cost": _cost(table, "lumped")}
     bi = th.biot
     lumped = _sphere_error(table, "thermal.model=lumped", 1, bi)
-    if lumped <= tol:
+    lumped_bed = _lumped_bed_errors(table, bi)
+    if lumped <= tol and all(e <= tol for q, e in lumped_bed.items() if q in ("q_cond_y", "mean_temperature")):
         model, shells = "lumped", 1
         error = lumped
         reason = (f"Bi = {bi:.3g}: a uniform particle temperature errs by {lumped:.2g} of the temperature "
@@ -114,7 +125,7 @@ def _advise_thermal(scene, tol, table, warnings):
         if error > tol:
             warnings.append(f"no tabulated shell count reaches the tolerance {tol:g} at Bi = {bi:.3g}; "
                             f"{shells} shells err by {error:.2g}")
-    bed = _bed_errors(table, "thermal.shells", shells) if model == "radial" else {}
+    bed = _bed_errors(table, "thermal.shells", shells) if model == "radial" else lumped_bed
     interval = th.interval
     interval_error = _bed_errors(table, "thermal.coupling_interval", "default")
     expected = {"temperature": error}
@@ -153,8 +164,6 @@ def _advise_radiation(scene, tol, table, thermal, warnings):
     r = scene.raw.get("radiation", {})
     eps = float(r.get("emissivity", 1.0))
     phi = d.volume_fraction
-    height = d.box[1] - 2 * (th.region or 0.0)
-    gradient = (t_high - t_low) / max(height, d.mean_diameter)
     t_mean = 0.5 * (t_high + t_low)
     grey = eps / (2.0 - eps)               # grey exchange of two facing surfaces
     k_rad = 4 * SIGMA * t_mean ** 3 * d.mean_diameter * _converged_conductivity(table, phi) * grey

@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import h5py
-import pytest
 import tomli_w
 
 import pdem

@@ -43,7 +43,7 @@ CORNERS = {
     "1 K": ([RAD, {"thermal": {"top_temperature": 1.0, "bottom_temperature": 0.5}}], "runs"),
     "3000 K radial": ([RAD, RADIAL, {"thermal": {"top_temperature": 3000.0, "bottom_temperature": 300.0}}], "runs"),
     "emissivity 0.05": ([RAD, {"radiation": {"emissivity": 0.05}, "thermal": {"top_temperature": 2000.0}}], "runs"),
-    "Pi2 1e6": ([RAD, {"thermal": {"conductivity": 1e-4, "top_temperature": 2000.0, "bottom_temperature": 1000.0}}],
+    "Pi2 1e6": ([RAD, {"thermal": {"conductivity": 3e-6, "top_temperature": 2000.0, "bottom_temperature": 1000.0}}],
                 "runs"),
     "phi 0.3": ([{"particles": {"volume_fraction": 0.3}}], "runs"),
     "phi 0.64": ([{"particles": {"volume_fraction": 0.64}}], "runs"),

@@ -249,6 +249,28 @@ def view_factor_rows(points=(50, 100, 200, 400, 1600)):
     return rows
 
 
+def lumped_bed_rows(quick, jobs, bis=(0.1, 1.0, 10.0)):
+    """The lumped model in the bed (no radiation) against 40 shells at the same Bi: what a
+    uniform particle temperature does to the fluxes of a sheared bed."""
+    text = bed_text(quick).split("[radiation]")[0]
+    tasks = []
+    for bi in bis:
+        tasks.append((text, ["thermal.model='lumped'", f"thermal.biot={bi}"]))
+        tasks.append((text, ["thermal.shells=40", f"thermal.biot={bi}"]))
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        results = list(pool.map(_job, tasks))
+    rows = []
+    for k, bi in enumerate(bis):
+        (avg, wall), (ref, wall_ref) = results[2 * k], results[2 * k + 1]
+        for q in QUANTITIES:
+            if q in avg and q in ref and ref[q][0] != 0:
+                rows.append({"knob": "thermal.model=lumped", "value": bi, "quantity": q,
+                             "error": abs(avg[q][0] - ref[q][0]) / abs(ref[q][0]),
+                             "error_stat": math.hypot(avg[q][1], ref[q][1]) / abs(ref[q][0]),
+                             "relative_cost": wall / wall_ref})
+    return rows
+
+
 def model_rows(quick, jobs, reps=3):
     """Wall time of the bed with DEM alone, + lumped, + radial (10 shells), + radiation,
     interleaved `reps` times (median), relative to DEM alone."""
@@ -313,7 +335,7 @@ def main():
     args = parser.parse_args()
     t0 = time.perf_counter()
     rows = (cooling_sphere_rows() + view_factor_rows() + bed_rows(args.quick, args.jobs)
-            + model_rows(args.quick, args.jobs, reps=1 if args.quick else 3))
+            + lumped_bed_rows(args.quick, args.jobs) + model_rows(args.quick, args.jobs, reps=1 if args.quick else 3))
     result = {"quick": args.quick, "bed": bed_text(args.quick).strip(), "seconds": time.perf_counter() - t0,
               "rows": rows}
     with open(os.path.join(args.out, "tradeoff.json"), "w") as fh:
