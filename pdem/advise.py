@@ -14,6 +14,7 @@ from importlib import resources
 import numpy as np
 
 SIGMA = 5.670374419e-8
+MAX_VIEW_FACTOR_INTERVAL = 10  # longer intervals look fine over the bed's strain of 2, which cannot speak for more
 Q_CONV_PER_PE = 0.11          # jobs/studies/fig3_10: q_conv*,y = 0.11 Pe (phi 0.54 and 0.62, gdot* 1e-3, 1e-2)
 
 
@@ -110,7 +111,7 @@ def _advise_thermal(scene, tol, table, warnings):
     bi = th.biot
     lumped = _sphere_error(table, "thermal.model=lumped", 1, bi)
     lumped_bed = _lumped_bed_errors(table, bi)
-    if lumped <= tol and all(e <= tol for q, e in lumped_bed.items() if q in ("q_cond_y", "mean_temperature")):
+    if lumped <= tol and all(e <= tol for q, e in lumped_bed.items() if q in ("q_cond_y", "q_trans", "mean_temperature")):
         model, shells = "lumped", 1
         error = lumped
         reason = (f"Bi = {bi:.3g}: a uniform particle temperature errs by {lumped:.2g} of the temperature "
@@ -159,6 +160,11 @@ def _advise_radiation(scene, tol, table, thermal, warnings):
     if thermal["model"] == "none" or th is None:
         return out | none | {"reason": "no thermal model: radiation needs particle temperatures"}
     t_low, t_high = _temperature_scale(th)
+    file_temperatures = scene.initial_state is not None and scene.initial_state.temperature is not None
+    if th.top is None and not file_temperatures:
+        return out | none | {"reason": "no temperature difference is imposed across the bed (no top and bottom "
+                                        "temperatures, one start temperature): the particles stay alike, so "
+                                        "radiation between them carries next to nothing"}
     if t_high - t_low <= 0.0:
         return out | none | {"reason": "every temperature of the scene is equal: no net radiation"}
     r = scene.raw.get("radiation", {})
@@ -179,13 +185,20 @@ def _advise_radiation(scene, tol, table, thermal, warnings):
     cutoffs = sorted({row["cutoff_in_diameters"] for row in table["radiative_conductivity"]})
     cutoff = next((c for c in cutoffs if 1.0 - _conductivity_fraction(table, phi, c)[0] <= needed), cutoffs[-1])
     cutoff_error = 1.0 - _conductivity_fraction(table, phi, cutoff)[0]
-    vf = sorted((row for row in table["view_factors"] if row["quantity"] == "view_factor_bed_row"),
-                key=lambda row: row["value"])
-    points = next((row["value"] for row in vf if row["error"] <= needed), vf[-1]["value"] if vf else 400)
-    points_error = next((row["error"] for row in vf if row["value"] == points), math.nan)
+    # surface points: the q_rad they give in the sheared bed against 1,600 (the bed row of
+    # view factors errs more, but q_rad sums over many pairs)
+    by_points = sorted(((int(row["value"]), row["error"]) for row in table["bed"]
+                        if row["knob"] == "radiation.surface_points" and row["quantity"] == "q_rad_y"))
+    points, points_error = next(((n, e) for n, e in by_points if e <= needed), by_points[-1] if by_points
+                                else (400, math.nan))
+    two = [row["error"] for row in table["view_factors"] if row["quantity"] == "view_factor_two_spheres"]
+    floor = min(two) if two else 0.0
     intervals = sorted({row["value"] for row in table["bed"] if row["knob"] == "radiation.view_factor_interval"},
                        key=float)
+    # the bed runs cover a strain of 2: intervals beyond what they can test (view factors
+    # refreshed at least 10 times per run) are not advised
     vfi = 1
+    intervals = [v for v in intervals if float(v) <= MAX_VIEW_FACTOR_INTERVAL]
     for value in intervals:
         if _bed_errors(table, "radiation.view_factor_interval", value).get("q_rad_y", math.inf) <= needed:
             vfi = max(vfi, int(value))
@@ -201,9 +214,10 @@ def _advise_radiation(scene, tol, table, thermal, warnings):
                reason=(f"radiation may carry {share:.2g} of the heat flux (k_rad / lambda_p = {q_rad:.2g} at "
                        f"{t_mean:.4g} K, phi {phi:.3g}); a {cutoff:g} d cutoff keeps {1 - cutoff_error:.3g} of "
                        f"the converged radiative conductivity"))
-    if points_error > needed:
-        warnings.append(f"the view factors err by {points_error:.2g} (bed row against ray tracing) at any "
-                        f"radiation.surface_points: above the {needed:.2g} q_rad needs here")
+    if floor > needed:
+        warnings.append(f"the view factors of two spheres err by {floor:.2g} against ray tracing at any "
+                        f"radiation.surface_points (the dissertation's solid-angle fit): above the {needed:.2g} "
+                        "q_rad needs here")
     given = scene.raw.get("radiation", {})
     if "cutoff" in given and given["cutoff"] < cutoff:
         frac = _conductivity_fraction(table, phi, float(given["cutoff"]))[0]
