@@ -14,6 +14,22 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENES = os.path.join(ROOT, "jobs", "scenes")
 
 
+def layered(base, *layers):
+    """A copy of the scene tables `base` with each layer's keys set (None removes a key);
+    empty sections dropped."""
+    import copy
+    scene = copy.deepcopy(base)
+    for layer in layers:
+        for section, table in layer.items():
+            target = scene.setdefault(section, {})
+            for key, value in table.items():
+                if value is None:
+                    target.pop(key, None)
+                else:
+                    target[key] = value
+    return {section: table for section, table in scene.items() if table}
+
+
 def scene_from(tables, overrides=()):
     """A validated scene from a dict of tables (as a TOML file would give)."""
     return load_scene(text=tomli_w.dumps(tables), overrides=overrides)

@@ -4,7 +4,6 @@ boundary and fluid temperatures, the energy budget closed and no particle lost, 
 refused before it starts with one line naming the key (exit 2). The table of outcomes and
 costs is in jobs/bench/README.md (python tests/test_extremes.py prints it)."""
 import contextlib
-import copy
 import io
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import numpy as np
 import pytest
 import tomli_w
 
+from conftest import layered
 from pdem.cli import main
 from test_parallel import MPIEXEC
 
@@ -65,16 +65,7 @@ CORNERS = {
 
 
 def merged(layers):
-    scene = copy.deepcopy(BASE)
-    for layer in layers:
-        for section, table in layer.items():
-            target = scene.setdefault(section, {})
-            for key, value in table.items():
-                if value is None:
-                    target.pop(key, None)
-                else:
-                    target[key] = value
-    return scene
+    return layered(BASE, *layers)
 
 
 def corner_scene(name):

@@ -5,7 +5,6 @@ the choice (and test_every_choice_has_a_recipe fails until one is written). The 
 that touch communication run again on two ranks (mpiexec -n 2). Combinations that are
 truly invalid are asserted as refusals, explicitly."""
 import contextlib
-import copy
 import io
 import json
 import os
@@ -18,6 +17,7 @@ import h5py
 import pytest
 import tomli_w
 
+from conftest import layered
 from pdem.cli import main
 from pdem.scene import SCHEMA
 
@@ -45,16 +45,7 @@ FROM_FILE = {"particles": {"file": START_FILE, "volume_fraction": None, "diamete
 
 
 def merged(*layers):
-    scene = copy.deepcopy(BASE)
-    for layer in layers:
-        for section, table in layer.items():
-            target = scene.setdefault(section, {})
-            for key, value in table.items():
-                if value is None:
-                    target.pop(key, None)
-                else:
-                    target[key] = value
-    return {section: table for section, table in scene.items() if table}
+    return layered(BASE, *layers)
 
 
 # what a choice needs besides itself; every choice in SCHEMA has an entry (an empty one:
