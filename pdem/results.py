@@ -31,10 +31,13 @@ REPORTED = ("pressure", "shear_stress", "friction_coefficient", "coordination", 
 
 def quantity_series(series, name):
     """(values, weights) of a reported quantity from the raw series, or None where the
-    run does not model it. q_tot without radiation is q_conv + q_cond."""
+    run does not model it (the heat fluxes without a thermal model). Without radiation
+    q_rad is zero and q_tot = q_conv + q_cond."""
     source, component, weighted, _ = QUANTITIES[name]
     if source == "q_tot" and source not in series and "q_cond" in series:
         raw = series["q_conv"] + series["q_cond"]
+    elif source == "q_rad" and source not in series and "q_cond" in series:
+        raw = np.zeros_like(series["q_cond"])          # heat without radiation: no radiative flux
     elif source not in series:
         return None
     else:
@@ -65,7 +68,7 @@ def steady_averages(series, names=None, start_index=None):
             base = out.get(name[:-5]) or steady_averages(series, [name[:-5]], start_index).get(name[:-5])
             q_ref = float(series["q_ref"][-1]) if "q_ref" in series else 0.0
             if base is not None and q_ref != 0.0:
-                out[name] = Average(name, base.start_step, base.start_index, base.mean / q_ref,
+                out[name] = Average(name, base.start_step, base.start_index, base.mean / q_ref + 0.0,
                                     abs(base.error / q_ref), base.n_samples, base.n_independent, base.steady)
         elif name in RATIOS:
             num, den = RATIOS[name]

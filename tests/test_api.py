@@ -63,6 +63,11 @@ def test_simulation_gives_what_pdem_run_writes(tmp_path):
     assert sorted(res.snapshots) == [0, 100, 200, 300]
     avg = res.average("pressure")
     assert avg.n_samples + avg.start_index == len(res.series["step"]) and avg.error > 0
+    # heat without radiation: no radiative flux, and q_tot is q_conv + q_cond over the same window
+    everything = res.averages(start_step=100)
+    assert everything["q_rad_y"].mean == 0.0 and everything["q_rad_y"].error == 0.0
+    assert everything["q_tot_y"].mean == pytest.approx(everything["q_conv_y"].mean + everything["q_cond_y"].mean,
+                                                       rel=1e-12)
 
 
 def test_load_scene_takes_text_dicts_and_lists():
