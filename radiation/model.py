@@ -109,6 +109,7 @@ class RadiationModel(Model):
         self.update_interval, self.view_factor_interval = r.update_interval, r.view_factor_interval
         self.reflection = r.reflection
         self.tolerance = r.radiosity_tolerance
+        self.exact = r.solid_angle == "exact"
         self.i_break = r.reflection_tolerance
         th = d.thermal
         # black walls at the wall temperatures take part like neighbours (F = 1/2 unshadowed)
@@ -158,7 +159,7 @@ class RadiationModel(Model):
         row_start, other, code, forward, backward = full_adjacency(
             n, self.nlist.start, self.nlist.partners, self.nlist.images.astype(np.int64))
         F, F_wall = row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff,
-                                     self.wall_flags, self.height)
+                                     self.wall_flags, self.height, self.exact)
         area = 4.0 * math.pi * st.radius ** 2
         self.wall_af = area[:n, None] * F_wall
         f_ij = F[forward]

@@ -88,6 +88,8 @@ RECIPES = {
                                                                     "top_temperature": 1500.0,
                                                                     "bottom_temperature": 1000.0},
                                                         "radiation": {"cutoff": 3.0}}],
+    ("radiation.solid_angle", "fit"): [THERMAL, RADIATION],
+    ("radiation.solid_angle", "exact"): [THERMAL, RADIATION],
     ("radiation.reflection", "exact"): [THERMAL, RADIATION],
     ("radiation.reflection", "iterative"): [THERMAL, RADIATION],
 }

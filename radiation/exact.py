@@ -1,0 +1,78 @@
+"""The exact unshadowed view factor between two spheres.
+
+F_ij = (1/2) int_0^pi F_d(theta) sin(theta) d theta: the view factor from a surface element
+of sphere i at polar angle theta (from the line of centres) to sphere j, averaged over i's
+surface (axial symmetry reduces the double area integral to one dimension). F_d is the
+closed form for a planar element and a sphere (Howell, Menguc & Siegel, *Thermal Radiation
+Heat Transfer*, catalogue of configuration factors: "differential planar element to
+sphere", fully and partly above the element's plane): with H = h / r_j the distance to j's
+centre in j's radii and lambda the angle between the element's normal and that line,
+  F_d = cos(lambda) / H^2                                  (j wholly above the plane)
+  F_d = 1/2 - asin(sqrt(H^2-1) / (H sin lambda)) / pi
+        + [cos(lambda) acos(-sqrt(H^2-1) cot lambda) - sqrt(H^2-1) sqrt(1 - H^2 cos^2 lambda)] / (pi H^2)
+and 0 once j is wholly below it. In theta the three pieces meet where
+cos theta = (r_i + r_j)/D and (r_i - r_j)/D; each is integrated by Gauss-Legendre (the
+partial piece through a cosine map that smooths its square-root ends), to ~1e-9 relative.
+Reciprocity A_i F_ij = A_j F_ji then holds to that accuracy (tested), unlike the
+dissertation's fit of the corrected solid angle (5.21-5.24), which is kept as
+`radiation.solid_angle = "fit"`.
+"""
+import math
+
+import numpy as np
+
+from pdem.jit import inline, kernel
+
+_NODES, _WEIGHTS = np.polynomial.legendre.leggauss(48)
+
+
+@inline
+def element_to_sphere(h, cos_l, r_j):
+    """View factor from a planar surface element to a sphere of radius r_j whose centre is
+    at distance h, its normal at angle lambda (cos_l) to the line towards the centre."""
+    big = h / r_j
+    root = math.sqrt(max(big * big - 1.0, 0.0))
+    if cos_l * big >= 1.0:
+        return cos_l / (big * big)
+    if cos_l * big <= -1.0:
+        return 0.0
+    sin_l = math.sqrt(max(1.0 - cos_l * cos_l, 1e-300))
+    first = math.asin(min(1.0, root / (big * sin_l)))
+    inner = max(-1.0, min(1.0, -root * cos_l / sin_l))
+    third = cos_l * math.acos(inner) - root * math.sqrt(max(1.0 - big * big * cos_l * cos_l, 0.0))
+    return max(0.0, 0.5 - first / math.pi + third / (math.pi * big * big))
+
+
+@inline
+def _element(theta, distance, r_i, r_j):
+    c, s = math.cos(theta), math.sin(theta)
+    h = math.sqrt(max(r_i * r_i + distance * distance - 2.0 * r_i * distance * c, 1e-300))
+    return element_to_sphere(h, (distance * c - r_i) / h, r_j) * s
+
+
+@kernel
+def exact_view_factor(distance, r_i, r_j):
+    """F_ij of two non-overlapping spheres (centre distance >= r_i + r_j; overlapping
+    pairs are taken at contact)."""
+    distance = max(distance, r_i + r_j)
+    theta_full = math.acos(min(1.0, (r_i + r_j) / distance))
+    theta_none = math.acos(max(-1.0, min(1.0, (r_i - r_j) / distance)))
+    total = 0.0
+    half = 0.5 * theta_full            # j wholly above the element's plane: smooth
+    for k in range(_NODES.shape[0]):
+        total += _WEIGHTS[k] * half * _element(half * (_NODES[k] + 1.0), distance, r_i, r_j)
+    span = theta_none - theta_full     # partly visible: theta = a + span (1 - cos t)/2, t in [0, pi]
+    for k in range(_NODES.shape[0]):
+        t = 0.5 * math.pi * (_NODES[k] + 1.0)
+        theta = theta_full + 0.5 * span * (1.0 - math.cos(t))
+        total += _WEIGHTS[k] * 0.5 * math.pi * 0.5 * span * math.sin(t) * _element(theta, distance, r_i, r_j)
+    return 0.5 * total
+
+
+@kernel
+def exact_cap_fraction(distance, r_i, r_j):
+    """(F, phi*) as cap_fraction gives them, with F exact: the cap of half-angle
+    phi* = acos(1 - 2F) about the line of centres carries the exact factor, and the
+    shadowing apportions it as before."""
+    f = exact_view_factor(distance, r_i, r_j)
+    return f, math.acos(max(-1.0, 1.0 - 2.0 * f))
