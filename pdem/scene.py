@@ -140,7 +140,7 @@ SCHEMA = {
                      choices=("none", "view_factor", "auto")),
         "tolerance": Key("float", 0.01, "model = auto: the relative error of the total heat flux radiation may cause (left out, or from its knobs)", _range(1e-6, 1.0)),
         "emissivity": Key("float", 1.0, "grey-diffuse emissivity eps of the particles", _range(0.0, 1.0, lo_open=True)),
-        "solid_angle": Key("str", "fit", "the unshadowed pair factor: fit (the dissertation's corrected solid angle 5.21-5.24: 1 % off for equal spheres, up to 30 % for radius ratio 10) or exact (the two-sphere integral, radiation/exact.py; reciprocal to round-off, costlier to update)",
+        "solid_angle": Key("str", "exact", "the unshadowed pair factor: exact (the two-sphere integral, radiation/exact.py, tabulated to 2e-7; reciprocal for any radius ratio) or fit (the dissertation's corrected solid angle 5.21-5.24: 1.2 % off for equal spheres, up to 30 % at radius ratio 10; to reproduce the thesis)",
                            choices=("fit", "exact")),
         "surface_points": Key("int", 400, "N_p surface points per sphere for the shadowing (5.10-5.20)", _range(10, 100000)),
         "cutoff": Key("float", 3.0, "largest centre distance of exchanging pairs, in largest diameters (the halo follows)", _range(1.0, 20.0)),

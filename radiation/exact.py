@@ -69,10 +69,73 @@ def exact_view_factor(distance, r_i, r_j):
     return 0.5 * total
 
 
+# The table: G = F / F_far with F_far = (r_j / 2D)^2 (G -> 1 far away), on a regular grid in
+# w = sqrt(1 - (r_i + r_j)/D) (smooth through contact, where F has a square-root onset in
+# the gap) and u = ln(r_j / r_i) over [-ln 14, ln 14] (so ratios 0.1-10 stay interior), and
+# Catmull-Rom bicubic between the nodes: within 2e-7 of the quadrature for ratios 0.1-10 at
+# any distance (tested); ratios beyond the table take the quadrature itself.
+TABLE_W, TABLE_U = 161, 97
+U_MAX = math.log(14.0)
+
+
 @kernel
-def exact_cap_fraction(distance, r_i, r_j):
-    """(F, phi*) as cap_fraction gives them, with F exact: the cap of half-angle
+def build_table():
+    table = np.empty((TABLE_W, TABLE_U))
+    for a in range(TABLE_W):
+        w = a / (TABLE_W - 1)
+        t = 1.0 - w * w
+        for b in range(TABLE_U):
+            q = math.exp(-U_MAX + 2.0 * U_MAX * b / (TABLE_U - 1))
+            if t <= 0.0:
+                table[a, b] = 1.0
+            else:
+                far = q * q * t * t / (4.0 * (1.0 + q) ** 2)
+                table[a, b] = exact_view_factor((1.0 + q) / t, 1.0, q) / far
+    return table
+
+
+@inline
+def _catmull_rom(p0, p1, p2, p3, x):
+    return p1 + 0.5 * x * (p2 - p0 + x * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + x * (3.0 * (p1 - p2) + p3 - p0)))
+
+
+@inline
+def tabulated_view_factor(distance, r_i, r_j, table):
+    distance = max(distance, r_i + r_j)
+    q = r_j / r_i
+    u = math.log(q)
+    if abs(u) >= 0.98 * U_MAX:
+        return exact_view_factor(distance, r_i, r_j)
+    t = (r_i + r_j) / distance
+    fw = math.sqrt(max(1.0 - t, 0.0)) * (TABLE_W - 1)
+    fu = (u + U_MAX) / (2.0 * U_MAX) * (TABLE_U - 1)
+    i = min(max(int(fw), 0), TABLE_W - 2)
+    j = min(max(int(fu), 0), TABLE_U - 2)
+    x, y = fw - i, fu - j
+    row = np.empty(4)
+    for m in range(4):
+        ii = min(max(i - 1 + m, 0), TABLE_W - 1)
+        j0, j1 = max(j - 1, 0), j
+        j2, j3 = min(j + 1, TABLE_U - 1), min(j + 2, TABLE_U - 1)
+        row[m] = _catmull_rom(table[ii, j0], table[ii, j1], table[ii, j2], table[ii, j3], y)
+    g = _catmull_rom(row[0], row[1], row[2], row[3], x)
+    return g * q * q * t * t / (4.0 * (1.0 + q) ** 2)
+
+
+_TABLE = []
+
+
+def table():
+    """The tabulated G, built on first use (~0.4 s)."""
+    if not _TABLE:
+        _TABLE.append(build_table())
+    return _TABLE[0]
+
+
+@kernel
+def exact_cap_fraction(distance, r_i, r_j, table):
+    """(F, phi*) as cap_fraction gives them, with F exact (tabulated): the cap of half-angle
     phi* = acos(1 - 2F) about the line of centres carries the exact factor, and the
     shadowing apportions it as before."""
-    f = exact_view_factor(distance, r_i, r_j)
+    f = tabulated_view_factor(distance, r_i, r_j, table)
     return f, math.acos(max(-1.0, 1.0 - 2.0 * f))

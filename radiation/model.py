@@ -24,6 +24,8 @@ from pdem.ids import split_pair_key, unordered_pair_key
 from pdem.models import Declared, Model
 from thermal.kernels import branch_share_in_region
 
+from .exact import table as exact_table
+
 from .pair_system import gather_pairs, pair_weight_sums, solve_pair_system
 from .view_factors import equal_area_points, full_adjacency, point_rings, row_view_factors
 
@@ -110,6 +112,7 @@ class RadiationModel(Model):
         self.reflection = r.reflection
         self.tolerance = r.radiosity_tolerance
         self.exact = r.solid_angle == "exact"
+        self.table = exact_table() if self.exact else np.ones((4, 4))     # the fit needs none
         self.i_break = r.reflection_tolerance
         th = d.thermal
         # black walls at the wall temperatures take part like neighbours (F = 1/2 unshadowed)
@@ -159,7 +162,7 @@ class RadiationModel(Model):
         row_start, other, code, forward, backward = full_adjacency(
             n, self.nlist.start, self.nlist.partners, self.nlist.images.astype(np.int64))
         F, F_wall = row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff,
-                                     self.wall_flags, self.height, self.exact)
+                                     self.wall_flags, self.height, self.exact, self.table)
         area = 4.0 * math.pi * st.radius ** 2
         self.wall_af = area[:n, None] * F_wall
         f_ij = F[forward]

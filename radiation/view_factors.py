@@ -18,7 +18,7 @@ import scipy.sparse
 from pdem.jit import inline, kernel
 from pdem.neighbours import Frame, NeighbourList
 
-from .exact import exact_cap_fraction
+from .exact import exact_cap_fraction, table as exact_table
 
 CORRECTION_A = 0.03407
 CORRECTION_B = -1.965
@@ -162,14 +162,14 @@ def full_adjacency(n_owned, start, partners, images):
 
 @kernel
 def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, cutoff,
-                     walls, height, exact):
+                     walls, height, exact, table):
     """F for every adjacency entry (i -> j): nearest surface first, the cap fraction of
     the corrected solid angle scaled by the share of its points no nearer one took.
     walls[0], walls[1]: whether the planes y = 0 and y = height take part; a plane
     within the cutoff of a centre is one more neighbour, its surface gap y - r, its
     cap the hemisphere facing it (unshadowed F = 1/2, exact for a sphere and a
     plane). exact: the unshadowed pair factor from the exact two-sphere integral
-    (radiation/exact.py) instead of the fit of 5.21-5.24. Returns F and the view factors
+    (radiation/exact.py, tabulated in `table`) instead of the fit of 5.21-5.24. Returns F and the view factors
     to the two planes (n_owned, 2)."""
     F = np.zeros(other.shape[0])
     F_wall = np.zeros((n_owned, 2))
@@ -212,7 +212,7 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
             if dist > cutoff or dist == 0.0:
                 continue
             if exact:
-                f, half = exact_cap_fraction(dist, radius[i], radius[j])
+                f, half = exact_cap_fraction(dist, radius[i], radius[j], table)
             else:
                 f, half = cap_fraction(dist, radius[i], radius[j])
             visible, marked = visible_share(points, ring_start, ring_theta, taken, dx / dist, dy / dist, dz / dist,
@@ -222,7 +222,7 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
     return F, F_wall
 
 
-def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="fit"):
+def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="exact"):
     """View factors F[i, j] (scipy.sparse.csr_matrix) from particle i to particle j,
     summed over all periodic images of j that i sees within `cutoff` (largest
     centre-to-centre distance; None: three times the largest diameter). box: the
@@ -262,7 +262,7 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
         points = equal_area_points(surface_points)
         _POINTS[surface_points] = (points, *point_rings(points))
     F, _ = row_view_factors(x, radius, n, row_start, other, code, np.zeros((27, 3)), *_POINTS[surface_points], cutoff,
-                            np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact")
+                            np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact", exact_table())
     rows = sorted_to_original[np.repeat(np.arange(n), np.diff(row_start))]
     matrix = scipy.sparse.csr_matrix((F, (rows, sorted_to_original[other])), shape=(n, n))   # images summed
     matrix.eliminate_zeros()

@@ -68,7 +68,21 @@ def test_what_the_fit_errs_by():
 
 def test_exact_view_factors_of_a_pair_are_reciprocal():
     x, r = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]), np.array([1.0, 0.3])
-    fit = view_factors(x, r, cutoff=10.0).toarray()
-    exact = view_factors(x, r, cutoff=10.0, solid_angle="exact").toarray()
+    fit = view_factors(x, r, cutoff=10.0, solid_angle="fit").toarray()
+    exact = view_factors(x, r, cutoff=10.0).toarray()            # the default
     assert r[0] ** 2 * exact[0, 1] == pytest.approx(r[1] ** 2 * exact[1, 0], rel=1e-9)
     assert abs(r[0] ** 2 * fit[0, 1] / (r[1] ** 2 * fit[1, 0]) - 1) > 0.01
+
+
+def test_the_table_matches_the_quadrature():
+    """2,000 random pairs, radius ratios 0.1-10, gaps from contact to 20 sums of radii: the
+    tabulated factor (what a run uses) within 1e-6 of the quadrature (measured: 2e-7)."""
+    from radiation.exact import table, tabulated_view_factor
+    rng = np.random.default_rng(5)
+    grid = table()
+    worst = 0.0
+    for _ in range(2000):
+        q = math.exp(rng.uniform(math.log(0.1), math.log(10.0)))
+        distance = (1.0 + q) * (1.0 + rng.exponential(2.0))
+        worst = max(worst, abs(tabulated_view_factor(distance, 1.0, q, grid) / exact_view_factor(distance, 1.0, q) - 1))
+    assert worst < 1e-6
