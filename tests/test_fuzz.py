@@ -19,10 +19,15 @@ from hypothesis.errors import InvalidArgument
 from pdem.cli import main
 from pdem.scene import SCHEMA
 
-# PDEM_FUZZ_EXAMPLES=5000 python -m pytest tests/test_fuzz.py: a longer hunt (runs scale by 1/6)
+# PDEM_FUZZ_EXAMPLES=5000 python -m pytest tests/test_fuzz.py: a longer hunt (runs scale by 1/6);
+# the suite draws the same examples every time (CI must not fail by the luck of a draw),
+# PDEM_FUZZ_RANDOM=1 draws new ones
 EXAMPLES = int(os.environ.get("PDEM_FUZZ_EXAMPLES", "120"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-FEW = settings(max_examples=max(1, EXAMPLES // 6), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FIXED = not os.environ.get("PDEM_FUZZ_RANDOM")
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow],
+                derandomize=FIXED)
+FEW = settings(max_examples=max(1, EXAMPLES // 6), deadline=None, suppress_health_check=[HealthCheck.too_slow],
+               derandomize=FIXED)
 
 # a valid small periodic box: about 120 spheres (the box follows the diameter, so no
 # mutation of one number makes millions of particles)
@@ -81,7 +86,9 @@ def too_many_particles(tables):
     edges = _numbers(b.get("size")) or [e * max(sizes) for e in _numbers(b.get("size_in_diameters"))]
     if len(edges) != 3 or not all(0 < e < float("inf") for e in edges):
         return False
-    n = 0.64 * edges[0] * edges[1] * edges[2] / (0.5236 * d ** 3) if d > 1e-100 else float("inf")
+    if not 1e-100 < d < 1e100 or max(edges) > 1e100:       # cubes of these overflow; the scene is refused anyway
+        return False
+    n = 0.64 * edges[0] * edges[1] * edges[2] / (0.5236 * d ** 3)
     return 1e6 < n < 2.0 ** 32
 
 
