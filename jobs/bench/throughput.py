@@ -10,6 +10,13 @@ eta_t = eta_n / 2, mu = 0.5, dt = 9.940e-5, shear rate 1 (Lees-Edwards), skin 0.
 
 With --lammps the LAMMPS deck runs in the same invocation, interleaved with pdem,
 and the JSON gains the median ratio pdem / LAMMPS (the machines are noisy).
+
+Heat: --thermal lumped|radial [--shells N] [--coupling-interval K] adds pdem's thermal model
+(Pe = 1, Bi = 1, held regions); every repetition then also runs DEM alone, interleaved, and
+the JSON gains the thermal overhead. With --lammps it runs the peers' `model granular_heat`
+beside `model hooke`, so both heat costs stand side by side in one invocation.
+
+    python jobs/bench/throughput.py --data prep.data --thermal radial --shells 10 --coupling-interval 1
 """
 import argparse
 import json
@@ -50,7 +57,20 @@ series_interval = 1000000
 """
 
 
-def make_scene(data, n, phi):
+THERMAL = """
+[thermal]
+model = "{model}"
+shells = {shells}
+peclet = 1.0
+biot = 1.0
+conductivity = 1.0
+top_temperature = 400.0
+bottom_temperature = 300.0
+fixed_region_thickness = 1.5
+"""
+
+
+def make_scene(data, n, phi, thermal="none", shells=10, interval=None):
     from pdem.scene import load_scene
     if data:
         text = SCENE.format(particles=f'arrangement = "file"\nfile = {json.dumps(os.path.abspath(data))}', box="")
@@ -58,6 +78,10 @@ def make_scene(data, n, phi):
         edge = (n * 3.141592653589793 / 6 / phi) ** (1 / 3)
         text = SCENE.format(particles=f"count = {n}\ndiameter = 1.0\nseed = 8723911",
                             box=f"size = [{edge!r}, {edge!r}, {edge!r}]")
+    if thermal != "none":
+        text += THERMAL.format(model=thermal, shells=shells)
+        if interval:
+            text += f"coupling_interval = {interval}\n"
     return load_scene(text=text)
 
 
@@ -87,9 +111,9 @@ def run_pdem(scene, warmup, steps):
     }
 
 
-def run_lammps(lmp, deck, data, workdir):
+def run_lammps(lmp, deck, data, workdir, model="hooke"):
     log = os.path.join(workdir, "log.bench")
-    subprocess.run([lmp, "-in", deck, "-var", "model", "hooke", "-var", "data", os.path.abspath(data),
+    subprocess.run([lmp, "-in", deck, "-var", "model", model, "-var", "data", os.path.abspath(data),
                     "-log", log, "-screen", "none"], check=True, cwd=workdir,
                    env={**os.environ, "OMP_NUM_THREADS": "1"})
     loops = re.findall(r"Loop time of ([0-9.eE+-]+) on \d+ procs for (\d+) steps with (\d+) atoms", open(log).read())
@@ -106,16 +130,26 @@ def main():
     parser.add_argument("--reps", type=int, default=1, help="repetitions (median reported)")
     parser.add_argument("--lammps", help="LAMMPS binary to run side by side")
     parser.add_argument("--deck", help="LAMMPS deck (in.shear.lammps of the peers)")
+    parser.add_argument("--thermal", choices=("none", "lumped", "radial"), default="none",
+                        help="add pdem's thermal model (and run DEM alone beside it)")
+    parser.add_argument("--shells", type=int, default=10, help="--thermal radial: shells")
+    parser.add_argument("--coupling-interval", type=int, help="DEM steps per thermal step (default: derived)")
     args = parser.parse_args()
     if args.lammps and not (args.deck and args.data):
         parser.error("--lammps needs --deck and --data")
-    scene = make_scene(args.data, args.n, 0.55)
-    runs, lammps = [], []
+    scene = make_scene(args.data, args.n, 0.55, args.thermal, args.shells, args.coupling_interval)
+    dem = make_scene(args.data, args.n, 0.55) if args.thermal != "none" else None
+    runs, lammps, dem_runs, lammps_heat = [], [], [], []
     with tempfile.TemporaryDirectory() as workdir:
         for _ in range(args.reps):
             runs.append(run_pdem(scene, args.warmup, args.steps))
+            if dem is not None:
+                dem_runs.append(run_pdem(dem, args.warmup, args.steps))
             if args.lammps:
                 lammps.append(run_lammps(args.lammps, os.path.abspath(args.deck), args.data, workdir))
+                if dem is not None:
+                    lammps_heat.append(run_lammps(args.lammps, os.path.abspath(args.deck), args.data, workdir,
+                                                  model="granular_heat"))
     best = sorted(runs, key=lambda r: r["particle_steps_per_second"])[len(runs) // 2]
     out = {
         "scene": "peers shear benchmark (Lees-Edwards, phi 0.55, hooke + history)",
@@ -127,6 +161,17 @@ def main():
         **best,
         "particle_steps_per_second_all": [round(r["particle_steps_per_second"]) for r in runs],
     }
+    if dem_runs:
+        out["thermal"] = {"model": args.thermal, "shells": args.shells if args.thermal == "radial" else 1,
+                          "coupling_interval": scene.derived.thermal.interval,
+                          "dem_alone_particle_steps_per_second": statistics.median(
+                              r["particle_steps_per_second"] for r in dem_runs),
+                          "overhead_vs_dem": statistics.median(
+                              d["particle_steps_per_second"] / r["particle_steps_per_second"] - 1.0
+                              for r, d in zip(runs, dem_runs))}
+    if lammps_heat:
+        out["lammps_heat_overhead_vs_hooke"] = statistics.median(v / h - 1.0 for v, h in zip(lammps, lammps_heat))
+        out["lammps_granular_heat_particle_steps_per_second"] = statistics.median(lammps_heat)
     if lammps:
         out["lammps_particle_steps_per_second_all"] = [round(v) for v in lammps]
         out["lammps_particle_steps_per_second"] = statistics.median(lammps)
