@@ -67,7 +67,7 @@ def _conductivity_fraction(table, phi, cutoff):
         best = sub[-1]["conductivity_over_4_sigma_T3_d"]
         fractions.append(np.interp(cutoff, [r["cutoff_in_diameters"] for r in sub],
                                    [r["conductivity_over_4_sigma_T3_d"] / best for r in sub]))
-    return float(np.interp(phi, phis, fractions)), phis
+    return float(np.interp(phi, phis, fractions))
 
 
 def _converged_conductivity(table, phi):
@@ -76,11 +76,6 @@ def _converged_conductivity(table, phi):
     best = [max((r for r in rows if r["phi"] == p), key=lambda r: r["cutoff_in_diameters"])
             ["conductivity_over_4_sigma_T3_d"] for p in phis]
     return float(np.interp(phi, phis, best))
-
-
-def _has_thermal(scene):
-    table = scene.raw.get("thermal", {})
-    return any(k != "model" for k in table) or table.get("model", "none") != "none"
 
 
 def advise(scene, tolerance=0.01, table=None):
@@ -96,18 +91,17 @@ def advise(scene, tolerance=0.01, table=None):
     return {"tolerance": tolerance, "thermal": thermal, "radiation": radiation, "warnings": warnings}
 
 
+KEYS = ("model", "shells", "coupling_interval", "cutoff", "surface_points", "view_factor_interval",
+        "update_interval", "expected_error", "relative_cost", "reason")
+
+
 def _advise_thermal(scene, tol, table, warnings):
-    keys = ("model", "shells", "coupling_interval", "cutoff", "surface_points", "view_factor_interval",
-            "update_interval", "expected_error", "relative_cost", "reason")
-    out = dict.fromkeys(keys)
-    if not _has_thermal(scene):
+    out = dict.fromkeys(KEYS)
+    th = scene.derived.thermal
+    if th is None:       # thermal keys beside thermal.model = "none" are refused: this scene has none
         out.update(model="none", expected_error={}, relative_cost=1.0,
                    reason="the scene has no thermal keys: it asks for no heat, so it stays without thermal")
         return out
-    th = scene.derived.thermal
-    if th is None:         # thermal keys without a model: advise as if radial were asked for
-        return out | {"model": "lumped", "reason": "thermal keys without a model", "expected_error": {},
-                      "relative_cost": _cost(table, "lumped")}
     bi = th.biot
     lumped = _sphere_error(table, "thermal.model=lumped", 1, bi)
     lumped_bed = _lumped_bed_errors(table, bi)
@@ -151,9 +145,7 @@ def _temperature_scale(th):
 
 
 def _advise_radiation(scene, tol, table, thermal, warnings):
-    keys = ("model", "shells", "coupling_interval", "cutoff", "surface_points", "view_factor_interval",
-            "update_interval", "expected_error", "relative_cost", "reason")
-    out = dict.fromkeys(keys)
+    out = dict.fromkeys(KEYS)
     none = dict(model="none", expected_error={}, relative_cost=1.0)
     d = scene.derived
     th = d.thermal
@@ -183,8 +175,8 @@ def _advise_radiation(scene, tol, table, thermal, warnings):
                                        f"eps {eps:g}, against q_conv* = {q_conv:.2g}), below the tolerance {tol:g}"}
     needed = min(1.0, tol / share)           # relative accuracy q_rad needs so that q_tot is within tol
     cutoffs = sorted({row["cutoff_in_diameters"] for row in table["radiative_conductivity"]})
-    cutoff = next((c for c in cutoffs if 1.0 - _conductivity_fraction(table, phi, c)[0] <= needed), cutoffs[-1])
-    cutoff_error = 1.0 - _conductivity_fraction(table, phi, cutoff)[0]
+    cutoff = next((c for c in cutoffs if 1.0 - _conductivity_fraction(table, phi, c) <= needed), cutoffs[-1])
+    cutoff_error = 1.0 - _conductivity_fraction(table, phi, cutoff)
     # surface points: the q_rad they give in the sheared bed against 1,600 (the bed row of
     # view factors errs more, but q_rad sums over many pairs)
     by_points = sorted(((int(row["value"]), row["error"]) for row in table["bed"]
@@ -220,7 +212,7 @@ def _advise_radiation(scene, tol, table, thermal, warnings):
                         "q_rad needs here")
     given = scene.raw.get("radiation", {})
     if "cutoff" in given and given["cutoff"] < cutoff:
-        frac = _conductivity_fraction(table, phi, float(given["cutoff"]))[0]
+        frac = _conductivity_fraction(table, phi, float(given["cutoff"]))
         warnings.append(f"radiation.cutoff = {given['cutoff']} d at phi {phi:.3g} gives {frac:.2f} of the converged "
                         f"radiative conductivity; use {cutoff:g} or more")
     if given.get("model") == "none":

@@ -106,19 +106,18 @@ def cmd_run(args):
 def run_scene(scene, checkpoint=None, comm=None, quiet=False):
     """`pdem run` of a loaded scene (from its start or a checkpoint) on this process or
     the ranks of `comm`: results file, checkpoints, signals, the summary lines."""
-    from decomposition import world
+    from decomposition.groups import size_and_rank
     from .api import Simulation
     from .errors import CheckpointError, OutputError
     _check_output_path(scene)
-    n_ranks = comm.Get_size() if comm is not None else world()[1]
+    n_ranks, rank = size_and_rank(comm)
     if (checkpoint is not None and scene.decomposition.snapshots == "per_rank" and n_ranks != checkpoint.n_ranks):
         raise CheckpointError(f"{checkpoint.path}: per_rank snapshots resume on the rank count that wrote them "
                               f"({checkpoint.n_ranks}); or --set decomposition.snapshots=gathered")
     d = scene.derived
     steps = scene.integration.steps
     start = checkpoint.step if checkpoint is not None else 0
-    root = (comm.Get_rank() if comm is not None else world()[2]) == 0
-    say = root and not quiet
+    say = rank == 0 and not quiet
     if say:
         resumed = f", resumed at step {start} from {checkpoint.path}" if checkpoint is not None else ""
         print(f"pdem {__version__}: {d.n_particles} particles on {n_ranks} rank(s), {scene.box.boundary} box "
@@ -194,10 +193,9 @@ def cmd_info(args):
 
 def cmd_sweep(args):
     from decomposition import world
-    from .sweep import load_sweep, run_local, run_packed, run_point, write_slurm, write_table
-    sweep = load_sweep(args.sweep)          # every point validated before anything runs
-    # default: a folder named after the sweep file, beside it (fig3_9/sweep_small.toml -> fig3_9/sweep_small/)
-    out = os.path.abspath(args.out or os.path.splitext(sweep.path)[0])
+    from .sweep import default_out, load_sweep, run_local, run_packed, run_point, write_slurm, write_table
+    out = os.path.abspath(args.out or default_out(args.sweep))
+    sweep = load_sweep(args.sweep, out)          # every point validated before anything runs
     comm, size, rank = world()
     if rank == 0:
         parent = os.path.dirname(out)

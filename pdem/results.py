@@ -72,7 +72,9 @@ def steady_averages(series, names=None, start_index=None):
                                     abs(base.error / q_ref), base.n_samples, base.n_independent, base.steady)
         elif name in RATIOS:
             num, den = RATIOS[name]
-            parts = steady_averages(series, [num, den], start_index)
+            missing = [q for q in (num, den) if q not in out]      # the parts already averaged are reused
+            parts = {**{q: out[q] for q in (num, den) if q in out},
+                     **(steady_averages(series, missing, start_index) if missing else {})}
             if len(parts) == 2:
                 start = max(parts[num].start_index, parts[den].start_index)
                 a, _ = quantity_series(series, num)

@@ -98,9 +98,14 @@ def _axis_values(path, key, spec):
                  "{logspace = [a, b, n]} (exponents of 10)")
 
 
-def load_sweep(path):
-    """Parse the sweep file and every point's scene; any invalid point is refused now,
-    naming the point and the key."""
+def default_out(path):
+    """A folder beside the sweep file, named after it (fig3_9/sweep_small.toml -> fig3_9/sweep_small/)."""
+    return os.path.splitext(os.path.abspath(path))[0]
+
+
+def load_sweep(path, out_dir=None):
+    """Parse the sweep file and every point's scene (writing under out_dir/points/, by
+    default default_out(path)); any invalid point is refused now, naming the point and the key."""
     from .api import _override_text
     from .scene import load_scene
     try:
@@ -151,6 +156,7 @@ def load_sweep(path):
             merged = {**first, **dict(zip(others, rest))}
             combos.append(tuple(merged[k] for k in axes))
     sweep = Sweep(os.path.abspath(path), scene_path, axes, fixed, together, ranks, float(minutes), text=text)
+    out_dir = os.path.abspath(out_dir or default_out(path))
     width = max(3, len(str(len(combos) - 1)))
     base = [_override_text(k, v) for k, v in fixed.items()]
     if minutes > 0 and "checkpoint.wall_interval" not in fixed:
@@ -158,7 +164,7 @@ def load_sweep(path):
     for index, combo in enumerate(combos):
         values = dict(zip(axes, combo))
         name = f"p{index:0{width}d}"
-        out = os.path.join(os.path.dirname(sweep.path), "points", name + ".h5")   # replaced in run_sweep
+        out = os.path.join(out_dir, "points", name + ".h5")
         overrides = base + [_override_text(k, v) for k, v in values.items()]
         point = Point(index, values, overrides, name=name)
         try:
@@ -174,13 +180,6 @@ def point_file(out_dir, point):
     return os.path.join(out_dir, "points", point.name + ".h5")
 
 
-def point_scene_text(sweep, point, out_dir):
-    """The scene a point runs, as stored in its results file (the resume check)."""
-    from .scene import load_scene
-    scene = load_scene(sweep.scene_path, point.overrides + [f"output.file={json.dumps(point_file(out_dir, point))}"])
-    return scene
-
-
 def _physics_text(scene):
     """The scene without the keys that may differ between a run and its resumption."""
     raw = {s: dict(t) for s, t in scene.raw.items() if s not in ("output", "checkpoint")}
@@ -189,7 +188,7 @@ def _physics_text(scene):
 
 
 def point_status(sweep, point, out_dir):
-    """'done', 'resume' (with the newest checkpoint), 'partial' (no checkpoint), or 'new'."""
+    """('done' | 'resume' | 'partial' | 'new', the newest checkpoint for 'resume')."""
     from .checkpoint import list_checkpoints
     path = point_file(out_dir, point)
     if os.path.exists(path):
@@ -200,13 +199,13 @@ def point_status(sweep, point, out_dir):
             return "new", None
         from .scene import load_scene
         ran = load_scene(text=done.scene_text, source_dir=os.path.dirname(sweep.scene_path))
-        wanted = point_scene_text(sweep, point, out_dir)
+        wanted = point.scene
         if _physics_text(ran) != _physics_text(wanted):
             raise SceneError(f"point {point.index} ({point.label})", path,
                              "was run with other settings (the sweep file changed); use another --out")
         if ran.integration.steps >= wanted.integration.steps:
             return "done", None
-        return "extend", path
+        return "new", None          # more steps asked: no end-of-run checkpoint, so the point reruns
     checkpoints = list_checkpoints(path)
     if checkpoints:
         return "resume", checkpoints[-1][1]
@@ -282,8 +281,6 @@ def run_local(sweep, out_dir, jobs, points=None):
         while queue or running:
             while queue and len(running) < jobs and not stopping:
                 point, status, ref = queue.pop(0)
-                if status == "extend":        # a finished point asked for more steps: its file is the start
-                    status, ref = "new", None
                 log = open(os.path.join(out_dir, "points", point.name + ".log"), "a")
                 cmd = _run_command(sweep, point, out_dir, status, ref)
                 log.write(f"$ {shlex.join(cmd)}\n")
@@ -337,7 +334,7 @@ def run_point(sweep, point, out_dir, comm=None):
         scene = _resume_scene_from(checkpoint, [f"output.file={json.dumps(point_file(out_dir, point))}",
                                                 f"integration.steps={point.scene.integration.steps}"])
     else:
-        checkpoint, scene = None, point_scene_text(sweep, point, out_dir)
+        checkpoint, scene = None, point.scene
     run_scene(scene, checkpoint, comm=comm, quiet=True)
     return "ran"
 
@@ -346,26 +343,26 @@ def run_packed(sweep, out_dir, comm):
     """Points on sub-communicators of `sweep.ranks` ranks of one mpiexec job (round-robin);
     each group runs its points in-process, one after the other. A point that stops with a
     RunError (collective within its group) is reported; the others go on."""
-    from decomposition.groups import split_groups
+    from decomposition.groups import Groups
     from .errors import RunError
-    group_comm, group, n_groups = split_groups(comm, sweep.ranks)
-    if comm.Get_rank() == 0:
+    groups = Groups(comm, sweep.ranks)
+    if groups.is_world_root:
         os.makedirs(os.path.join(out_dir, "points"), exist_ok=True)
-    comm.Barrier()
+    groups.barrier()
     failed = []
-    for point in sweep.points[group::n_groups] if group is not None else []:
+    for point in sweep.points[groups.index::groups.count] if groups.index is not None else []:
         try:
-            if run_point(sweep, point, out_dir, group_comm) == "ran" and group_comm.Get_rank() == 0:
-                print(f"pdem sweep: {point.name} done ({point.label}) on group {group} "
-                      f"({group_comm.Get_size()} ranks)", file=sys.stderr, flush=True)
+            if run_point(sweep, point, out_dir, groups.group) == "ran" and groups.is_group_root:
+                print(f"pdem sweep: {point.name} done ({point.label}) on group {groups.index} "
+                      f"({groups.size} ranks)", file=sys.stderr, flush=True)
         except RunError as err:
             failed.append(point)
-            if group_comm.Get_rank() == 0:
+            if groups.is_group_root:
                 print(f"pdem sweep: {point.name} FAILED ({point.label}): {err}", file=sys.stderr, flush=True)
-    comm.Barrier()
-    all_failed = comm.gather([p.index for p in failed], root=0)
+    groups.barrier()
+    all_failed = groups.gather([p.index for p in failed])
     by_index = {p.index: p for p in sweep.points}
-    return ([by_index[i] for part in all_failed for i in part] if comm.Get_rank() == 0 else []), False
+    return ([by_index[i] for part in all_failed for i in part] if all_failed is not None else []), False
 
 
 SLURM_TEMPLATE = """#!/bin/bash

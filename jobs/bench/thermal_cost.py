@@ -23,34 +23,7 @@ from scipy.optimize import brentq
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from throughput import SCENE  # noqa: E402
-
-THERMAL = """
-[thermal]
-model = "{model}"
-shells = {shells}
-peclet = 1.0
-biot = 1.0
-conductivity = 1.0
-top_temperature = 400.0
-bottom_temperature = 300.0
-initial_temperature = 350.0
-fixed_region_thickness = 1.5
-"""
-
-
-def scene_text(data, n, model, shells, interval=None):
-    if data:
-        particles, box = f'arrangement = "file"\nfile = {json.dumps(os.path.abspath(data))}', ""
-    else:
-        edge = (n * np.pi / 6 / 0.55) ** (1 / 3)
-        particles, box = f"count = {n}\ndiameter = 1.0\nseed = 8723911", f"size = [{edge!r}, {edge!r}, {edge!r}]"
-    text = SCENE.format(particles=particles, box=box)
-    if model != "none":
-        text += THERMAL.format(model=model, shells=shells)
-        if interval:
-            text += f"coupling_interval = {interval}\n"
-    return text
+from throughput import scene_text  # noqa: E402,F401  (the peers' scene with its thermal section)
 
 
 def timed(text, warmup, steps):

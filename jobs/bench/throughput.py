@@ -70,19 +70,25 @@ fixed_region_thickness = 1.5
 """
 
 
-def make_scene(data, n, phi, thermal="none", shells=10, interval=None):
-    from pdem.scene import load_scene
+def scene_text(data, n, model="none", shells=10, interval=None, phi=0.55):
+    """The peers' scene as TOML: from their data file, or a random packing of n at the same
+    phi and box edge; with model lumped/radial the thermal section of the heat benchmarks."""
     if data:
         text = SCENE.format(particles=f'arrangement = "file"\nfile = {json.dumps(os.path.abspath(data))}', box="")
-    else:  # an equivalent state made here: random packing at the same phi and box edge
+    else:
         edge = (n * 3.141592653589793 / 6 / phi) ** (1 / 3)
         text = SCENE.format(particles=f"count = {n}\ndiameter = 1.0\nseed = 8723911",
                             box=f"size = [{edge!r}, {edge!r}, {edge!r}]")
-    if thermal != "none":
-        text += THERMAL.format(model=thermal, shells=shells)
+    if model != "none":
+        text += THERMAL.format(model=model, shells=shells)
         if interval:
             text += f"coupling_interval = {interval}\n"
-    return load_scene(text=text)
+    return text
+
+
+def make_scene(data, n, phi, thermal="none", shells=10, interval=None):
+    from pdem.scene import load_scene
+    return load_scene(text=scene_text(data, n, thermal, shells, interval, phi))
 
 
 def run_pdem(scene, warmup, steps):
