@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from thermal.kernels import contact_conductance, region_weight
+
 from .box import image_shifts
 from .ids import split_pair_key, unordered_pair_key
 from .jit import inline, kernel
@@ -77,15 +79,23 @@ def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
 @kernel
 def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image, hist, force, torque,
                 box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
-                stress, with_stress):
+                stress, with_stress, with_heat, T_surface, heat_params, q, conductance, flux):
     """Adds pair forces and torques on owned particles (force, torque zeroed by the
     caller); returns the number of touching pairs and the largest overlap as a
     fraction of the smaller diameter of its pair (the health guard reads it). Contacts that opened get their
     history cleared. Partner j is taken at its image nbr_image[k] fixed at the last
     rebuild (positions are wrapped only then), displaced with the current
     Lees-Edwards offset. A pair with a ghost is computed on both ranks, each
-    updating only its own particle and counting half of the pair in the sums."""
+    updating only its own particle and counting half of the pair in the sums.
+    with_heat: contact conduction of the touching pairs too, where their geometry
+    already is (the thermal step does not walk the list again): Q_ij =
+    G (T_s,j - T_s,i) into i (thermal.kernels.contact_conductance; heat_params = lambda,
+    height, b_lo, b_hi) added to q, G to conductance (for the coupling check), and
+    flux += w Q_ij r_ij with w the share of the branch inside region B, halved for a
+    ghost partner: the volume average of the conductive flux over region B."""
     n = nbr_start.shape[0] - 1
+    lam, height, b_lo, b_hi = heat_params[0], heat_params[1], heat_params[2], heat_params[3]
+    hx = hy = hz = 0.0
     contacts = 0.0
     worst = 0.0
     shift = np.empty((27, 3))
@@ -95,6 +105,7 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
         ri, mi = radius[i], mass[i]
         fxi = fyi = fzi = 0.0
         txi = tyi = tzi = 0.0
+        qi = gi = 0.0
         for k in range(nbr_start[i], nbr_start[i + 1]):
             j = nbr_j[k]
             code = nbr_image[k]
@@ -126,6 +137,18 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
                 ri * omega[i, 0] + rj * omega[j, 0], ri * omega[i, 1] + rj * omega[j, 1],
                 ri * omega[i, 2] + rj * omega[j, 2],
                 mi * mj / (mi + mj), k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k)
+            if with_heat:
+                g = contact_conductance(r2, ri, rj, lam)
+                heat = g * (T_surface[j] - T_surface[i])
+                qi += heat
+                gi += g
+                if owned:
+                    q[j] -= heat
+                    conductance[j] += g
+                w = region_weight(yi, dy, height, b_lo, b_hi) * weight * heat
+                hx += w * dx
+                hy += w * dy
+                hz += w * dz
             fxi += fx
             fyi += fy
             fzi += fz
@@ -160,6 +183,12 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
         torque[i, 0] += txi
         torque[i, 1] += tyi
         torque[i, 2] += tzi
+        if with_heat:
+            q[i] += qi
+            conductance[i] += gi
+    flux[0] += hx
+    flux[1] += hy
+    flux[2] += hz
     return contacts, worst
 
 
@@ -304,6 +333,9 @@ def _canonical_springs(id_a, id_b, u):
     return unordered_pair_key(id_a, id_b), u
 
 
+_NO_HEAT = (np.zeros(0), np.zeros(4), np.zeros(0), np.zeros(0), np.zeros(3))
+
+
 class ContactHistory(Model):
     """Particle-particle contacts: the tangential springs, aligned with the neighbour
     list and carried by id pair across rebuilds, migrations and restarts."""
@@ -344,10 +376,14 @@ class ContactHistory(Model):
         k_n, zeta2, k_t, eta_t_ratio, mu = self.params
         if with_stress:
             self.stress[:] = 0.0
+        heat = sim.thermal.contact_heat_targets(sim) if sim.thermal is not None else None
+        with_heat = heat is not None
+        T_surface, heat_params, q, conductance, flux = heat if with_heat else _NO_HEAT
         self.n_contacts, self.worst_overlap = pair_forces(
             st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, nl.start, nl.partners, nl.images,
             self.hist, sim.force, sim.torque, box.lengths, sim.pair_offset, box.vshift,
-            k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt, self.stress, with_stress)
+            k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt, self.stress, with_stress,
+            with_heat, T_surface, heat_params, q, conductance, flux)
 
 
 class Walls(Model):

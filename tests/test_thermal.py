@@ -297,3 +297,52 @@ def test_branch_weight_in_region_b_does_not_depend_on_which_end_is_first():
     assert branch_share_in_region(8.5, -2.0, height, b_lo, b_hi) == pytest.approx(0.25, abs=1e-15)
     assert branch_share_in_region(5.0, 1.0, height, b_lo, b_hi) == 1.0
     assert branch_share_in_region(9.5, 0.4, height, b_lo, b_hi) == 0.0
+
+
+def test_contact_heat_of_the_force_pass_equals_its_own_walk_of_the_list():
+    """The force pass computes contact conduction where the pair geometry is; the
+    standalone walk (thermal.kernels.contact_heat) is the reference: same heat into
+    each particle, same conductances, same region-B flux, to round-off (1e-12)."""
+    from pdem.box import image_shifts
+    from thermal.kernels import contact_heat
+    tables = {"particles": {"volume_fraction": 0.6, "density": 2500.0, "seed": 9,
+                            "size_distribution": "uniform", "min_diameter": 0.7e-3, "max_diameter": 1.4e-3},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [6, 8, 6]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05},
+              "thermal": {"model": "lumped", "peclet": 1.0, "conductivity": 1.0, "biot": 1.0, "coupling_interval": 1,
+                          "top_temperature": 400.0, "bottom_temperature": 300.0, "fixed_region_thickness": 1.5e-3}}
+    sim = simulation(tables)
+    sim.run(50)
+    th, st = sim.thermal, sim.state
+    th.T_surface[:] = np.random.default_rng(3).uniform(300.0, 400.0, len(th.T_surface))
+    targets = th.contact_heat_targets(sim)
+    assert targets is not None                     # coupling_interval 1: every force pass takes heat
+    sim.compute_forces(with_stress=False)
+    q_fused, g_fused = th._contact
+    flux_fused = th.flux_cond.copy()
+    n = st.n_owned
+    q, g, flux = np.zeros(n), np.zeros(n), np.zeros(3)
+    shifts = np.empty((27, 3))
+    image_shifts(sim.box.lengths, sim.pair_offset, shifts)
+    contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts, th.T_surface,
+                 th.lam, q, g, th.height, *th.region_bounds(), flux)
+    assert np.count_nonzero(g) > n // 2            # most particles touch one
+    scale = np.abs(q).max()
+    np.testing.assert_allclose(q_fused, q, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(g_fused, g, rtol=1e-12)
+    np.testing.assert_allclose(flux_fused, flux, rtol=1e-12, atol=1e-12 * np.abs(flux).max())
+    assert abs(np.sum(q)) <= 1e-12 * np.sum(np.abs(q))        # pairwise: what one loses the other gains
+
+
+@pytest.mark.parametrize("r_i, r_j, d", [(1.0, 1.0, 1.9), (1.0, 0.3, 1.2), (0.2, 1.0, 1.1), (1.0, 0.3, 0.5)])
+def test_contact_conductance_is_that_of_the_overlap_circle(r_i, r_j, d):
+    """G = 2 lambda sqrt(pi a^2): a from the two circles' intersection (the chord of
+    the lens, by Heron on the triangle of centres and a rim point); one sphere
+    inside the other: its own cross-section."""
+    from thermal.kernels import contact_conductance
+    if d <= abs(r_i - r_j):
+        a = min(r_i, r_j)
+    else:
+        s = 0.5 * (r_i + r_j + d)
+        a = 2.0 * np.sqrt(s * (s - r_i) * (s - r_j) * (s - d)) / d     # the triangle's height on d
+    assert contact_conductance(d * d, r_i, r_j, 2.5) == pytest.approx(2.0 * 2.5 * np.sqrt(np.pi) * a, rel=1e-12)

@@ -17,22 +17,62 @@ from pdem.jit import inline, kernel
 
 
 @kernel
-def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surface, transfer, response):
-    """One implicit step of every owned particle's shells (T: n x shells, in place).
-    alpha: transfer coefficient per particle; q_ext: heat arriving at each surface
-    [W]. Fills T_surface and transfer (heat to the fluid [W], at the new time), and,
-    if `response` has n_owned entries, dT_surface/dq_ext [K/W] (the step is linear in q_ext)."""
-    want_response = response.shape[0] == n_owned
-    shells = T.shape[1]
-    # unit-sphere geometry, scaled per particle: volume 4/3 pi R^3 vol[k],
-    # conductance between shells k-1 and k: 4 pi lam R k^2 / shells
+def shell_factors(n_owned, shells, radius, rho_c, lam, alpha, dt):
+    """The elimination of every particle's tridiagonal system (radial model), which
+    changes only with the layout (and with alpha under Gunn's correlation), so a step
+    is two short recurrences per particle. Per shell k: the capacity rate
+    C_k = rho c V_k / dt, the forward multiplier w_k, 1/B'_k of the eliminated diagonal
+    and the back-substitution coupling R face_k+1 / B'_k; per particle g = 2 lambda/dr,
+    G_s = A g alpha / (g + alpha) and dT_s/dq_ext (the response). Returns (n, shells, 4), (n, 3)."""
     vol = np.empty(shells)
     face = np.empty(shells + 1)
     for k in range(shells):
         vol[k] = (4.0 / 3.0) * math.pi * ((k + 1.0) ** 3 - k ** 3) / shells ** 3
     for k in range(shells + 1):
-        face[k] = 4.0 * math.pi * lam * k * k / shells
+        face[k] = 4.0 * math.pi * lam * k * k / shells     # conductance between shells k-1 and k, / R
     face[shells] = 0.0
+    factors = np.empty((n_owned, shells, 4))
+    surface = np.empty((n_owned, 3))
+    for i in range(n_owned):
+        R = radius[i]
+        g = 2.0 * lam * shells / R
+        area = 4.0 * math.pi * R * R
+        G_s = area * g * alpha[i] / (g + alpha[i])
+        b_prev = 1.0
+        for k in range(shells):
+            cap = rho_c[i] * R ** 3 / dt * vol[k]
+            b = cap + R * (face[k] + face[k + 1])
+            if k == shells - 1:
+                b += G_s
+            w = 0.0
+            if k > 0:              # off-diagonals -R face[k]
+                off = R * face[k]
+                w = off / b_prev
+                b -= w * off
+            factors[i, k, 0] = cap
+            factors[i, k, 1] = w
+            factors[i, k, 2] = 1.0 / b
+            factors[i, k, 3] = R * face[k + 1] / b
+            b_prev = b
+        share = g / (g + alpha[i])
+        surface[i, 0] = g
+        surface[i, 1] = G_s
+        # a unit q_ext enters only the last row, which no elimination step scales
+        surface[i, 2] = (g * share / b_prev + 1.0 / area) / (g + alpha[i])
+    return factors, surface
+
+
+@kernel
+def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, surface_factors, T_surface, transfer,
+                   response):
+    """One implicit (backward Euler) step of every owned particle's shells (T: n x
+    shells, in place). alpha: transfer coefficient per particle; q_ext: heat arriving
+    at each surface [W]; factors, surface_factors: shell_factors of the same
+    particles (radial model; unused by the lumped one). Fills T_surface and transfer
+    (heat to the fluid [W], at the new time), and, if `response` has n_owned entries,
+    dT_surface/dq_ext [K/W] (the step is linear in q_ext)."""
+    want_response = response.shape[0] == n_owned
+    shells = T.shape[1]
     if shells == 1:       # lumped: uniform temperature
         for i in range(n_owned):
             R = radius[i]
@@ -46,46 +86,26 @@ def advance_shells(T, n_owned, radius, rho_c, lam, alpha, T_f, q_ext, dt, T_surf
             if want_response:
                 response[i] = 1.0 / (cap + h * area)
         return
-    # radial: the tridiagonal systems of all particles solved side by side (k outer,
-    # particles inner: the recurrences run along k, the arithmetic vectorises over i)
-    B = np.empty((shells, n_owned))
-    D = np.empty((shells, n_owned))
-    G_s = np.empty(n_owned)
-    g = np.empty(n_owned)
+    scratch = np.empty(shells)
+    last = shells - 1
     for i in range(n_owned):
-        R = radius[i]
-        g[i] = 2.0 * lam * shells / R          # 2 lambda / dr
-        G_s[i] = 4.0 * math.pi * R * R * g[i] * alpha[i] / (g[i] + alpha[i])
-    for k in range(shells):
-        for i in range(n_owned):
-            R = radius[i]
-            cap = rho_c[i] * R ** 3 / dt * vol[k]
-            B[k, i] = cap + R * (face[k] + face[k + 1])
-            D[k, i] = cap * T[i, k]
-    for i in range(n_owned):
-        B[shells - 1, i] += G_s[i]
-        D[shells - 1, i] += G_s[i] * T_f + g[i] / (g[i] + alpha[i]) * q_ext[i]
-    for k in range(1, shells):                 # forward elimination, off-diagonals -R face[k]
-        for i in range(n_owned):
-            off = radius[i] * face[k]
-            w = off / B[k - 1, i]
-            B[k, i] -= w * off
-            D[k, i] += w * D[k - 1, i]
-    if want_response:     # a unit q_ext enters only the last row, which no elimination step scales
-        for i in range(n_owned):
-            share = g[i] / (g[i] + alpha[i])
-            response[i] = (g[i] * share / B[shells - 1, i] + 1.0 / (4.0 * math.pi * radius[i] ** 2)) / (g[i] + alpha[i])
-    for i in range(n_owned):
-        D[shells - 1, i] /= B[shells - 1, i]
-    for k in range(shells - 2, -1, -1):        # back substitution, D becomes the solution
-        for i in range(n_owned):
-            D[k, i] = (D[k, i] + radius[i] * face[k + 1] * D[k + 1, i]) / B[k, i]
-    for i in range(n_owned):
-        for k in range(shells):
-            T[i, k] = D[k, i]
+        g, G_s = surface_factors[i, 0], surface_factors[i, 1]
+        d = 0.0
+        for k in range(last):                       # forward elimination
+            d = factors[i, k, 0] * T[i, k] + factors[i, k, 1] * d
+            scratch[k] = d
+        d = (factors[i, last, 0] * T[i, last] + G_s * T_f + g / (g + alpha[i]) * q_ext[i]
+             + factors[i, last, 1] * d)
+        t = d * factors[i, last, 2]                 # back substitution
+        T[i, last] = t
+        for k in range(last - 1, -1, -1):
+            t = scratch[k] * factors[i, k, 2] + factors[i, k, 3] * t
+            T[i, k] = t
         area = 4.0 * math.pi * radius[i] ** 2
-        T_surface[i] = (g[i] * D[shells - 1, i] + alpha[i] * T_f + q_ext[i] / area) / (g[i] + alpha[i])
+        T_surface[i] = (g * T[i, last] + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
         transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
+        if want_response:
+            response[i] = surface_factors[i, 2]
 
 
 @kernel
@@ -136,19 +156,6 @@ def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom
 
 
 @inline
-def add_pair_heat(q, conductance, i, j, n_owned, heat, g):
-    """heat into i, out of j (when j is owned here), and the pair conductance to
-    both for the coupling check; returns whether j is owned."""
-    q[i] += heat
-    conductance[i] += g
-    owned = j < n_owned
-    if owned:
-        q[j] -= heat
-        conductance[j] += g
-    return owned
-
-
-@inline
 def branch_share_in_region(y, dy, height, b_lo, b_hi):
     """Fraction of the branch from y - dy to y (y wrapped into [0, height)) inside
     b_lo <= y < b_hi: the weight of a pair in the volume average over region B."""
@@ -164,17 +171,39 @@ def branch_share_in_region(y, dy, height, b_lo, b_hi):
     return 1.0 if b_lo <= y_i < b_hi else 0.0
 
 
+@inline
+def contact_conductance(d2, r_i, r_j, lam):
+    """G = 2 lambda sqrt(A_co) of a touching pair (d2 < (r_i + r_j)^2), A_co = pi a^2 of
+    the geometric overlap circle: Q_ij = G (T_s,j - T_s,i) flows into i. From the squared
+    centre distance alone, so the force pass can call it where the pair geometry
+    already is (pdem/contacts.py): a^2 = ((r_i + r_j)^2 - d^2)(d^2 - (r_i - r_j)^2) / (4 d^2);
+    one sphere inside the other conducts through the smaller cross-section."""
+    outer = (r_i + r_j) * (r_i + r_j) - d2
+    inner = d2 - (r_i - r_j) * (r_i - r_j)
+    if inner <= 0.0:
+        a2 = min(r_i, r_j) ** 2
+    else:
+        a2 = outer * inner / (4.0 * d2)
+    return 2.0 * lam * math.sqrt(math.pi * a2)
+
+
+@inline
+def region_weight(y, dy, height, b_lo, b_hi):
+    """branch_share_in_region with the common case first: both ends of the branch
+    inside region B of the primary image."""
+    y_i = y - height * math.floor(y / height)
+    if b_lo <= y_i < b_hi and b_lo <= y_i - dy < b_hi:
+        return 1.0
+    return branch_share_in_region(y, dy, height, b_lo, b_hi)
+
+
 @kernel
 def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T_surface, lam, q,
                  conductance, height, b_lo, b_hi, flux):
-    """Q_ij = 2 lambda sqrt(A_co) (T_s,j - T_s,i) into i over every touching pair,
-    A_co = pi a^2 of the geometric overlap circle; q gains it for owned particles
-    (pairwise: what one loses the other gains; a pair with a ghost is evaluated
-    alike on both ranks). flux += sum w Q_ij r_ij, w the fraction of the branch
-    from j to i inside region B (b_lo <= y < b_hi), halved for a ghost partner:
-    the volume average of the conductive flux over region B."""
+    """The contact conduction of pdem.contacts.pair_forces(with_heat=True) on its own
+    walk of the list: for a thermal step that no force pass prepared (a model driven
+    by hand), and the reference the fused pass is tested against."""
     n = nbr_start.shape[0] - 1
-    total = 0.0
     for i in range(n):
         for k in range(nbr_start[i], nbr_start[i + 1]):
             j = nbr_j[k]
@@ -183,26 +212,20 @@ def contact_heat(x, radius, n_owned, nbr_start, nbr_j, nbr_image, shift_table, T
             dy = x[i, 1] - x[j, 1] - shift_table[code, 1]
             dz = x[i, 2] - x[j, 2] - shift_table[code, 2]
             d2 = dx * dx + dy * dy + dz * dz
-            r1 = min(radius[i], radius[j])
-            r2 = max(radius[i], radius[j])
-            if d2 >= (r1 + r2) ** 2:
+            if d2 >= (radius[i] + radius[j]) ** 2:
                 continue
-            dist = math.sqrt(d2)
-            # overlap circle, symmetric in the pair: a^2 = prod / (4 d^2)
-            prod = (dist + r1 + r2) * (dist + r2 - r1) * (dist - r2 + r1) * (r1 + r2 - dist)
-            if dist <= r2 - r1 or prod <= 0.0:
-                a = r1           # one sphere inside the other: the smaller cross-section
-            else:
-                a = math.sqrt(prod) / (2.0 * dist)
-            g = 2.0 * lam * math.sqrt(math.pi) * a
+            g = contact_conductance(d2, radius[i], radius[j], lam)
             heat = g * (T_surface[j] - T_surface[i])
-            owned = add_pair_heat(q, conductance, i, j, n_owned, heat, g)
-            w = branch_share_in_region(x[i, 1], dy, height, b_lo, b_hi) * (1.0 if owned else 0.5)
-            flux[0] += w * heat * dx
-            flux[1] += w * heat * dy
-            flux[2] += w * heat * dz
-            total += abs(heat)
-    return total
+            q[i] += heat
+            conductance[i] += g
+            owned = j < n_owned
+            if owned:
+                q[j] -= heat
+                conductance[j] += g
+            w = region_weight(x[i, 1], dy, height, b_lo, b_hi) * (1.0 if owned else 0.5) * heat
+            flux[0] += w * dx
+            flux[1] += w * dy
+            flux[2] += w * dz
 
 
 @kernel

@@ -10,7 +10,7 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (advance_shells, contact_heat, hold_regions, largest_ratio, shell_energy, volume_mean,
+from .kernels import (advance_shells, contact_heat, hold_regions, shell_factors, largest_ratio, shell_energy, volume_mean,
                       wall_heat)
 from .setup import nusselt
 
@@ -40,6 +40,7 @@ class ThermalModel(Model):
         self.boundary = 0.0          # energy from walls and held regions since the start [J]
         self.steps = 0
         self._cache = {}
+        self._contact = None         # (q, conductance) the force pass filled for this step
         self.q_trans_local = 0.0
         self.energy0 = None
         self.bins = scene.output.profile_bins
@@ -86,6 +87,24 @@ class ThermalModel(Model):
         if sim.step_count % self.interval == 0:
             self.step(sim)
 
+    def region_bounds(self):
+        """Region B in y for the flux average (all of the box between walls)."""
+        return (self.th.region, self.height - self.th.region) if not self.walls else (-1.0, 2 * self.height)
+
+    def contact_heat_targets(self, sim):
+        """Called by the force pass: when the step it belongs to ends with a thermal step,
+        the arrays it adds contact conduction to (T_surface, (lambda, height, b_lo, b_hi),
+        q, conductance, flux), zeroed; otherwise None. Ghost surface temperatures are
+        current: they are sent at the end of every thermal step and at every rebuild."""
+        if (sim.step_count + 1) % self.interval != 0:
+            self._contact = None
+            return None
+        n = sim.state.n_owned
+        self.flux_cond[:] = 0.0
+        self._contact = (np.zeros(n), np.zeros(n))
+        return (self.T_surface, np.array([self.lam, self.height, *self.region_bounds()]), *self._contact,
+                self.flux_cond)
+
     # ----- helpers
     def region_b(self, x, n):
         """1 for particles between the held regions (all of them between walls)."""
@@ -121,6 +140,18 @@ class ThermalModel(Model):
         nu = np.array([nusselt(self.th.nusselt, self.th.reynolds, self.th.prandtl, e) for e in eps])
         return nu * self.th.fluid_conductivity / (2.0 * state.radius[:n])
 
+    def factors(self, st, n, rho_c, alpha):
+        """shell_factors of the current layout; kept while alpha is (not with Gunn's)."""
+        if self.shells == 1:
+            return np.empty((0, 1, 4)), np.empty((0, 3))
+        key = (id(alpha), self.dt)
+        if "factors" in self._cache and self._cache["factors"][0] == key:
+            return self._cache["factors"][1]
+        factors = shell_factors(n, self.shells, st.radius, rho_c, self.lam, alpha, self.dt)
+        if self.th.nusselt != "gunn":          # Gunn's alpha follows the bed every step
+            self._cache["factors"] = (key, factors)
+        return factors
+
     def local_volume_fraction(self, st, box, domain):
         """Solid fraction in each y bin (for Gunn's correlation)."""
         n = st.n_owned
@@ -137,15 +168,17 @@ class ThermalModel(Model):
         if self.radiation is not None:
             with sim.timers.phase("radiation"):
                 domain.update_ghosts(st, deep=True)      # the radiation halo moves only now
-        domain.update_ghost_values(self.T_surface)
-        b_lo, b_hi = (self.th.region, self.height - self.th.region) if not self.walls else (-1.0, 2 * self.height)
-        shifts = np.empty((27, 3))
-        image_shifts(box.lengths, sim.pair_offset, shifts)
-        q = np.zeros(n)
-        conductance = np.zeros(n)
-        self.flux_cond[:] = 0.0
-        contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts,
-                     self.T_surface, self.lam, q, conductance, self.height, b_lo, b_hi, self.flux_cond)
+        b_lo, b_hi = self.region_bounds()
+        if self._contact is not None:         # the force pass of this step took the contacts
+            q, conductance = self._contact
+            self._contact = None
+        else:                                 # a step driven without a force pass
+            q, conductance = np.zeros(n), np.zeros(n)
+            self.flux_cond[:] = 0.0
+            shifts = np.empty((27, 3))
+            image_shifts(box.lengths, sim.pair_offset, shifts)
+            contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts,
+                         self.T_surface, self.lam, q, conductance, self.height, b_lo, b_hi, self.flux_cond)
         from_walls = 0.0
         if self.walls and self.th.top is not None:
             from_walls = wall_heat(st.x, st.radius, n, self.height, self.lam, self.th.bottom, self.th.top,
@@ -156,23 +189,25 @@ class ThermalModel(Model):
         self._check_coupling(st, n, conductance, domain)
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
+        factors = self.factors(st, n, rho_c, alpha)
         self.transfer = np.zeros(n)
         surface = np.empty(n)
         if self.radiation is not None:
             # radiation is stiff (T^3, Pi2 up to 1e6): a trial step gives the surface
             # temperatures and their response to heat, the exchange is then taken implicitly
             response = np.empty(n)
-            advance_shells(self.T.copy(), n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
+            advance_shells(self.T.copy(), n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors, surface,
                            self.transfer, response)
             with sim.timers.phase("radiation"):
                 q += self.radiation.implicit_heat(sim, self, surface, response, b_lo, b_hi)
-        advance_shells(self.T, n, st.radius, rho_c, self.lam, alpha, self.th.fluid, q, self.dt, surface,
+        advance_shells(self.T, n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors, surface,
                        self.transfer, np.empty(0))
         added = 0.0
         if self.th.region:
             added = hold_regions(self.T, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
                                  self.th.bottom, self.th.top, surface)
         self.T_surface[:n] = surface
+        domain.update_ghost_values(self.T_surface)       # for the next force pass (and radiation)
         self.q_trans_local = float(np.sum(self.transfer))     # heat rate to the fluid [W]
         self.transferred += self.dt * self.q_trans_local
         if self.radiation is not None:
