@@ -100,26 +100,32 @@ def _catmull_rom(p0, p1, p2, p3, x):
 
 
 @inline
-def tabulated_view_factor(distance, r_i, r_j, table):
+def tabulated_view_factor_u(distance, r_i, r_j, u, table):
+    """tabulated_view_factor with u = ln(r_j / r_i) given (a run keeps ln r per particle)."""
     distance = max(distance, r_i + r_j)
-    q = r_j / r_i
-    u = math.log(q)
     if abs(u) >= 0.98 * U_MAX:
         return exact_view_factor(distance, r_i, r_j)
+    q = r_j / r_i
     t = (r_i + r_j) / distance
     fw = math.sqrt(max(1.0 - t, 0.0)) * (TABLE_W - 1)
     fu = (u + U_MAX) / (2.0 * U_MAX) * (TABLE_U - 1)
     i = min(max(int(fw), 0), TABLE_W - 2)
     j = min(max(int(fu), 0), TABLE_U - 2)
     x, y = fw - i, fu - j
-    row = np.empty(4)
-    for m in range(4):
-        ii = min(max(i - 1 + m, 0), TABLE_W - 1)
-        j0, j1 = max(j - 1, 0), j
-        j2, j3 = min(j + 1, TABLE_U - 1), min(j + 2, TABLE_U - 1)
-        row[m] = _catmull_rom(table[ii, j0], table[ii, j1], table[ii, j2], table[ii, j3], y)
-    g = _catmull_rom(row[0], row[1], row[2], row[3], x)
+    j0, j1 = max(j - 1, 0), j
+    j2, j3 = min(j + 1, TABLE_U - 1), min(j + 2, TABLE_U - 1)
+    i0, i3 = max(i - 1, 0), min(i + 2, TABLE_W - 1)
+    g0 = _catmull_rom(table[i0, j0], table[i0, j1], table[i0, j2], table[i0, j3], y)
+    g1 = _catmull_rom(table[i, j0], table[i, j1], table[i, j2], table[i, j3], y)
+    g2 = _catmull_rom(table[i + 1, j0], table[i + 1, j1], table[i + 1, j2], table[i + 1, j3], y)
+    g3 = _catmull_rom(table[i3, j0], table[i3, j1], table[i3, j2], table[i3, j3], y)
+    g = _catmull_rom(g0, g1, g2, g3, x)
     return g * q * q * t * t / (4.0 * (1.0 + q) ** 2)
+
+
+@inline
+def tabulated_view_factor(distance, r_i, r_j, table):
+    return tabulated_view_factor_u(distance, r_i, r_j, math.log(r_j / r_i), table)
 
 
 _TABLE = []
@@ -130,12 +136,3 @@ def table():
     if not _TABLE:
         _TABLE.append(build_table())
     return _TABLE[0]
-
-
-@kernel
-def exact_cap_fraction(distance, r_i, r_j, table):
-    """(F, phi*) as cap_fraction gives them, with F exact (tabulated): the cap of half-angle
-    phi* = acos(1 - 2F) about the line of centres carries the exact factor, and the
-    shadowing apportions it as before."""
-    f = tabulated_view_factor(distance, r_i, r_j, table)
-    return f, math.acos(max(-1.0, 1.0 - 2.0 * f))

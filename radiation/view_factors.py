@@ -11,6 +11,7 @@ a nearer neighbour scales the cap fraction. Marking by points alone would err by
 up to +-45 % at N_p = 400 depending on how the pair sits against the point rings.
 """
 import math
+import time
 
 import numpy as np
 import scipy.sparse
@@ -18,7 +19,7 @@ import scipy.sparse
 from pdem.jit import inline, kernel
 from pdem.neighbours import Frame, NeighbourList
 
-from .exact import exact_cap_fraction, table as exact_table
+from .exact import tabulated_view_factor_u, table as exact_table
 
 CORRECTION_A = 0.03407
 CORRECTION_B = -1.965
@@ -72,15 +73,53 @@ def _rough_acos(x):
 
 
 @inline
-def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, half):
-    """Share of the points inside the cap (direction u, half-angle `half`) not taken
-    by a nearer neighbour; marks them taken and returns (share, points newly taken). A cap narrower than the point spacing is decided by
-    its nearest point. Only rings within the cap's polar reach and, in each, the
-    azimuths within reach (one point of margin) are tested, each by the same dot
-    product as a scan of all points would use."""
+def _take(p, taken, free):
+    """Mark point p taken and drop it from the free list (free[0]: the live count,
+    free[1:1+N]: the free points, free[1+N:]: each point's slot in that list)."""
+    taken[p] = True
+    count = free[0]
+    n_points = taken.shape[0]
+    slot = free[1 + n_points + p]
+    moved = free[count]                 # the last free point takes p's slot
+    free[slot] = moved
+    free[1 + n_points + moved] = slot
+    free[0] = count - 1
+
+
+@inline
+def _reset_free(taken, free):
+    n_points = taken.shape[0]
+    taken[:] = False
+    free[0] = n_points
+    for p in range(n_points):
+        free[1 + p] = p
+        free[1 + n_points + p] = 1 + p
+
+
+@inline
+def visible_share(points, ring_start, ring_theta, taken, free, margin, ux, uy, uz, cos_star):
+    """Share of the points inside the cap (direction u, cosine of its half-angle
+    cos_star) not taken by a nearer neighbour; marks them taken and returns (share,
+    points newly taken). A cap narrower than the point spacing is decided by its
+    nearest point. A cap with no free point within `margin` (more than the distance
+    from any direction to its nearest point) is hidden whichever rule applies: once
+    few points are free, that test over the free list spares the scan of the far,
+    hidden neighbours. The scan visits only rings within the cap's polar reach and,
+    in each, the azimuths within reach (one point of margin), testing each point by
+    the same dot product as a scan of all points would."""
+    half = _rough_acos(cos_star)
+    if free[0] < 64:
+        cos_wide = math.cos(min(half + margin, math.pi))
+        hidden = True
+        for s in range(1, free[0] + 1):
+            p = free[s]
+            if points[p, 0] * ux + points[p, 1] * uy + points[p, 2] * uz > cos_wide:
+                hidden = False
+                break
+        if hidden:
+            return 0.0, 0
     inside = 0
-    free = 0
-    cos_star = math.cos(half)
+    marked = 0
     theta_u = _rough_acos(min(1.0, max(-1.0, uz)))
     phi_u = math.atan2(uy, ux)
     if phi_u < 0.0:            # in [0, 2 pi): every azimuth window below lies in [0, 2 count)
@@ -113,8 +152,8 @@ def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, half):
             if dot > cos_star:
                 inside += 1
                 if not taken[p]:
-                    free += 1
-                    taken[p] = True
+                    marked += 1
+                    _take(p, taken, free)
     if inside == 0:
         best, best_dot = 0, -2.0
         for p in range(points.shape[0]):
@@ -123,9 +162,9 @@ def visible_share(points, ring_start, ring_theta, taken, ux, uy, uz, half):
                 best, best_dot = p, dot
         if taken[best]:
             return 0.0, 0
-        taken[best] = True
+        _take(best, taken, free)
         return 1.0, 1
-    return free / inside, free
+    return marked / inside, marked
 
 
 @kernel
@@ -163,71 +202,94 @@ def full_adjacency(n_owned, start, partners, images):
 @kernel
 def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, cutoff,
                      walls, height, exact, table):
-    """F for every adjacency entry (i -> j): nearest surface first, the cap fraction of
-    the corrected solid angle scaled by the share of its points no nearer one took.
-    walls[0], walls[1]: whether the planes y = 0 and y = height take part; a plane
-    within the cutoff of a centre is one more neighbour, its surface gap y - r, its
-    cap the hemisphere facing it (unshadowed F = 1/2, exact for a sphere and a
-    plane). exact: the unshadowed pair factor from the exact two-sphere integral
-    (radiation/exact.py, tabulated in `table`) instead of the fit of 5.21-5.24. Returns F and the view factors
-    to the two planes (n_owned, 2)."""
+    """F for every adjacency entry (i -> j): nearest surface first, the unshadowed pair
+    factor scaled by the share of its cap's points no nearer neighbour took, and never
+    more than what the nearer ones left of i's emission (1 - the factors so far), so a
+    row sums to at most 1 by construction: the farthest neighbours, the hidden ones,
+    are the ones that lose. The cap about the line of centres has the area of the pair
+    factor, cos(half-angle) = 1 - 2F (no trigonometry). exact: the pair factor from the
+    exact two-sphere integral (radiation/exact.py, tabulated in `table`), else the
+    fit of 5.21-5.24. walls[0], walls[1]: whether the planes y = 0 and y = height take
+    part; a plane within the cutoff of a centre is one more neighbour, its surface gap
+    y - r, its cap the hemisphere facing it (unshadowed F = 1/2, exact for a sphere and
+    a plane). Returns F and the view factors to the two planes (n_owned, 2)."""
     F = np.zeros(other.shape[0])
     F_wall = np.zeros((n_owned, 2))
     taken = np.zeros(points.shape[0], dtype=np.bool_)
+    free = np.empty(1 + 2 * points.shape[0], dtype=np.int64)
+    margin = 1.5 * math.sqrt(4.0 * math.pi / points.shape[0])      # beyond any direction's nearest point
+    log_r = np.log(radius)
+    longest = 0
+    for i in range(n_owned):
+        longest = max(longest, row_start[i + 1] - row_start[i])
+    gaps = np.empty(longest)
+    dists = np.empty(longest)
     for i in range(n_owned):
         a, b = row_start[i], row_start[i + 1]
-        gaps = np.empty(b - a)
         for e in range(a, b):
             j = other[e]
             dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
             dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
             dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
-            gaps[e - a] = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[i] - radius[j]
+            dists[e - a] = math.sqrt(dx * dx + dy * dy + dz * dz)
+            gaps[e - a] = dists[e - a] - radius[i] - radius[j]
         # the planes as neighbours, pending until the sorted particles pass their gap
         # (flags, not infinite gaps: the kernels assume finite numbers)
-        wall_gap = np.array([x[i, 1] - radius[i], height - x[i, 1] - radius[i]])
-        pending = np.array([walls[0] != 0 and x[i, 1] <= cutoff, walls[1] != 0 and height - x[i, 1] <= cutoff])
-        taken[:] = False
+        wall_gap_lo, wall_gap_hi = x[i, 1] - radius[i], height - x[i, 1] - radius[i]
+        pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
+        pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
+        _reset_free(taken, free)
         untaken = points.shape[0]
-        order = np.argsort(gaps)
+        left = 1.0                                # of i's emission, what no nearer neighbour took
+        order = np.argsort(gaps[:b - a])
         o = 0                                     # the next particle in gap order
-        while untaken > 0:                        # all points marked: the rest is hidden
-            w = 0 if pending[0] and (not pending[1] or wall_gap[0] <= wall_gap[1]) else 1
-            if pending[w] and (o >= b - a or wall_gap[w] <= gaps[order[o]]):
-                visible, marked = visible_share(points, ring_start, ring_theta, taken, 0.0, 2.0 * w - 1.0, 0.0,
-                                                0.5 * math.pi)
+        while untaken > 0 and left > 0.0:         # all points marked: the rest is hidden
+            w = 0 if pending_lo and (not pending_hi or wall_gap_lo <= wall_gap_hi) else 1
+            pending = pending_lo if w == 0 else pending_hi
+            gap_w = wall_gap_lo if w == 0 else wall_gap_hi
+            if pending and (o >= b - a or gap_w <= gaps[order[o]]):
+                visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, 0.0, 2.0 * w - 1.0,
+                                                0.0, 0.0)
                 untaken -= marked
-                F_wall[i, w] = 0.5 * visible
-                pending[w] = False
+                f = min(0.5 * visible, left)
+                F_wall[i, w] = f
+                left -= f
+                if w == 0:
+                    pending_lo = False
+                else:
+                    pending_hi = False
                 continue
             if o >= b - a:
                 break
             e = a + order[o]
+            dist = dists[order[o]]
             o += 1
-            j = other[e]
-            dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
-            dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
-            dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
-            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
             if dist > cutoff or dist == 0.0:
                 continue
+            j = other[e]
             if exact:
-                f, half = exact_cap_fraction(dist, radius[i], radius[j], table)
+                f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
             else:
-                f, half = cap_fraction(dist, radius[i], radius[j])
-            visible, marked = visible_share(points, ring_start, ring_theta, taken, dx / dist, dy / dist, dz / dist,
-                                            half)
+                f = cap_fraction(dist, radius[i], radius[j])[0]
+            inv = 1.0 / dist
+            visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin,
+                                            (x[j, 0] + shift[code[e], 0] - x[i, 0]) * inv,
+                                            (x[j, 1] + shift[code[e], 1] - x[i, 1]) * inv,
+                                            (x[j, 2] + shift[code[e], 2] - x[i, 2]) * inv, 1.0 - 2.0 * f)
             untaken -= marked
-            F[e] = f * visible
+            f = min(f * visible, left)
+            F[e] = f
+            left -= f
     return F, F_wall
 
 
-def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="exact"):
+def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="exact", timings=None):
     """View factors F[i, j] (scipy.sparse.csr_matrix) from particle i to particle j,
     summed over all periodic images of j that i sees within `cutoff` (largest
     centre-to-centre distance; None: three times the largest diameter). box: the
     periodic box lengths, or None for no periodic images. solid_angle: "fit" (the
     dissertation's corrected solid angle, 5.21-5.24) or "exact" (the two-sphere integral).
+    timings: a dict that receives the seconds of the rows kernel ("rows"), the update a run makes.
 
     The same kernels as a run: the images within the cutoff of the box are added as
     explicit copies (as ghosts are), pairs come from a cell list, so the cost grows
@@ -261,8 +323,11 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
     if surface_points not in _POINTS:
         points = equal_area_points(surface_points)
         _POINTS[surface_points] = (points, *point_rings(points))
+    started = time.perf_counter()
     F, _ = row_view_factors(x, radius, n, row_start, other, code, np.zeros((27, 3)), *_POINTS[surface_points], cutoff,
                             np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact", exact_table())
+    if timings is not None:
+        timings["rows"] = time.perf_counter() - started
     rows = sorted_to_original[np.repeat(np.arange(n), np.diff(row_start))]
     matrix = scipy.sparse.csr_matrix((F, (rows, sorted_to_original[other])), shape=(n, n))   # images summed
     matrix.eliminate_zeros()

@@ -73,7 +73,7 @@ def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     F = view_factors(state.x, state.radius, box=scene.derived.box)
     sums = np.asarray(F.sum(axis=1)).ravel()
     assert abs(sums.mean() - expected) < 0.02
-    assert sums.max() < 1.05
+    assert sums.max() <= 1.0 + 1e-12                        # by construction (the emission budget)
     # the central particle against ray tracing among the periodic images around it:
     # rays are counted for the spheres within the cutoff (3 d) and blocked by all
     # within 4 d, so what passes beyond the cutoff is what the model lets escape
@@ -92,6 +92,40 @@ def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     assert error.mean() < 0.025
     assert error.max() < 0.12
     assert np.abs(model - reference).sum() < 0.15
+
+
+@pytest.mark.parametrize("solid_angle", ["exact", "fit"])
+def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_walls(solid_angle):
+    """Row sums of F (particles and the two planes) never exceed 1, whatever the sizes:
+    each neighbour gets at most what the nearer ones left. Without that budget a
+    dense polydisperse bed reached 1.03 (the ratio of a cap's free points to its
+    points overshoots where few points fall inside)."""
+    from radiation.view_factors import full_adjacency, row_view_factors, equal_area_points, point_rings
+    from radiation.exact import table
+    from pdem.neighbours import Frame, NeighbourList
+    scene = scene_from({"particles": {"volume_fraction": 0.6, "density": 1.0, "seed": 3, "size_distribution": "uniform",
+                                      "min_diameter": 0.5, "max_diameter": 2.0},
+                        "box": {"boundary": "walls", "size_in_diameters": [6, 6, 6]},
+                        "shear": {"wall_velocity": 1.0}, "contact": {"stiffness": 1e4}})
+    state = initial_state(scene, Box(scene.derived.box, "walls"))
+    x, r = np.ascontiguousarray(state.x), np.ascontiguousarray(state.radius)
+    n, L = len(r), np.array(scene.derived.box)
+    cutoff = 3.0 * 2.0 * r.max()
+    frame = Frame(x.min(axis=0) - cutoff, x.max(axis=0) - x.min(axis=0) + 2 * cutoff, np.zeros(3, dtype=np.int64))
+    nlist = NeighbourList(frame, 2.0 * r.max(), cutoff - 2.0 * r.min())
+    order = nlist.sort_order(x, n)
+    x, r = np.ascontiguousarray(x[order]), np.ascontiguousarray(r[order])
+    nlist.build(x, r, n, np.ones(3), 0.0)
+    row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images.astype(np.int64))
+    points = equal_area_points(400)
+    F, F_wall = row_view_factors(x, r, n, row_start, other, code, np.zeros((27, 3)), points, *point_rings(points),
+                                 cutoff, np.ones(2, dtype=np.int64), L[1], solid_angle == "exact", table())
+    sums = np.add.reduceat(F, row_start[:-1]) + F_wall.sum(axis=1)
+    assert F.min() >= 0.0 and F_wall.min() >= 0.0
+    assert sums.max() <= 1.0 + 1e-12
+    assert np.median(sums) > 0.95                   # and the budget is not what sets them: most are below it
+    near_wall = x[:n, 1] < r + 0.1
+    assert np.all(F_wall[near_wall, 0] > 0.3)       # a sphere on the bottom plane sees it
 
 
 SIGMA = 5.670374419e-8
