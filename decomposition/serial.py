@@ -31,6 +31,9 @@ class SerialDomain:
     def owns(self, x):
         return np.ones(len(x), dtype=bool)
 
+    def start_range(self):
+        return None          # one rank builds the whole start state
+
     def owned_part(self, state):
         return state
 

@@ -88,6 +88,11 @@ class SlabDomain:
         """Which of these positions (wrapped into the box) this rank owns."""
         return self.owner(x[:, self.axis]) == self.rank
 
+    def start_range(self):
+        """The z range whose particles this rank owns at the start, for a start state
+        built per slab (None: slabs along another axis, every rank builds it all)."""
+        return (float(self.bounds[self.rank]), float(self.bounds[self.rank + 1])) if self.axis == 2 else None
+
     def owned_part(self, state):
         """This rank's share of a full state that every rank built identically."""
         return ParticleState.from_fields(state.fields(self.owns(state.x)))

@@ -21,7 +21,7 @@ from .health import CHECKPOINT, MEASURE, STOP, Health
 from .integrator import kick, kick_drift
 from .models import Declared, Model, Timers
 from .neighbours import NeighbourList
-from .packing import lattice_positions, random_packing
+from .packing import block_faces, block_ranges, blocked_packing, lattice_positions, random_packing
 from .output import add_virtual_snapshot
 from .particles import ParticleState
 from radiation.model import RadiationModel
@@ -31,8 +31,11 @@ PHASES = ("neighbour", "force", "integrate", "communicate", "thermal", "radiatio
           "checkpoint")
 
 
-def initial_state(scene, box):
-    """Particles of the start state, inside the box, with the initial velocity profile."""
+def initial_state(scene, box, z_range=None):
+    """Particles of the start state, inside the box, with the initial velocity profile.
+    z_range = (lo, hi): only those with lo <= z < hi, and a random packing too large for
+    one generation block is then built only where they lie (pdem.packing.blocked_packing:
+    memory O(N/K), the same particles for any number of ranks)."""
     p, d = scene.particles, scene.derived
     rng = np.random.default_rng([p.seed, 1])    # positions and velocities (sizes: stream 0)
     walls = scene.box.boundary == "walls"
@@ -41,20 +44,39 @@ def initial_state(scene, box):
         density = p.density if p.density is not None else (f.density if f.density is not None else d.density)
         state = ParticleState(f.x.copy(), f.v.copy(), f.radius.copy(), density, f.omega, f.ids)
         wrap_all(state.x, state.v, box.lengths, box.periodic_y, 0.0, 0.0)
-        return state
+        return state if z_range is None else _within(state, z_range)
     diameters = scene.diameters
+    ids = None
     if p.arrangement == "lattice":
         x = lattice_positions(diameters, d.box, walls, rng)
         radius = 0.5 * diameters
+    elif len(block_faces(d.box[2], float(diameters.max()))) > 2:
+        x, radius, ids = blocked_packing(diameters, d.box, walls, p.overlap_tolerance, p.seed, z_range)
     else:
         x, radius = random_packing(diameters, d.box, walls, p.overlap_tolerance, rng)
     v = np.zeros_like(x)
     if p.velocity_fluctuation > 0.0:
-        v = rng.normal(0.0, p.velocity_fluctuation, x.shape)
-        v -= v.mean(axis=0)
+        if ids is None:
+            v = rng.normal(0.0, p.velocity_fluctuation, x.shape)
+            v -= v.mean(axis=0)
+        else:                        # per block, from its own stream: the same for any z_range
+            ranges = block_ranges(diameters, block_faces(d.box[2], float(diameters.max())))
+            block = np.searchsorted(ranges, ids, side="right") - 1
+            for b in np.unique(block):
+                drawn = np.random.default_rng([p.seed, 2, b]).normal(0.0, p.velocity_fluctuation,
+                                                                    (ranges[b + 1] - ranges[b], 3))
+                drawn -= drawn.mean(axis=0)
+                mine = block == b
+                v[mine] = drawn[ids[mine] - ranges[b]]
     if scene.shear.initial_profile and d.shear_rate > 0.0:
         v[:, 0] += box.streaming_velocity(x[:, 1])
-    return ParticleState(x, v, radius, d.density)
+    state = ParticleState(x, v, radius, d.density, ids=ids)
+    return state if z_range is None or ids is not None else _within(state, z_range)
+
+
+def _within(state, z_range):
+    z = state.x[:, 2]
+    return ParticleState.from_fields(state.fields((z >= z_range[0]) & (z < z_range[1])))
 
 
 class Simulation:
@@ -85,8 +107,9 @@ class Simulation:
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
         self.stream_rate = d.shear_rate if scene.box.boundary != "periodic" else 0.0
         if checkpoint is None:
-            full = state if state is not None else initial_state(scene, self.box)
-            self.n_global = len(full)
+            # a rank builds only its slab of a generated start state (see initial_state)
+            full = state if state is not None else initial_state(scene, self.box, domain.start_range())
+            self.n_global = len(full) if state is not None else d.n_particles
             self.state = domain.owned_part(full)
         else:
             self.n_global = checkpoint.n_particles
