@@ -211,3 +211,19 @@ def test_radiative_flux_series_agrees_to_round_off(tmp_path):
     with h5py.File(one) as a, h5py.File(two) as b:
         x, y = a["series/q_rad"][()], b["series/q_rad"][()]
         assert np.all(np.abs(x - y) <= 1e-10 * np.abs(x).max())
+
+
+def test_a_start_state_built_per_slab_is_the_one_rank_state(tmp_path):
+    """A box of 22 d in z is packed in two blocks; on two ranks each builds only the
+    blocks of its slab (pdem.packing.blocked_packing): the start snapshot is the one
+    rank's bit for bit, and the run agrees as any other."""
+    scene = os.path.join(SCENES, "sheared_box.toml")
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    sizes = [*SMALL, "--set", "box.size_in_diameters=[8, 8, 22]"]
+    for ranks, out in ((1, one), (2, two)):
+        result = pdem_run(ranks, scene, out, "--steps", "100", *sizes)
+        assert result.returncode == 0, result.stderr
+    with h5py.File(one) as a, h5py.File(two) as b:
+        for field in ("id", "x", "v", "radius"):
+            assert np.array_equal(a["snapshots/0"][field][()], b["snapshots/0"][field][()]), field
+    assert_same_run(one, two)
