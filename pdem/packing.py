@@ -7,6 +7,7 @@ import numpy as np
 
 from .errors import SceneError
 from .jit import kernel
+from .box import image_shifts
 from .neighbours import Frame, NeighbourList
 
 
@@ -30,29 +31,31 @@ def draw_diameters(p, n, rng):
 
 
 @kernel
-def push_apart(x, radius, nbr_start, nbr_j, box, periodic_y, height, walls, relax, fixed):
-    """One Gauss-Seidel sweep removing a fraction `relax` of every overlap, each move
-    seen by the pairs after it (twice as fast to converge as Jacobi; big spheres move
-    less). fixed[i]: particle i does not move (the frozen context of an interface),
-    or an empty array: all move. Returns the largest overlap relative to the smaller
-    diameter met in the sweep."""
-    n = x.shape[0]
-    any_fixed = fixed.shape[0] == n
+def push_apart(x, radius, nbr_start, nbr_j, nbr_image, shift, walls, height, relax, fixed):
+    """One Gauss-Seidel sweep removing a fraction `relax` of every overlap of the list,
+    each move seen by the pairs after it (converges in half the sweeps of Jacobi; big
+    spheres move less). Partner j sits at its image nbr_image (shift table of
+    pdem.box.image_shifts) fixed at the list's build, so positions are wrapped only
+    at rebuilds (wrap_into_box). fixed[i]: particle i does not move (the frozen
+    context of a block face), or an empty array: all move. walls: centres are kept
+    within a radius of y = 0 and y = height. Returns the largest overlap met, relative
+    to the smaller diameter of its pair."""
+    n = nbr_start.shape[0] - 1
+    any_fixed = fixed.shape[0] == x.shape[0]
     worst = 0.0
     for i in range(n):
         for k in range(nbr_start[i], nbr_start[i + 1]):
             j = nbr_j[k]
-            dx = x[i, 0] - x[j, 0]
-            dy = x[i, 1] - x[j, 1]
-            dz = x[i, 2] - x[j, 2]
-            if periodic_y:
-                dy -= np.rint(dy / box[1]) * box[1]
-            dx -= np.rint(dx / box[0]) * box[0]
-            dz -= np.rint(dz / box[2]) * box[2]
-            r = math.sqrt(dx * dx + dy * dy + dz * dz)
-            overlap = radius[i] + radius[j] - r
-            if overlap <= 0.0:
+            code = nbr_image[k]
+            dx = x[i, 0] - x[j, 0] - shift[code, 0]
+            dy = x[i, 1] - x[j, 1] - shift[code, 1]
+            dz = x[i, 2] - x[j, 2] - shift[code, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            reach = radius[i] + radius[j]
+            if d2 >= reach * reach:
                 continue
+            r = math.sqrt(d2)
+            overlap = reach - r
             rel = overlap / (2.0 * min(radius[i], radius[j]))
             if rel > worst:
                 worst = rel
@@ -66,30 +69,43 @@ def push_apart(x, radius, nbr_start, nbr_j, box, periodic_y, height, walls, rela
                     continue
                 wi = 0.0 if fixed[i] else (1.0 if fixed[j] else wi)
             s = relax * overlap / r
-            for c, d in ((0, dx), (1, dy), (2, dz)):
-                x[i, c] += s * wi * d
-                x[j, c] -= s * (1.0 - wi) * d
-    for i in range(n):
-        if walls:
-            lo = radius[i]
-            hi = height - radius[i]
-            if x[i, 1] < lo:
-                x[i, 1] = lo
-            elif x[i, 1] > hi:
-                x[i, 1] = hi
-        for c in range(3):
-            if c == 1 and walls:
-                continue
-            x[i, c] -= np.floor(x[i, c] / box[c]) * box[c]
-            if x[i, c] >= box[c]:
-                x[i, c] = 0.0
+            x[i, 0] += s * wi * dx
+            x[i, 1] += s * wi * dy
+            x[i, 2] += s * wi * dz
+            x[j, 0] -= s * (1.0 - wi) * dx
+            x[j, 1] -= s * (1.0 - wi) * dy
+            x[j, 2] -= s * (1.0 - wi) * dz
+            if walls:
+                for m in (i, j):
+                    if x[m, 1] < radius[m]:
+                        x[m, 1] = radius[m]
+                    elif x[m, 1] > height - radius[m]:
+                        x[m, 1] = height - radius[m]
     return worst
 
 
+@kernel
+def largest_move(x, x_then):
+    """Largest distance any particle moved since x_then."""
+    worst = 0.0
+    for i in range(x.shape[0]):
+        d2 = (x[i, 0] - x_then[i, 0]) ** 2 + (x[i, 1] - x_then[i, 1]) ** 2 + (x[i, 2] - x_then[i, 2]) ** 2
+        if d2 > worst:
+            worst = d2
+    return math.sqrt(worst)
+
+
+def wrap_into_box(x, box, periodic):
+    """Centres back into [0, L) along the periodic axes (before a list is built)."""
+    for c in range(3):
+        if periodic[c]:
+            x[:, c] -= np.floor(x[:, c] / box[c]) * box[c]
+            x[x[:, c] >= box[c], c] = 0.0
 
 
 NOT_FIXED = np.zeros(0, dtype=np.bool_)
-RELAX = 1.0                 # of each overlap per Gauss-Seidel visit
+PACKING_SKIN = 0.15         # list skin of the packing sweeps, in largest diameters
+RELAX = 1.3                 # of each overlap per Gauss-Seidel visit (over-relaxed: fewer sweeps)
 STAGE_TOLERANCE = 0.1       # overlaps left at the inflation stages (only the last one is held to the tolerance)
 
 
@@ -111,27 +127,43 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
     phi = np.sum(np.pi / 6 * diameters ** 3) / np.prod(box)
     start_scale = min(1.0, (0.25 / phi) ** (1.0 / 3.0))
     d_max = 2 * radius.max()
-    nlist = NeighbourList(Frame(np.zeros(3), box, [1, 0 if walls else 1, 1]), 1.05 * d_max, 0.1 * d_max)
+    nlist = NeighbourList(Frame(np.zeros(3), box, [1, 0 if walls else 1, 1]), 1.05 * d_max, PACKING_SKIN * d_max)
     state = [x, radius]
 
-    def rebuild(scale):
+    periodic = np.array([True, not walls, True])
+    shift = np.empty((27, 3))
+    image_shifts(box, 0.0, shift)
+    at_build = {"x": None, "scale": 0.0}
+    scaled = [None]
+
+    def ensure_list(scale):
+        """A list good for this scale: rebuilt only once growth and moves since the
+        last build could bring a pair within reach that it does not hold."""
+        scaled[0] = state[1] * scale
+        if at_build["x"] is not None:
+            if 2.0 * largest_move(state[0], at_build["x"]) + (scale - at_build["scale"]) * d_max < nlist.skin:
+                return
+        wrap_into_box(state[0], box, periodic)
         order = nlist.sort_order(state[0], n)
         state[0], state[1] = state[0][order], state[1][order]
-        nlist.build(state[0], state[1] * scale, n, box, 0.0)
+        scaled[0] = state[1] * scale
+        nlist.build(state[0], scaled[0], n, box, 0.0)
+        at_build["x"], at_build["scale"] = state[0].copy(), scale
+
+    def push(relax):
+        return push_apart(state[0], scaled[0], nlist.start, nlist.partners, nlist.images, shift, walls, box[1],
+                          relax, NOT_FIXED)
 
     def sweep(scale, count, tol, relax=RELAX):
         worst = np.inf
-        for k in range(count):
-            if k % 10 == 0:
-                rebuild(scale)
-            worst = push_apart(state[0], state[1] * scale, nlist.start, nlist.partners,
-                               box, not walls, box[1], walls, relax, NOT_FIXED)
+        for _ in range(count):
+            ensure_list(scale)
+            worst = push(relax)
             if worst < tol:
-                # confirm on a fresh list without moving: the running measure misses
-                # overlaps made after a pair's visit and pairs that came within reach
-                rebuild(scale)
-                worst = push_apart(state[0], state[1] * scale, nlist.start, nlist.partners,
-                                   box, not walls, box[1], walls, 0.0, NOT_FIXED)
+                # confirm without moving: the running measure misses overlaps made after
+                # a pair's visit (and, on a list that has gone stale, pairs now in reach)
+                ensure_list(scale)
+                worst = push(0.0)
                 if worst < tol:
                     break
         return worst
@@ -151,6 +183,7 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
         raise SceneError("particles.volume_fraction", round(float(phi), 4),
                          f"random packing reached overlaps of {worst:.2g} d, above particles.overlap_tolerance = {tolerance}; "
                          "lower the volume fraction or raise the tolerance")
+    wrap_into_box(state[0], box, periodic)
     return state[0], state[1]
 
 
@@ -190,11 +223,11 @@ def lattice_positions(diameters, box_lengths, walls, rng):
 
 
 # ----- start states built block by block (each rank only the blocks of its slab)
-BLOCK_THICKNESS = 10.0   # generation blocks along z, at least this many largest diameters thick
-INTERFACE_REACH = 3.0    # particles within this (largest diameters) of a block face move to heal it
+BLOCK_THICKNESS = 16.0   # generation blocks along z, at least this many largest diameters thick
+INTERFACE_REACH = 4.0    # particles within this (largest diameters) of a block face move to heal it
 # (a thick layer heals in fewer sweeps; reach + reach + context <= BLOCK_THICKNESS keeps the faces
 # of a block independent of each other, so each is healed from its two blocks alone)
-INTERFACE_CONTEXT = 1.5  # and those up to this much further hold still around them
+INTERFACE_CONTEXT = 1.0  # and those up to this much further hold still around them
 
 
 def block_faces(length_z, d_max):
@@ -224,35 +257,37 @@ def _heal_interface(lower, upper, face, box, walls, d_max, tolerance):
     x = np.concatenate([lower[0][below], upper[0][above]])
     radius = np.concatenate([lower[1][below], upper[1][above]])
     fixed = np.abs(x[:, 2] - face) > reach
+    index = np.concatenate([np.nonzero(~fixed)[0], np.nonzero(fixed)[0]])   # the moving ones first:
+    x, radius, fixed = x[index], radius[index], fixed[index]                # only they get list rows
+    moving = int(np.count_nonzero(~fixed))
     origin = face - depth - d_max
     x[:, 2] -= origin
     local = np.array([box[0], box[1], 4.0 * (depth + d_max)])      # no wrap in z: the pairs span < half of it
-    nlist = NeighbourList(Frame(np.zeros(3), local, [1, 0 if walls else 1, 0]), 1.05 * d_max, 0.1 * d_max)
-    n = len(radius)
-    index = np.arange(n)
+    nlist = NeighbourList(Frame(np.zeros(3), local, [1, 0 if walls else 1, 0]), 1.05 * d_max, PACKING_SKIN * d_max)
+    periodic = np.array([True, not walls, False])
+    shift = np.empty((27, 3))
+    image_shifts(local, 0.0, shift)
+    at_build = [None]
 
-    def rebuild(scaled):
-        nonlocal x, radius, fixed, index
-        order = nlist.sort_order(x, n)             # the cell order the list wants
-        x, radius, fixed, index = x[order], radius[order], fixed[order], index[order]
-        nlist.build(x, scaled(), n, local, 0.0)
+    def ensure_list():
+        nonlocal x, radius, index
+        if at_build[0] is not None and 2.0 * largest_move(x, at_build[0]) < nlist.skin:
+            return
+        wrap_into_box(x, local, periodic)
+        order = np.concatenate([nlist.sort_order(x, moving), np.arange(moving, len(radius))])  # rows in cell order
+        x, radius, index = x[order], radius[order], index[order]
+        nlist.build(x, radius, moving, local, 0.0)     # pairs of a moving one with anyone
+        at_build[0] = x.copy()
 
-    def heal(scale, count, tol):
-        scaled = lambda: np.where(fixed, radius, radius * scale)      # noqa: E731
-        worst = np.inf
-        for k in range(count):
-            if k % 10 == 0:
-                rebuild(scaled)
-            worst = push_apart(x, scaled(), nlist.start, nlist.partners, local, not walls, box[1], walls, RELAX, fixed)
-            if worst < tol:          # confirmed on a fresh list, as in random_packing
-                rebuild(scaled)
-                worst = push_apart(x, scaled(), nlist.start, nlist.partners, local, not walls, box[1], walls, 0.0,
-                                   fixed)
-                if worst < tol:
-                    break
-        return worst
-
-    worst = heal(1.0, 4000, tolerance)
+    worst = np.inf
+    for _ in range(4000):
+        ensure_list()
+        worst = push_apart(x, radius, nlist.start, nlist.partners, nlist.images, shift, walls, box[1], RELAX, fixed)
+        if worst < tolerance:          # confirmed without moving, as in random_packing
+            ensure_list()
+            worst = push_apart(x, radius, nlist.start, nlist.partners, nlist.images, shift, walls, box[1], 0.0, fixed)
+            if worst < tolerance:
+                break
     if worst >= tolerance:
         raise SceneError("particles.volume_fraction", None,
                          f"the packing blocks could not be joined at z = {face:.4g} (overlaps {worst:.2g} d); "

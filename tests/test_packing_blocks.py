@@ -12,14 +12,15 @@ from scipy.special import sph_harm_y
 from pdem.packing import BLOCK_THICKNESS, block_faces, blocked_packing
 
 PHI = 0.58
-N = 12000
-EDGE = (N * math.pi / 6.0 / PHI) ** (1.0 / 3.0)       # 27.6 d: two blocks
+SIDE, HEIGHT = 16.0, 36.0                               # two blocks along z
+N = int(round(PHI * SIDE * SIDE * HEIGHT / (math.pi / 6.0)))
+BOX = [SIDE, SIDE, HEIGHT]
 TOLERANCE = 1e-3
 
 
 @pytest.fixture(scope="module")
 def packing():
-    return blocked_packing(np.ones(N), [EDGE] * 3, False, TOLERANCE, 11)
+    return blocked_packing(np.ones(N), BOX, False, TOLERANCE, 11)
 
 
 def _pairs(x, box, reach):
@@ -32,11 +33,11 @@ def _pairs(x, box, reach):
 
 def test_the_same_particles_for_any_slabs(packing):
     x, r, ids = packing
-    assert len(block_faces(EDGE, 1.0)) - 1 == int(EDGE // BLOCK_THICKNESS) >= 2
+    assert len(block_faces(HEIGHT, 1.0)) - 1 == int(HEIGHT // BLOCK_THICKNESS) >= 2
     assert np.array_equal(np.sort(ids), np.arange(N))
     for ranks in (2, 3, 5):
-        bounds = np.linspace(0.0, EDGE, ranks + 1)
-        parts = [blocked_packing(np.ones(N), [EDGE] * 3, False, TOLERANCE, 11, (bounds[k], bounds[k + 1]))
+        bounds = np.linspace(0.0, HEIGHT, ranks + 1)
+        parts = [blocked_packing(np.ones(N), BOX, False, TOLERANCE, 11, (bounds[k], bounds[k + 1]))
                  for k in range(ranks)]
         for k, part in enumerate(parts):          # each slab holds what it owns, nothing else
             assert np.all((part[0][:, 2] >= bounds[k]) & (part[0][:, 2] < bounds[k + 1]))
@@ -50,26 +51,26 @@ def test_the_same_particles_for_any_slabs(packing):
 
 def test_no_overlap_beyond_the_tolerance(packing):
     x, r, _ = packing
-    box = np.array([EDGE] * 3)
+    box = np.array(BOX)
     pairs, d = _pairs(x, box, 1.0)
     overlap = 1.0 - np.linalg.norm(d, axis=1)
     assert overlap.max() < TOLERANCE
-    assert np.sum(4.0 / 3.0 * np.pi * r ** 3) / EDGE ** 3 == pytest.approx(PHI, rel=1e-3)
+    assert np.sum(4.0 / 3.0 * np.pi * r ** 3) / np.prod(BOX) == pytest.approx(PHI, rel=1e-3)
 
 
 def test_radial_distribution_and_no_crystalline_order(packing):
     """g(r): a contact peak at d, nothing inside, the split second peak of a random
     close packing at ~ sqrt(3) d and 2 d, and g -> 1 by 3 d. Steinhardt's global
-    Q6 over the bonds (< 1.2 d) stays at the level of a random packing (~ 1/sqrt(bonds)),
+    Q6 (measured 0.011) over the bonds (< 1.2 d) stays at the level of a random packing (~ 1/sqrt(bonds)),
     far from FCC (0.575) or even 5 % of crystallites."""
     x, _, _ = packing
-    box = np.array([EDGE] * 3)
+    box = np.array(BOX)
     pairs, d = _pairs(x, box, 3.5)
     dist = np.linalg.norm(d, axis=1)
     edges = np.linspace(0.0, 3.5, 71)
     counts, _ = np.histogram(dist, bins=edges)
     shell = 4.0 / 3.0 * np.pi * (edges[1:] ** 3 - edges[:-1] ** 3)
-    g = counts / (0.5 * N * (N / EDGE ** 3) * shell)
+    g = counts / (0.5 * N * (N / np.prod(BOX)) * shell)
     centre = 0.5 * (edges[1:] + edges[:-1])
     assert dist.min() > 1.0 - TOLERANCE                              # nothing inside contact
     assert g[(centre > 1.0) & (centre < 1.05)].max() > 3.0        # the contact peak
@@ -84,13 +85,14 @@ def test_radial_distribution_and_no_crystalline_order(packing):
 
 def test_no_density_defect_at_the_joined_faces(packing):
     """Particles in 1 d thick layers centred on the block faces against the mean layer
-    (~440 particles, counting noise 4.8 %). Healing pushes the two blocks apart a
-    little: measured 0.92 at both faces of this packing (0.98 mid-block), a seam
-    the first shear strains erase; held here to at least 0.88 so it cannot grow."""
+    (~280 particles, counting noise 6 %). Healing pushes the two blocks apart a
+    little: measured 0.94 and 0.90 at the two faces of this packing (layers elsewhere
+    0.96-1.05), a seam the first shear strains erase; held here to at least 0.85 so
+    it cannot grow."""
     x, _, _ = packing
-    faces = block_faces(EDGE, 1.0)
+    faces = block_faces(HEIGHT, 1.0)
     z = x[:, 2]
-    layer = EDGE ** 2 * 1.0 * PHI / (math.pi / 6.0)                 # particles expected per layer
+    layer = SIDE ** 2 * 1.0 * PHI / (math.pi / 6.0)                 # particles expected per layer
     for face in faces[:-1]:
-        near = np.abs((z - face + EDGE / 2) % EDGE - EDGE / 2) < 0.5
-        assert 0.88 < near.sum() / layer < 1.0 + 3.0 / math.sqrt(layer), face
+        near = np.abs((z - face + HEIGHT / 2) % HEIGHT - HEIGHT / 2) < 0.5
+        assert 0.85 < near.sum() / layer < 1.0 + 3.0 / math.sqrt(layer), face

@@ -214,12 +214,12 @@ def test_radiative_flux_series_agrees_to_round_off(tmp_path):
 
 
 def test_a_start_state_built_per_slab_is_the_one_rank_state(tmp_path):
-    """A box of 22 d in z is packed in two blocks; on two ranks each builds only the
+    """A box of 34 d in z is packed in two blocks; on two ranks each builds only the
     blocks of its slab (pdem.packing.blocked_packing): the start snapshot is the one
     rank's bit for bit, and the run agrees as any other."""
     scene = os.path.join(SCENES, "sheared_box.toml")
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"
-    sizes = [*SMALL, "--set", "box.size_in_diameters=[8, 8, 22]"]
+    sizes = [*SMALL, "--set", "box.size_in_diameters=[6, 6, 34]"]
     for ranks, out in ((1, one), (2, two)):
         result = pdem_run(ranks, scene, out, "--steps", "100", *sizes)
         assert result.returncode == 0, result.stderr
