@@ -27,7 +27,7 @@ from thermal.kernels import branch_share_in_region
 from .exact import table as exact_table
 
 from .pair_system import gather_pairs, pair_weight_sums, solve_pair_system
-from .view_factors import equal_area_points, full_adjacency, point_rings, row_view_factors
+from .view_factors import equal_area_points, full_adjacency, point_layout, row_view_factors
 
 SIGMA = 5.670374419e-8
 MAX_BOUNCES = 10000      # successive reflections before the iteration gives up
@@ -103,7 +103,7 @@ class RadiationModel(Model):
         r, d = scene.radiation, scene.derived
         self.eps = r.emissivity
         points = equal_area_points(r.surface_points)
-        self.points = (points, *point_rings(points))
+        self.points = (points, *point_layout(points))
         self.cutoff = r.cutoff * d.max_diameter
         # the half list reaches r_i + r_j + skin: that is the cutoff for the smallest pair
         self.list_args = (d.max_diameter, self.cutoff - d.min_diameter)

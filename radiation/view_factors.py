@@ -63,6 +63,115 @@ def point_rings(points):
     return starts, np.stack([theta, np.cos(theta), np.sin(theta)], axis=1)
 
 
+# Caps as bitmasks (N_p <= MASK_POINTS): the directions are binned on a cube map of
+# CUBE x CUBE cells per face (odd, so the face centres, the walls' directions, are cell
+# centres) and the half-angles in LEVELS steps of (pi/2)/LEVELS; for every cell and
+# level the bits of the points inside that cap about the cell's centre are stored, so
+# testing and marking a cap is an AND and a popcount per 64 points. A cap's direction
+# moves by at most half a cell (~1 deg) and its half-angle by half a level (~1 deg):
+# well inside the point spacing (10 deg at N_p = 400). Unshadowed caps are unaffected
+# (all their points are free, so the share is 1 whatever the mask holds).
+CUBE, LEVELS, MASK_POINTS = 31, 48, 640
+
+
+@kernel
+def cube_cell(ux, uy, uz):
+    ax, ay, az = abs(ux), abs(uy), abs(uz)
+    if ax >= ay and ax >= az:
+        face, a, b = (0 if ux > 0.0 else 1), uy / ax, uz / ax
+    elif ay >= az:
+        face, a, b = (2 if uy > 0.0 else 3), ux / ay, uz / ay
+    else:
+        face, a, b = (4 if uz > 0.0 else 5), ux / az, uy / az
+    ia = min(CUBE - 1, max(0, int((a + 1.0) * 0.5 * CUBE)))
+    ib = min(CUBE - 1, max(0, int((b + 1.0) * 0.5 * CUBE)))
+    return (face * CUBE + ia) * CUBE + ib
+
+
+@kernel
+def cap_masks(points):
+    """(masks (cells, LEVELS + 1, words) uint64, counts (cells, LEVELS + 1), nearest point
+    of each cell's centre)."""
+    n = points.shape[0]
+    words = (n + 63) // 64
+    cells = 6 * CUBE * CUBE
+    masks = np.zeros((cells, LEVELS + 1, words), dtype=np.uint64)
+    counts = np.zeros((cells, LEVELS + 1), dtype=np.int64)
+    nearest = np.zeros(cells, dtype=np.int64)
+    cosines = np.empty(LEVELS + 1)
+    for level in range(LEVELS + 1):
+        cosines[level] = math.cos(level * 0.5 * math.pi / LEVELS)
+    cosines[LEVELS] = 0.0                      # the hemisphere exactly (a wall)
+    for face in range(6):
+        for ia in range(CUBE):
+            for ib in range(CUBE):
+                a = (ia + 0.5) / CUBE * 2.0 - 1.0
+                b = (ib + 0.5) / CUBE * 2.0 - 1.0
+                if face < 2:
+                    cx, cy, cz = (1.0 if face == 0 else -1.0), a, b
+                elif face < 4:
+                    cx, cy, cz = a, (1.0 if face == 2 else -1.0), b
+                else:
+                    cx, cy, cz = a, b, (1.0 if face == 4 else -1.0)
+                norm = math.sqrt(cx * cx + cy * cy + cz * cz)
+                cx, cy, cz = cx / norm, cy / norm, cz / norm
+                cell = (face * CUBE + ia) * CUBE + ib
+                best = -2.0
+                for p in range(n):
+                    dot = points[p, 0] * cx + points[p, 1] * cy + points[p, 2] * cz
+                    if dot > best:
+                        best, nearest[cell] = dot, p
+                    for level in range(1, LEVELS + 1):
+                        if dot > cosines[level]:
+                            masks[cell, level, p >> 6] |= np.uint64(1) << np.uint64(p & 63)
+                            counts[cell, level] += 1
+    return masks, counts, nearest
+
+
+@inline
+def _popcount(v):
+    v = v - ((v >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    v = (v & np.uint64(0x3333333333333333)) + ((v >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    v = (v + (v >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return int((v * np.uint64(0x0101010101010101)) >> np.uint64(56))
+
+
+@inline
+def masked_share(masks, counts, nearest, free_bits, ux, uy, uz, cos_star):
+    """visible_share by the cap masks: (share of the cap's points still free, points
+    newly taken); the free bits of the points inside are cleared."""
+    half = _rough_acos(cos_star)
+    level = min(LEVELS, int(half / (0.5 * math.pi / LEVELS) + 0.5))
+    cell = cube_cell(ux, uy, uz)
+    inside = counts[cell, level]
+    if inside == 0:                  # narrower than the point spacing: its nearest point decides
+        p = nearest[cell]
+        bit = np.uint64(1) << np.uint64(p & 63)
+        if free_bits[p >> 6] & bit:
+            free_bits[p >> 6] &= ~bit
+            return 1.0, 1
+        return 0.0, 0
+    free = 0
+    for w in range(free_bits.shape[0]):
+        hit = masks[cell, level, w] & free_bits[w]
+        if hit:
+            free += _popcount(hit)
+            free_bits[w] ^= hit
+    return free / inside, free
+
+
+def point_layout(points):
+    """What row_view_factors needs besides the points: the ring layout (for the scan of
+    large N_p) and the cap masks (N_p <= MASK_POINTS; empty beyond)."""
+    ring_start, ring_theta = point_rings(points)
+    if len(points) <= MASK_POINTS:
+        masks, counts, nearest = cap_masks(points)
+    else:
+        masks, counts, nearest = (np.zeros((0, 0, 0), dtype=np.uint64), np.zeros((0, 0), dtype=np.int64),
+                                  np.zeros(0, dtype=np.int64))
+    return ring_start, ring_theta, masks, counts, nearest
+
+
 @inline
 def _rough_acos(x):
     """acos within 7e-5 rad (Abramowitz & Stegun 4.4.45): good enough to choose which
@@ -200,8 +309,8 @@ def full_adjacency(n_owned, start, partners, images):
 
 
 @kernel
-def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, cutoff,
-                     walls, height, exact, table):
+def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, masks,
+                     counts, nearest, cutoff, walls, height, exact, table):
     """F for every adjacency entry (i -> j): nearest surface first, the unshadowed pair
     factor scaled by the share of its cap's points no nearer neighbour took, and never
     more than what the nearer ones left of i's emission (1 - the factors so far), so a
@@ -212,8 +321,13 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
     fit of 5.21-5.24. walls[0], walls[1]: whether the planes y = 0 and y = height take
     part; a plane within the cutoff of a centre is one more neighbour, its surface gap
     y - r, its cap the hemisphere facing it (unshadowed F = 1/2, exact for a sphere and
-    a plane). Returns F and the view factors to the two planes (n_owned, 2)."""
+    a plane). masks, counts, nearest: the cap masks of point_layout (empty: each cap is
+    tested point by point, visible_share). Returns F and the view factors to the two
+    planes (n_owned, 2)."""
     F = np.zeros(other.shape[0])
+    use_masks = masks.shape[0] > 0
+    words = (points.shape[0] + 63) // 64
+    free_bits = np.zeros(words, dtype=np.uint64)
     F_wall = np.zeros((n_owned, 2))
     taken = np.zeros(points.shape[0], dtype=np.bool_)
     free = np.empty(1 + 2 * points.shape[0], dtype=np.int64)
@@ -238,7 +352,13 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
         wall_gap_lo, wall_gap_hi = x[i, 1] - radius[i], height - x[i, 1] - radius[i]
         pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
         pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
-        _reset_free(taken, free)
+        if use_masks:
+            for w in range(words):
+                free_bits[w] = ~np.uint64(0)
+            if points.shape[0] % 64:
+                free_bits[words - 1] = (np.uint64(1) << np.uint64(points.shape[0] % 64)) - np.uint64(1)
+        else:
+            _reset_free(taken, free)
         untaken = points.shape[0]
         left = 1.0                                # of i's emission, what no nearer neighbour took
         order = np.argsort(gaps[:b - a])
@@ -248,8 +368,11 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
             pending = pending_lo if w == 0 else pending_hi
             gap_w = wall_gap_lo if w == 0 else wall_gap_hi
             if pending and (o >= b - a or gap_w <= gaps[order[o]]):
-                visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, 0.0, 2.0 * w - 1.0,
-                                                0.0, 0.0)
+                if use_masks:
+                    visible, marked = masked_share(masks, counts, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
+                else:
+                    visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, 0.0,
+                                                    2.0 * w - 1.0, 0.0, 0.0)
                 untaken -= marked
                 f = min(0.5 * visible, left)
                 F_wall[i, w] = f
@@ -272,10 +395,14 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
             else:
                 f = cap_fraction(dist, radius[i], radius[j])[0]
             inv = 1.0 / dist
-            visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin,
-                                            (x[j, 0] + shift[code[e], 0] - x[i, 0]) * inv,
-                                            (x[j, 1] + shift[code[e], 1] - x[i, 1]) * inv,
-                                            (x[j, 2] + shift[code[e], 2] - x[i, 2]) * inv, 1.0 - 2.0 * f)
+            ux = (x[j, 0] + shift[code[e], 0] - x[i, 0]) * inv
+            uy = (x[j, 1] + shift[code[e], 1] - x[i, 1]) * inv
+            uz = (x[j, 2] + shift[code[e], 2] - x[i, 2]) * inv
+            if use_masks:
+                visible, marked = masked_share(masks, counts, nearest, free_bits, ux, uy, uz, 1.0 - 2.0 * f)
+            else:
+                visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, ux, uy, uz,
+                                                1.0 - 2.0 * f)
             untaken -= marked
             f = min(f * visible, left)
             F[e] = f
@@ -322,7 +449,7 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
     row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images.astype(np.int64))
     if surface_points not in _POINTS:
         points = equal_area_points(surface_points)
-        _POINTS[surface_points] = (points, *point_rings(points))
+        _POINTS[surface_points] = (points, *point_layout(points))
     started = time.perf_counter()
     F, _ = row_view_factors(x, radius, n, row_start, other, code, np.zeros((27, 3)), *_POINTS[surface_points], cutoff,
                             np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact", exact_table())

@@ -100,7 +100,7 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     each neighbour gets at most what the nearer ones left. Without that budget a
     dense polydisperse bed reached 1.03 (the ratio of a cap's free points to its
     points overshoots where few points fall inside)."""
-    from radiation.view_factors import full_adjacency, row_view_factors, equal_area_points, point_rings
+    from radiation.view_factors import full_adjacency, row_view_factors, equal_area_points, point_layout
     from radiation.exact import table
     from pdem.neighbours import Frame, NeighbourList
     scene = scene_from({"particles": {"volume_fraction": 0.6, "density": 1.0, "seed": 3, "size_distribution": "uniform",
@@ -118,7 +118,7 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     nlist.build(x, r, n, np.ones(3), 0.0)
     row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images.astype(np.int64))
     points = equal_area_points(400)
-    F, F_wall = row_view_factors(x, r, n, row_start, other, code, np.zeros((27, 3)), points, *point_rings(points),
+    F, F_wall = row_view_factors(x, r, n, row_start, other, code, np.zeros((27, 3)), points, *point_layout(points),
                                  cutoff, np.ones(2, dtype=np.int64), L[1], solid_angle == "exact", table())
     sums = np.add.reduceat(F, row_start[:-1]) + F_wall.sum(axis=1)
     assert F.min() >= 0.0 and F_wall.min() >= 0.0
