@@ -210,6 +210,11 @@ class NeighbourList:
             self._allocate(int(1.3 * found) + 16)
         self.builds += 1
 
+    def drop_pairs(self):
+        """Free the pair arrays until the next build (a list used once per update)."""
+        self.partners = np.zeros(0, dtype=np.int64)
+        self.images = np.zeros(0, dtype=np.int8)
+
     def _allocate(self, capacity):
         self.partners = np.zeros(capacity, dtype=np.int64)
         self.images = np.zeros(capacity, dtype=np.int8)

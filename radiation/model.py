@@ -149,8 +149,8 @@ class RadiationModel(Model):
         # at rebuilds), so the exchange can displace them with sim.pair_offset
         self.nlist.build(st.x, st.radius, n, box.lengths, sim.pair_offset)
         n_pairs = int(self.nlist.start[n])
-        rows = np.repeat(np.arange(n), np.diff(self.nlist.start))
-        return rows, self.nlist.partners[:n_pairs], self.nlist.images[:n_pairs].astype(np.int64)
+        rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(self.nlist.start))
+        return rows, self.nlist.partners[:n_pairs].astype(np.int32), self.nlist.images[:n_pairs]
 
     def _pair_factors(self, sim):
         """Fresh view factors: AF = (A_i F_ij + A_j F_ji)/2 for every pair."""
@@ -159,14 +159,17 @@ class RadiationModel(Model):
         rows, cols, codes = self._pair_list(sim)
         shift = np.empty((27, 3))
         image_shifts(box.lengths, sim.pair_offset, shift)
-        row_start, other, code, forward, backward = full_adjacency(
-            n, self.nlist.start, self.nlist.partners, self.nlist.images.astype(np.int64))
+        row_start, other, code, forward, backward = full_adjacency(n, self.nlist.start, self.nlist.partners,
+                                                                   self.nlist.images)
+        self.nlist.drop_pairs()              # rebuilt at the next update: not kept in between
         F, F_wall = row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff,
                                      self.wall_flags, self.height, self.exact, self.table)
+        del row_start, other, code           # the update's peak memory is this adjacency
         area = 4.0 * math.pi * st.radius ** 2
         self.wall_af = area[:n, None] * F_wall
         f_ij = F[forward]
         f_ji = np.where(backward >= 0, F[np.maximum(backward, 0)], 0.0)
+        del F, forward
         ghost = backward < 0
         if ghost.any():       # F_ji of a ghost j was computed on j's own rank
             f_ji[ghost] = domain.exchange_pair_values(rows[ghost], cols[ghost], f_ij[ghost], st.ids)
@@ -206,7 +209,8 @@ class RadiationModel(Model):
         keep = af > 0.0
         if not self.periodic:        # no exchange across the box faces (5.5): images and shifted ghosts out
             keep &= (codes == 13) & np.all((st.x[cols] >= 0) & (st.x[cols] < box.lengths), axis=1)
-        self.pairs = (rows[keep], cols[keep], af[keep], codes[keep])
+        # int32 indices and int8 image codes: what a pair costs while it is kept
+        self.pairs = (rows[keep].astype(np.int32), cols[keep].astype(np.int32), af[keep], codes[keep].astype(np.int8))
         seen = np.empty(n)
         pair_weight_sums(self.pairs[0], self.pairs[1], self.pairs[2], n, seen)
         if self.walls:

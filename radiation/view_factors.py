@@ -289,8 +289,8 @@ def full_adjacency(n_owned, start, partners, images):
     for i in range(n_owned):
         count[i + 1] += count[i]
     fill = count[:-1].copy()
-    other = np.empty(count[n_owned], dtype=np.int64)
-    code = np.empty(count[n_owned], dtype=np.int64)
+    other = np.empty(count[n_owned], dtype=np.int32)       # int32 / int8: the update's peak memory is here
+    code = np.empty(count[n_owned], dtype=np.int8)
     forward = np.empty(start[n_owned], dtype=np.int64)    # entry of (i -> j) per half-list pair
     backward = np.full(start[n_owned], -1, dtype=np.int64)  # entry of (j -> i), -1 for a ghost j
     for i in range(n_owned):
@@ -446,7 +446,7 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
     x = np.ascontiguousarray(np.concatenate([x[:n][order], x[n:]]))
     radius = np.ascontiguousarray(r[sorted_to_original])
     nlist.build(x, radius, n, np.ones(3), 0.0)
-    row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images.astype(np.int64))
+    row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images)
     if surface_points not in _POINTS:
         points = equal_area_points(surface_points)
         _POINTS[surface_points] = (points, *point_layout(points))

@@ -116,7 +116,7 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     order = nlist.sort_order(x, n)
     x, r = np.ascontiguousarray(x[order]), np.ascontiguousarray(r[order])
     nlist.build(x, r, n, np.ones(3), 0.0)
-    row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images.astype(np.int64))
+    row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images)
     points = equal_area_points(400)
     F, F_wall = row_view_factors(x, r, n, row_start, other, code, np.zeros((27, 3)), points, *point_layout(points),
                                  cutoff, np.ones(2, dtype=np.int64), L[1], solid_angle == "exact", table())
