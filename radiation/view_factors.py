@@ -291,8 +291,8 @@ def full_adjacency(n_owned, start, partners, images):
     fill = count[:-1].copy()
     other = np.empty(count[n_owned], dtype=np.int32)       # int32 / int8: the update's peak memory is here
     code = np.empty(count[n_owned], dtype=np.int8)
-    forward = np.empty(start[n_owned], dtype=np.int64)    # entry of (i -> j) per half-list pair
-    backward = np.full(start[n_owned], -1, dtype=np.int64)  # entry of (j -> i), -1 for a ghost j
+    forward = np.empty(start[n_owned], dtype=np.int32)    # entry of (i -> j) per half-list pair
+    backward = np.full(start[n_owned], -1, dtype=np.int32)  # entry of (j -> i), -1 for a ghost j
     for i in range(n_owned):
         for k in range(start[i], start[i + 1]):
             j = partners[k]
