@@ -70,9 +70,11 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
     at each surface [W]; factors, surface_factors: shell_factors of the same
     particles (radial model; unused by the lumped one). Fills T_surface and transfer
     (heat to the fluid [W], at the new time), and, if `response` has n_owned entries,
-    dT_surface/dq_ext [K/W] (the step is linear in q_ext)."""
+    dT_surface/dq_ext [K/W] (the step is linear in q_ext). Returns the sum of transfer
+    [W] (finiteness is checked outside: fastmath may assume it here)."""
     want_response = response.shape[0] == n_owned
     shells = T.shape[1]
+    total = 0.0
     if shells == 1:       # lumped: uniform temperature
         for i in range(n_owned):
             R = radius[i]
@@ -83,9 +85,10 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
             T[i, 0] = t_new
             T_surface[i] = t_new
             transfer[i] = h * area * (t_new - T_f)
+            total += transfer[i]
             if want_response:
                 response[i] = 1.0 / (cap + h * area)
-        return
+        return total
     scratch = np.empty(shells)
     last = shells - 1
     for i in range(n_owned):
@@ -104,8 +107,10 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
         area = 4.0 * math.pi * radius[i] ** 2
         T_surface[i] = (g * T[i, last] + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
         transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
+        total += transfer[i]
         if want_response:
             response[i] = surface_factors[i, 2]
+    return total
 
 
 @kernel
@@ -250,10 +255,14 @@ def wall_heat(x, radius, n_owned, height, lam, T_bottom, T_top, T_surface, q, co
 
 
 @kernel
-def largest_ratio(a, b):
+def coupling_ratios(conductance, surface_conductance, capacity):
+    """Largest G / (A g) of the surface node (empty surface_conductance: no shells) and
+    largest G / C of the surface shell over the particles, in one pass."""
+    thin = 0.0
     worst = 0.0
-    for i in range(a.shape[0]):
-        r = a[i] / b[i]
-        if r > worst:
-            worst = r
-    return worst
+    with_shells = surface_conductance.shape[0] == conductance.shape[0]
+    for i in range(conductance.shape[0]):
+        if with_shells:
+            thin = max(thin, conductance[i] / surface_conductance[i])
+        worst = max(worst, conductance[i] / capacity[i])
+    return thin, worst

@@ -10,7 +10,7 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (advance_shells, contact_heat, hold_regions, shell_factors, largest_ratio, shell_energy, volume_mean,
+from .kernels import (advance_shells, contact_heat, coupling_ratios, hold_regions, shell_factors, shell_energy, volume_mean,
                       wall_heat)
 from .setup import nusselt
 
@@ -190,7 +190,8 @@ class ThermalModel(Model):
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
         factors = self.factors(st, n, rho_c, alpha)
-        self.transfer = np.zeros(n)
+        if self.transfer.shape[0] != n:
+            self.transfer = np.empty(n)
         surface = np.empty(n)
         if self.radiation is not None:
             # radiation is stiff (T^3, Pi2 up to 1e6): a trial step gives the surface
@@ -200,36 +201,34 @@ class ThermalModel(Model):
                            self.transfer, response)
             with sim.timers.phase("radiation"):
                 q += self.radiation.implicit_heat(sim, self, surface, response, b_lo, b_hi)
-        advance_shells(self.T, n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors, surface,
-                       self.transfer, np.empty(0))
+        transferred = advance_shells(self.T, n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors,
+                                             surface, self.transfer, np.empty(0))
         added = 0.0
-        if self.th.region:
+        if self.th.region:     # a pass of its own: fused into the shell loop it cost that loop its speed
             added = hold_regions(self.T, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
                                  self.th.bottom, self.th.top, surface)
         self.T_surface[:n] = surface
         domain.update_ghost_values(self.T_surface)       # for the next force pass (and radiation)
-        self.q_trans_local = float(np.sum(self.transfer))     # heat rate to the fluid [W]
+        self.q_trans_local = transferred                 # heat rate to the fluid [W]
         self.transferred += self.dt * self.q_trans_local
         if self.radiation is not None:
             from_walls += self.radiation.wall_heat           # radiating walls (explicit + implicit part)
         self.boundary += self.dt * from_walls + added
         self.steps += 1
-        if n and not np.all(np.isfinite(surface)):
+        if n and not np.all(np.isfinite(surface)):       # in numpy: fastmath kernels may assume finite
             sim.health.flag_temperature()       # reduced with the next step's check: no extra message
 
     def _check_coupling(self, st, n, conductance, domain):
         """Explicit contact exchange stays monotone (no overshoot) while
         dt * sum(G) <= heat capacity of the surface shell; beyond that, refuse, on every
         rank alike (the limits are reduced, so no rank waits for one that stopped)."""
-        thin = 0.0
-        if self.shells > 1 and n:
-            # the surface node has no capacity: T_s = T_last + Q / (A g), g = 2 lambda n / R; an
-            # exchange conductance above A g would make it overshoot whatever the step
-            if "surface_conductance" not in self._cache:
-                self._cache["surface_conductance"] = (4.0 * math.pi * st.radius[:n] ** 2
-                                                      * 2.0 * self.lam * self.shells / st.radius[:n])
-            thin = largest_ratio(conductance, self._cache["surface_conductance"])
-        worst = self.dt * largest_ratio(conductance, self.surface_capacity(st, n)) if n else 0.0
+        # the surface node has no capacity: T_s = T_last + Q / (A g), g = 2 lambda n / R; an
+        # exchange conductance above A g would make it overshoot whatever the step
+        if "surface_conductance" not in self._cache:
+            self._cache["surface_conductance"] = (4.0 * math.pi * st.radius[:n] ** 2 * 2.0 * self.lam * self.shells
+                                                  / st.radius[:n]) if self.shells > 1 else np.empty(0)
+        thin, worst = coupling_ratios(conductance, self._cache["surface_conductance"], self.surface_capacity(st, n))
+        worst *= self.dt
         thin, worst = domain.max(np.array([thin, worst]))
         if thin > 1.0:
             raise RunError(f"the surface shell is too thin for the heat exchanged through it ({thin:.2f}x "
