@@ -77,7 +77,7 @@ def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
 
 
 @kernel
-def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image, hist, force, torque,
+def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image, hist, touching, force, torque,
                 box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
                 stress, with_stress, with_heat, T_surface, heat_params, q, conductance, flux):
     """Adds pair forces and torques on owned particles (force, torque zeroed by the
@@ -87,6 +87,8 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
     rebuild (positions are wrapped only then), displaced with the current
     Lees-Edwards offset. A pair with a ghost is computed on both ranks, each
     updating only its own particle and counting half of the pair in the sums.
+    touching[k]: pair k touched at the last pass (one byte per pair: an open pair reads
+    it instead of its 24-byte spring, which made the list walk twice as long).
     with_heat: contact conduction of the touching pairs too, where their geometry
     already is (the thermal step does not walk the list again): Q_ij =
     G (T_s,j - T_s,i) into i (thermal.kernels.contact_conductance; heat_params = lambda,
@@ -115,11 +117,13 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
             r2 = dx * dx + dy * dy + dz * dz
             rsum = ri + radius[j]
             if r2 >= rsum * rsum:
-                if hist[k, 0] != 0.0 or hist[k, 1] != 0.0 or hist[k, 2] != 0.0:
+                if touching[k]:
+                    touching[k] = 0
                     hist[k, 0] = 0.0
                     hist[k, 1] = 0.0
                     hist[k, 2] = 0.0
                 continue
+            touching[k] = 1
             owned = j < n_owned
             weight = 1.0 if owned else 0.5
             contacts += weight
@@ -345,6 +349,7 @@ class ContactHistory(Model):
         c, d = sim.scene.contact, sim.scene.derived
         self.params = (d.k_n, 2.0 * d.damping_ratio, d.k_t, c.tangential_damping_ratio, c.friction)
         self.hist = np.zeros((0, 3))
+        self.touching = np.zeros(0, dtype=np.uint8)     # per pair of the list: touched at the last pass
         self.stress = np.zeros((3, 3))
         self.n_contacts = 0.0
         self.worst_overlap = 0.0
@@ -370,6 +375,8 @@ class ContactHistory(Model):
         keys, u = pairs["springs"]
         lo, hi = split_pair_key(keys)
         self.lost += restore_history(lo, hi, u, sim.state.ids, nlist.start, nlist.partners, self.hist)
+        # a pair with no spring needs no clearing when it opens, whether it touched or not
+        self.touching = np.any(self.hist != 0.0, axis=1).astype(np.uint8)
 
     def forces(self, sim, with_stress):
         st, box, nl = sim.state, sim.box, sim.nlist
@@ -381,7 +388,7 @@ class ContactHistory(Model):
         T_surface, heat_params, q, conductance, flux = heat if with_heat else _NO_HEAT
         self.n_contacts, self.worst_overlap = pair_forces(
             st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, nl.start, nl.partners, nl.images,
-            self.hist, sim.force, sim.torque, box.lengths, sim.pair_offset, box.vshift,
+            self.hist, self.touching, sim.force, sim.torque, box.lengths, sim.pair_offset, box.vshift,
             k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt, self.stress, with_stress,
             with_heat, T_surface, heat_params, q, conductance, flux)
 
