@@ -109,6 +109,61 @@ RELAX = 1.3                 # of each overlap per Gauss-Seidel visit (over-relax
 STAGE_TOLERANCE = 0.1       # overlaps left at the inflation stages (only the last one is held to the tolerance)
 
 
+class OverlapSweeps:
+    """Gauss-Seidel removal of overlaps (push_apart) over a list kept valid as the
+    particles move and grow: rebuilt only once moves and growth since the last build
+    could bring a pair within reach that it does not hold, and a converged sweep is
+    confirmed without moving (the running measure misses overlaps made after a pair's
+    visit). The first `rows` particles get list rows, in cell order; the others only
+    take part as partners (fixed[i]: does not move). x, radius and fixed are permuted
+    together; `index` maps the current order to the order given."""
+
+    def __init__(self, x, radius, box, periodic, walls, height, rows=None, fixed=NOT_FIXED):
+        self.x, self.radius, self.fixed = x, radius, fixed
+        self.rows = len(radius) if rows is None else rows
+        self.box, self.periodic, self.walls, self.height = box, np.asarray(periodic, dtype=bool), walls, height
+        self.d_max = 2.0 * float(radius.max())
+        self.nlist = NeighbourList(Frame(np.zeros(3), box, self.periodic.astype(np.int64)), 1.05 * self.d_max,
+                                   PACKING_SKIN * self.d_max)
+        self.shift = np.empty((27, 3))
+        image_shifts(box, 0.0, self.shift)
+        self.index = np.arange(len(radius))
+        self.x_built, self.scale_built, self.scale, self.scaled = None, 0.0, None, None
+
+    def _ensure_list(self, scale):
+        if self.scale != scale:
+            self.scale, self.scaled = scale, self.radius * scale
+        if self.x_built is not None and (2.0 * largest_move(self.x, self.x_built)
+                                         + (scale - self.scale_built) * self.d_max < self.nlist.skin):
+            return
+        wrap_into_box(self.x, self.box, self.periodic)
+        order = np.concatenate([self.nlist.sort_order(self.x, self.rows), np.arange(self.rows, len(self.radius))])
+        self.x, self.radius, self.index = self.x[order], self.radius[order], self.index[order]
+        if self.fixed.shape[0]:
+            self.fixed = self.fixed[order]
+        self.scaled = self.radius * scale
+        self.nlist.build(self.x, self.scaled, self.rows, self.box, 0.0)
+        self.x_built, self.scale_built = self.x.copy(), scale
+
+    def _push(self, relax):
+        return push_apart(self.x, self.scaled, self.nlist.start, self.nlist.partners, self.nlist.images, self.shift,
+                          self.walls, self.height, relax, self.fixed)
+
+    def sweep(self, scale, count, tol, relax=RELAX):
+        """Up to `count` sweeps with the radii times `scale`, until the largest overlap
+        (relative to the smaller diameter) is below `tol`; returns it."""
+        worst = np.inf
+        for _ in range(count):
+            self._ensure_list(scale)
+            worst = self._push(relax)
+            if worst < tol:
+                self._ensure_list(scale)
+                worst = self._push(0.0)
+                if worst < tol:
+                    break
+        return worst
+
+
 def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
     """Positions for spheres of the given diameters with overlaps below `tolerance`.
 
@@ -126,47 +181,8 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
         x[:, 1] = radius + rng.uniform(0.0, 1.0, n) * (box[1] - 2 * radius)
     phi = np.sum(np.pi / 6 * diameters ** 3) / np.prod(box)
     start_scale = min(1.0, (0.25 / phi) ** (1.0 / 3.0))
-    d_max = 2 * radius.max()
-    nlist = NeighbourList(Frame(np.zeros(3), box, [1, 0 if walls else 1, 1]), 1.05 * d_max, PACKING_SKIN * d_max)
-    state = [x, radius]
-
-    periodic = np.array([True, not walls, True])
-    shift = np.empty((27, 3))
-    image_shifts(box, 0.0, shift)
-    at_build = {"x": None, "scale": 0.0}
-    scaled = [None]
-
-    def ensure_list(scale):
-        """A list good for this scale: rebuilt only once growth and moves since the
-        last build could bring a pair within reach that it does not hold."""
-        scaled[0] = state[1] * scale
-        if at_build["x"] is not None:
-            if 2.0 * largest_move(state[0], at_build["x"]) + (scale - at_build["scale"]) * d_max < nlist.skin:
-                return
-        wrap_into_box(state[0], box, periodic)
-        order = nlist.sort_order(state[0], n)
-        state[0], state[1] = state[0][order], state[1][order]
-        scaled[0] = state[1] * scale
-        nlist.build(state[0], scaled[0], n, box, 0.0)
-        at_build["x"], at_build["scale"] = state[0].copy(), scale
-
-    def push(relax):
-        return push_apart(state[0], scaled[0], nlist.start, nlist.partners, nlist.images, shift, walls, box[1],
-                          relax, NOT_FIXED)
-
-    def sweep(scale, count, tol, relax=RELAX):
-        worst = np.inf
-        for _ in range(count):
-            ensure_list(scale)
-            worst = push(relax)
-            if worst < tol:
-                # confirm without moving: the running measure misses overlaps made after
-                # a pair's visit (and, on a list that has gone stale, pairs now in reach)
-                ensure_list(scale)
-                worst = push(0.0)
-                if worst < tol:
-                    break
-        return worst
+    sweeps = OverlapSweeps(x, radius, box, [True, not walls, True], walls, box[1])
+    sweep = sweeps.sweep
 
     scales = np.linspace(start_scale, 1.0, stages) if start_scale < 1.0 else np.array([1.0])
     for scale in scales[:-1]:
@@ -183,8 +199,8 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
         raise SceneError("particles.volume_fraction", round(float(phi), 4),
                          f"random packing reached overlaps of {worst:.2g} d, above particles.overlap_tolerance = {tolerance}; "
                          "lower the volume fraction or raise the tolerance")
-    wrap_into_box(state[0], box, periodic)
-    return state[0], state[1]
+    wrap_into_box(sweeps.x, box, sweeps.periodic)
+    return sweeps.x, sweeps.radius
 
 
 def lattice_positions(diameters, box_lengths, walls, rng):
@@ -257,44 +273,21 @@ def _heal_interface(lower, upper, face, box, walls, d_max, tolerance):
     x = np.concatenate([lower[0][below], upper[0][above]])
     radius = np.concatenate([lower[1][below], upper[1][above]])
     fixed = np.abs(x[:, 2] - face) > reach
-    index = np.concatenate([np.nonzero(~fixed)[0], np.nonzero(fixed)[0]])   # the moving ones first:
-    x, radius, fixed = x[index], radius[index], fixed[index]                # only they get list rows
-    moving = int(np.count_nonzero(~fixed))
+    first = np.concatenate([np.nonzero(~fixed)[0], np.nonzero(fixed)[0]])     # the moving ones first:
+    x, radius, fixed = x[first], radius[first], fixed[first]                  # only they get list rows
     origin = face - depth - d_max
     x[:, 2] -= origin
     local = np.array([box[0], box[1], 4.0 * (depth + d_max)])      # no wrap in z: the pairs span < half of it
-    nlist = NeighbourList(Frame(np.zeros(3), local, [1, 0 if walls else 1, 0]), 1.05 * d_max, PACKING_SKIN * d_max)
-    periodic = np.array([True, not walls, False])
-    shift = np.empty((27, 3))
-    image_shifts(local, 0.0, shift)
-    at_build = [None]
-
-    def ensure_list():
-        nonlocal x, radius, index
-        if at_build[0] is not None and 2.0 * largest_move(x, at_build[0]) < nlist.skin:
-            return
-        wrap_into_box(x, local, periodic)
-        order = np.concatenate([nlist.sort_order(x, moving), np.arange(moving, len(radius))])  # rows in cell order
-        x, radius, index = x[order], radius[order], index[order]
-        nlist.build(x, radius, moving, local, 0.0)     # pairs of a moving one with anyone
-        at_build[0] = x.copy()
-
-    worst = np.inf
-    for _ in range(4000):
-        ensure_list()
-        worst = push_apart(x, radius, nlist.start, nlist.partners, nlist.images, shift, walls, box[1], RELAX, fixed)
-        if worst < tolerance:          # confirmed without moving, as in random_packing
-            ensure_list()
-            worst = push_apart(x, radius, nlist.start, nlist.partners, nlist.images, shift, walls, box[1], 0.0, fixed)
-            if worst < tolerance:
-                break
+    sweeps = OverlapSweeps(x, radius, local, [True, not walls, False], walls, box[1],
+                           rows=int(np.count_nonzero(~fixed)), fixed=fixed)
+    worst = sweeps.sweep(1.0, 4000, tolerance)
     if worst >= tolerance:
         raise SceneError("particles.volume_fraction", None,
                          f"the packing blocks could not be joined at z = {face:.4g} (overlaps {worst:.2g} d); "
                          "lower the volume fraction or raise particles.overlap_tolerance")
-    x[:, 2] += origin
-    back = np.empty_like(x)
-    back[index] = x
+    back = np.empty_like(sweeps.x)
+    back[first[sweeps.index]] = sweeps.x
+    back[:, 2] += origin
     lower[0][below] = back[:len(below)]
     upper[0][above] = back[len(below):]
 
@@ -332,16 +325,12 @@ def blocked_packing(diameters, box_lengths, walls, tolerance, seed, z_range=None
     if count > 1:
         for b in sorted(blocks):
             above = (b + 1) % count
-            if above not in blocks or (count == 2 and b == 1 and 0 not in blocks):
+            if above not in blocks:
                 continue
-            upper = blocks[above]
-            if above == 0:                                # the periodic face z = Lz: block 0 seen one box up
-                upper = (upper[0].copy(), upper[1])
-                upper[0][:, 2] += box[2]
-            _heal_interface(blocks[b], upper, faces[b + 1], box, walls, d_max, tolerance)
-            if above == 0:
-                upper[0][:, 2] -= box[2]
-                blocks[0][0][:] = upper[0]
+            lift = box[2] if above == 0 else 0.0          # the periodic face z = Lz: block 0 seen one box up
+            blocks[above][0][:, 2] += lift
+            _heal_interface(blocks[b], blocks[above], faces[b + 1], box, walls, d_max, tolerance)
+            blocks[above][0][:, 2] -= lift
     if not blocks:
         return np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64)
     x = np.concatenate([blocks[b][0] for b in sorted(blocks)])

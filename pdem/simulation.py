@@ -46,11 +46,12 @@ def initial_state(scene, box, z_range=None):
         wrap_all(state.x, state.v, box.lengths, box.periodic_y, 0.0, 0.0)
         return state if z_range is None else _within(state, z_range)
     diameters = scene.diameters
+    faces = block_faces(d.box[2], float(diameters.max()))
     ids = None
     if p.arrangement == "lattice":
         x = lattice_positions(diameters, d.box, walls, rng)
         radius = 0.5 * diameters
-    elif len(block_faces(d.box[2], float(diameters.max()))) > 2:
+    elif len(faces) > 2:
         x, radius, ids = blocked_packing(diameters, d.box, walls, p.overlap_tolerance, p.seed, z_range)
     else:
         x, radius = random_packing(diameters, d.box, walls, p.overlap_tolerance, rng)
@@ -60,7 +61,7 @@ def initial_state(scene, box, z_range=None):
             v = rng.normal(0.0, p.velocity_fluctuation, x.shape)
             v -= v.mean(axis=0)
         else:                        # per block, from its own stream: the same for any z_range
-            ranges = block_ranges(diameters, block_faces(d.box[2], float(diameters.max())))
+            ranges = block_ranges(diameters, faces)
             block = np.searchsorted(ranges, ids, side="right") - 1
             for b in np.unique(block):
                 drawn = np.random.default_rng([p.seed, 2, b]).normal(0.0, p.velocity_fluctuation,

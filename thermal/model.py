@@ -10,8 +10,8 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (advance_shells, contact_heat, coupling_ratios, hold_regions, shell_factors, shell_energy, volume_mean,
-                      wall_heat)
+from .kernels import (advance_shells, contact_heat, coupling_ratios, hold_regions, shell_energy, shell_factors,
+                      volume_mean, wall_heat)
 from .setup import nusselt
 
 
@@ -141,15 +141,16 @@ class ThermalModel(Model):
         return nu * self.th.fluid_conductivity / (2.0 * state.radius[:n])
 
     def factors(self, st, n, rho_c, alpha):
-        """shell_factors of the current layout; kept while alpha is (not with Gunn's)."""
+        """shell_factors of the current layout (the cache is cleared with it), for the
+        thermal step they were made for; made afresh each step under Gunn's correlation,
+        whose alpha follows the bed."""
         if self.shells == 1:
             return np.empty((0, 1, 4)), np.empty((0, 3))
-        key = (id(alpha), self.dt)
-        if "factors" in self._cache and self._cache["factors"][0] == key:
-            return self._cache["factors"][1]
+        if self._cache.get("factors_dt") == self.dt:
+            return self._cache["factors"]
         factors = shell_factors(n, self.shells, st.radius, rho_c, self.lam, alpha, self.dt)
-        if self.th.nusselt != "gunn":          # Gunn's alpha follows the bed every step
-            self._cache["factors"] = (key, factors)
+        if self.th.nusselt != "gunn":
+            self._cache["factors"], self._cache["factors_dt"] = factors, self.dt
         return factors
 
     def local_volume_fraction(self, st, box, domain):
@@ -202,7 +203,7 @@ class ThermalModel(Model):
             with sim.timers.phase("radiation"):
                 q += self.radiation.implicit_heat(sim, self, surface, response, b_lo, b_hi)
         transferred = advance_shells(self.T, n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors,
-                                             surface, self.transfer, np.empty(0))
+                                     surface, self.transfer, np.empty(0))
         added = 0.0
         if self.th.region:     # a pass of its own: fused into the shell loop it cost that loop its speed
             added = hold_regions(self.T, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
