@@ -57,9 +57,12 @@ def cell_members(cells, n_cells):
 
 
 @kernel
-def _stencil(cell, ncell, periodic, box, offset, csx, stencil, code, shift):
-    """The cells to search from `cell`, each with its image code and displacement.
-    Across a sheared y face the image is displaced by -+offset: one more x cell."""
+def _stencil(cell, ncell, periodic, box, offset, csx, run_first, run_last, code, shift):
+    """The cells to search from `cell` as runs of consecutive cells along x (one
+    image each: a run breaks where x wraps), each with its image code and
+    displacement; returns the number of runs. Particles sorted by cell make a run
+    one contiguous range of the sorted arrays, so the search walks 9 ranges, not 27
+    cells. Across a sheared y face the image is displaced by -+offset: one more x cell."""
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
     cx = cell % nx
     cy = (cell // nx) % ny
@@ -86,6 +89,7 @@ def _stencil(cell, ncell, periodic, box, offset, csx, stencil, code, shift):
                     continue
                 kz = -1 if plane < 0 else 1
                 plane -= kz * nz
+            open_kx = 99
             for dcol in range(x_count):
                 col = x_first + dcol
                 kx = 0
@@ -94,7 +98,13 @@ def _stencil(cell, ncell, periodic, box, offset, csx, stencil, code, shift):
                         continue
                     kx = col // nx       # -1 or 1 whenever the direct path is used
                     col -= kx * nx
-                stencil[m] = (plane * ny + row) * nx + col
+                linear = (plane * ny + row) * nx + col
+                if kx == open_kx and linear == run_last[m - 1] + 1:
+                    run_last[m - 1] = linear
+                    continue
+                open_kx = kx
+                run_first[m] = linear
+                run_last[m] = linear
                 code[m] = (kx + 1) + 3 * (ky + 1) + 9 * (kz + 1)
                 shift[m, 0] = kx * box[0] + ky * offset
                 shift[m, 1] = ky * box[1]
@@ -108,9 +118,24 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
                     csx, nbr_start, nbr_j, nbr_image):
     """Fill nbr_start (n_rows+1) and nbr_j for rows 0..n_rows-1 (sorted by cell);
     returns the number of pairs found. If that exceeds len(nbr_j) the list is
-    incomplete and the caller grows nbr_j and retries."""
+    incomplete and the caller grows nbr_j and retries. Partners are searched in
+    copies of x and radius sorted by cell (contiguous runs, _stencil); the pairs
+    and their order are those of a cell-by-cell search."""
     capacity = nbr_j.shape[0]
-    stencil = np.empty(36, dtype=np.int64)
+    n_all = members.shape[0]
+    xs = np.empty((n_all, 4))
+    cell_top = np.full(start.shape[0] - 1, -1, dtype=np.int64)   # highest index in each cell
+    for k in range(n_all):
+        j = members[k]
+        if j > cell_top[cell_of[j]]:
+            cell_top[cell_of[j]] = j
+        xs[k, 0] = x[j, 0]
+        xs[k, 1] = x[j, 1]
+        xs[k, 2] = x[j, 2]
+        xs[k, 3] = radius[j] + skin
+    run_first = np.empty(36, dtype=np.int64)
+    run_last = np.empty(36, dtype=np.int64)
+    run_top = np.empty(36, dtype=np.int64)
     code = np.empty(36, dtype=np.int64)
     shift = np.empty((36, 3))
     # with >= 3 cells (4 along x) on every wrapping axis each stencil cell is one image
@@ -123,25 +148,30 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
         nbr_start[i] = min(count, capacity)
         if cell_of[i] != current:
             current = cell_of[i]
-            m = _stencil(current, ncell, periodic, box, offset, csx, stencil, code, shift)
+            m = _stencil(current, ncell, periodic, box, offset, csx, run_first, run_last, code, shift)
+            for s in range(m):
+                run_top[s] = -1
+                for c in range(run_first[s], run_last[s] + 1):
+                    run_top[s] = max(run_top[s], cell_top[c])
         xi, yi, zi, ri = x[i, 0], x[i, 1], x[i, 2], radius[i]
         for s in range(m):
-            other = stencil[s]
+            if run_top[s] <= i:      # all of the run is in earlier rows: those pairs are there
+                continue
             sx, sy, sz = shift[s, 0], shift[s, 1], shift[s, 2]
-            for k in range(start[other], start[other + 1]):
+            for k in range(start[run_first[s]], start[run_last[s] + 1]):
                 j = members[k]
                 if j <= i:
                     continue
                 if direct:
-                    dx = xi - x[j, 0] - sx
-                    dy = yi - x[j, 1] - sy
-                    dz = zi - x[j, 2] - sz
+                    dx = xi - xs[k, 0] - sx
+                    dy = yi - xs[k, 1] - sy
+                    dz = zi - xs[k, 2] - sz
                     image = code[s]
                 else:
-                    dx, dy, dz, kx, ky, kz = minimum_image(xi - x[j, 0], yi - x[j, 1], zi - x[j, 2],
+                    dx, dy, dz, kx, ky, kz = minimum_image(xi - xs[k, 0], yi - xs[k, 1], zi - xs[k, 2],
                                                            box, periodic, offset)
                     image = int(kx + 1.0) + 3 * int(ky + 1.0) + 9 * int(kz + 1.0)
-                reach = ri + radius[j] + skin
+                reach = ri + xs[k, 3]
                 if dx * dx + dy * dy + dz * dz < reach * reach:
                     if count < capacity:
                         nbr_j[count] = j

@@ -244,6 +244,8 @@ INTERFACE_REACH = 4.0    # particles within this (largest diameters) of a block 
 # (a thick layer heals in fewer sweeps; reach + reach + context <= BLOCK_THICKNESS keeps the faces
 # of a block independent of each other, so each is healed from its two blocks alone)
 INTERFACE_CONTEXT = 1.0  # and those up to this much further hold still around them
+HEAL_RELAX = 1.8         # over-relaxation of the face healing: a layer between held ones converges like
+# an elliptic problem, 7x fewer sweeps than at RELAX for monodisperse beds (1.9 was erratic, measured)
 
 
 def block_faces(length_z, d_max):
@@ -280,7 +282,7 @@ def _heal_interface(lower, upper, face, box, walls, d_max, tolerance):
     local = np.array([box[0], box[1], 4.0 * (depth + d_max)])      # no wrap in z: the pairs span < half of it
     sweeps = OverlapSweeps(x, radius, local, [True, not walls, False], walls, box[1],
                            rows=int(np.count_nonzero(~fixed)), fixed=fixed)
-    worst = sweeps.sweep(1.0, 4000, tolerance)
+    worst = sweeps.sweep(1.0, 4000, tolerance, relax=HEAL_RELAX)
     if worst >= tolerance:
         raise SceneError("particles.volume_fraction", None,
                          f"the packing blocks could not be joined at z = {face:.4g} (overlaps {worst:.2g} d); "

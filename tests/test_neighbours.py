@@ -18,17 +18,20 @@ def _pairs(nlist, order):
     return out
 
 
-@pytest.mark.parametrize("boundary,offset_fraction,dist", [
-    ("periodic", 0.0, "monodisperse"),
-    ("lees_edwards", 0.37, "monodisperse"),
-    ("lees_edwards", 0.93, "uniform"),
-    ("walls", 0.0, "uniform"),
+@pytest.mark.parametrize("boundary,offset_fraction,dist,edges", [
+    ("periodic", 0.0, "monodisperse", [9, 7, 5]),
+    ("lees_edwards", 0.37, "monodisperse", [9, 7, 5]),
+    ("lees_edwards", 0.93, "uniform", [9, 7, 5]),
+    ("walls", 0.0, "uniform", [9, 7, 5]),
+    # >= 4 cells on every axis: the direct path (one image per run of cells), runs broken at the x wrap
+    ("lees_edwards", 0.61, "uniform", [13, 10, 9]),
+    ("periodic", 0.0, "monodisperse", [12, 9, 8]),
 ])
-def test_cell_list_equals_brute_force(boundary, offset_fraction, dist):
+def test_cell_list_equals_brute_force(boundary, offset_fraction, dist, edges):
     sizes = {"diameter": 1.0} if dist == "monodisperse" else {"min_diameter": 0.6, "max_diameter": 1.4,
                                                                "size_distribution": "uniform"}
     scene = scene_from({"particles": {"volume_fraction": 0.45, "density": 1.0, "seed": 9, **sizes},
-                        "box": {"boundary": boundary, "size_in_diameters": [9, 7, 5]},
+                        "box": {"boundary": boundary, "size_in_diameters": edges},
                         "contact": {"stiffness": 1e4}, "integration": {"neighbour_skin": 0.3}})
     d = scene.derived
     box = Box(d.box, boundary)

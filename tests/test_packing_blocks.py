@@ -86,8 +86,8 @@ def test_radial_distribution_and_no_crystalline_order(packing):
 def test_no_density_defect_at_the_joined_faces(packing):
     """Particles in 1 d thick layers centred on the block faces against the mean layer
     (~280 particles, counting noise 6 %). Healing pushes the two blocks apart a
-    little: measured 0.94 and 0.90 at the two faces of this packing (layers elsewhere
-    0.96-1.05), a seam the first shear strains erase; held here to at least 0.85 so
+    little: measured 0.96 and 0.92 at the two faces of this packing (layers elsewhere
+    0.97-1.03), a seam the first shear strains erase; held here to at least 0.85 so
     it cannot grow."""
     x, _, _ = packing
     faces = block_faces(HEIGHT, 1.0)
