@@ -31,15 +31,17 @@ def draw_diameters(p, n, rng):
 
 
 @kernel
-def push_apart(x, radius, nbr_start, nbr_j, nbr_image, shift, walls, height, relax, fixed):
+def push_apart(x, radius, nbr_start, nbr_j, nbr_image, shift, walls, height, relax, fixed, z_limits):
     """One Gauss-Seidel sweep removing a fraction `relax` of every overlap of the list,
     each move seen by the pairs after it (converges in half the sweeps of Jacobi; big
     spheres move less). Partner j sits at its image nbr_image (shift table of
     pdem.box.image_shifts) fixed at the list's build, so positions are wrapped only
     at rebuilds (wrap_into_box). fixed[i]: particle i does not move (the frozen
     context of a block face), or an empty array: all move. walls: centres are kept
-    within a radius of y = 0 and y = height. Returns the largest overlap met, relative
-    to the smaller diameter of its pair."""
+    within a radius of y = 0 and y = height. z_limits = (lo, hi): moved centres are kept
+    within them (the layer healing a block face stays off the particles beyond the
+    held ones around it; (-inf, inf): no limit). Returns the largest overlap met,
+    relative to the smaller diameter of its pair."""
     n = nbr_start.shape[0] - 1
     any_fixed = fixed.shape[0] == x.shape[0]
     worst = 0.0
@@ -75,12 +77,18 @@ def push_apart(x, radius, nbr_start, nbr_j, nbr_image, shift, walls, height, rel
             x[j, 0] -= s * (1.0 - wi) * dx
             x[j, 1] -= s * (1.0 - wi) * dy
             x[j, 2] -= s * (1.0 - wi) * dz
-            if walls:
-                for m in (i, j):
+            for m in (i, j):
+                if any_fixed and fixed[m]:
+                    continue
+                if walls:
                     if x[m, 1] < radius[m]:
                         x[m, 1] = radius[m]
                     elif x[m, 1] > height - radius[m]:
                         x[m, 1] = height - radius[m]
+                if x[m, 2] < z_limits[0]:
+                    x[m, 2] = z_limits[0]
+                elif x[m, 2] > z_limits[1]:
+                    x[m, 2] = z_limits[1]
     return worst
 
 
@@ -104,6 +112,7 @@ def wrap_into_box(x, box, periodic):
 
 
 NOT_FIXED = np.zeros(0, dtype=np.bool_)
+NO_LIMITS = (-np.inf, np.inf)
 PACKING_SKIN = 0.15         # list skin of the packing sweeps, in largest diameters
 RELAX = 1.3                 # of each overlap per Gauss-Seidel visit (over-relaxed: fewer sweeps)
 STAGE_TOLERANCE = 0.1       # overlaps left at the inflation stages (only the last one is held to the tolerance)
@@ -118,8 +127,8 @@ class OverlapSweeps:
     take part as partners (fixed[i]: does not move). x, radius and fixed are permuted
     together; `index` maps the current order to the order given."""
 
-    def __init__(self, x, radius, box, periodic, walls, height, rows=None, fixed=NOT_FIXED):
-        self.x, self.radius, self.fixed = x, radius, fixed
+    def __init__(self, x, radius, box, periodic, walls, height, rows=None, fixed=NOT_FIXED, z_limits=NO_LIMITS):
+        self.x, self.radius, self.fixed, self.z_limits = x, radius, fixed, np.asarray(z_limits, dtype=np.float64)
         self.rows = len(radius) if rows is None else rows
         self.box, self.periodic, self.walls, self.height = box, np.asarray(periodic, dtype=bool), walls, height
         self.d_max = 2.0 * float(radius.max())
@@ -147,7 +156,7 @@ class OverlapSweeps:
 
     def _push(self, relax):
         return push_apart(self.x, self.scaled, self.nlist.start, self.nlist.partners, self.nlist.images, self.shift,
-                          self.walls, self.height, relax, self.fixed)
+                          self.walls, self.height, relax, self.fixed, self.z_limits)
 
     def sweep(self, scale, count, tol, relax=RELAX):
         """Up to `count` sweeps with the radii times `scale`, until the largest overlap
@@ -280,8 +289,11 @@ def _heal_interface(lower, upper, face, box, walls, d_max, tolerance):
     origin = face - depth - d_max
     x[:, 2] -= origin
     local = np.array([box[0], box[1], 4.0 * (depth + d_max)])      # no wrap in z: the pairs span < half of it
+    # the moving ones stay within reach of the face: a particle over-relaxed through the held
+    # layer would land on particles this healing does not see (measured at 1e6 without the limit)
     sweeps = OverlapSweeps(x, radius, local, [True, not walls, False], walls, box[1],
-                           rows=int(np.count_nonzero(~fixed)), fixed=fixed)
+                           rows=int(np.count_nonzero(~fixed)), fixed=fixed,
+                           z_limits=(face - reach - origin, face + reach - origin))
     worst = sweeps.sweep(1.0, 4000, tolerance, relax=HEAL_RELAX)
     if worst >= tolerance:
         raise SceneError("particles.volume_fraction", None,

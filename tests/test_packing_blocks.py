@@ -9,7 +9,8 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.special import sph_harm_y
 
-from pdem.packing import BLOCK_THICKNESS, block_faces, blocked_packing
+from pdem.packing import (BLOCK_THICKNESS, INTERFACE_REACH, _heal_interface, block_faces, blocked_packing,
+                          random_packing)
 
 PHI = 0.58
 SIDE, HEIGHT = 16.0, 36.0                               # two blocks along z
@@ -96,3 +97,37 @@ def test_no_density_defect_at_the_joined_faces(packing):
     for face in faces[:-1]:
         near = np.abs((z - face + HEIGHT / 2) % HEIGHT - HEIGHT / 2) < 0.5
         assert 0.85 < near.sum() / layer < 1.0 + 3.0 / math.sqrt(layer), face
+
+
+@pytest.mark.parametrize("sizes", ["monodisperse", "uniform"])
+def test_healing_moves_only_the_layer_at_the_face_and_keeps_it_there(sizes):
+    """_heal_interface on two blocks packed on their own: particles beyond
+    INTERFACE_REACH of the face do not move, the moved ones end within it (so they
+    cannot land on particles the healing does not see: without that limit the
+    over-relaxed sweeps pushed some through the held layer, 36 overlaps up to 0.66 d
+    in a 1e6 packing), and no pair across the face overlaps beyond the tolerance."""
+    rng = np.random.default_rng(3)
+    thick = BLOCK_THICKNESS
+    count = int(round(PHI * SIDE * SIDE * thick / (math.pi / 6.0)))
+    d = np.ones(count) if sizes == "monodisperse" else rng.uniform(0.6, 1.0, count)
+    d *= (PHI * SIDE * SIDE * thick / np.sum(math.pi / 6.0 * d ** 3)) ** (1.0 / 3.0)   # phi exactly
+    d_max = float(d.max())
+    lower = random_packing(d, [SIDE, SIDE, thick], False, TOLERANCE, np.random.default_rng(1))
+    upper = random_packing(d, [SIDE, SIDE, thick], False, TOLERANCE, np.random.default_rng(2))
+    upper[0][:, 2] += thick
+    before = np.concatenate([lower[0], upper[0]])
+    _heal_interface(lower, upper, thick, np.array([SIDE, SIDE, 2 * thick]), False, d_max, TOLERANCE)
+    after = np.concatenate([lower[0], upper[0]])
+    radius = np.concatenate([lower[1], upper[1]])
+    moved = np.any(after != before, axis=1)
+    assert moved.sum() > 0.3 * INTERFACE_REACH * 2 / (2 * thick) * len(radius)     # the layer did move
+    assert np.all(np.abs(before[moved, 2] - thick) <= INTERFACE_REACH * d_max)
+    assert np.all(np.abs(after[moved, 2] - thick) <= INTERFACE_REACH * d_max + 1e-12)
+    box = np.array([SIDE, SIDE, 1e6])                      # z not periodic: only the healed face
+    x = after % box
+    pairs = cKDTree(x, boxsize=box).query_pairs(2 * d_max, output_type="ndarray")
+    gap = x[pairs[:, 0]] - x[pairs[:, 1]]
+    gap -= np.rint(gap / box) * box
+    overlap = (radius[pairs[:, 0]] + radius[pairs[:, 1]] - np.linalg.norm(gap, axis=1)) / (
+        2.0 * np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]]))
+    assert overlap.max() < TOLERANCE
