@@ -69,6 +69,12 @@ class SerialDomain:
     def update_ghosts(self, state, deep=False):
         pass
 
+    def begin_ghost_update(self, state):
+        pass
+
+    def finish_ghost_update(self, state):
+        pass
+
     def update_ghost_values(self, values):
         pass
 

@@ -18,6 +18,7 @@ from pdem.neighbours import Frame
 from pdem.particles import ParticleState
 
 _GHOST_FIELDS = 9          # x, v, omega per ghost and step
+_GHOST_TAG = 17            # point-to-point tags of the non-blocking ghost update (one per direction)
 
 
 @kernel
@@ -63,6 +64,7 @@ class SlabDomain:
         self._neighbours()
         self._update_frame()
         self._send = []
+        self._pending, self._arriving = [], []
         self._one, self._one_out = np.zeros(1), np.zeros(1)
 
     # ----- geometry
@@ -254,6 +256,30 @@ class SlabDomain:
             self.comm.Sendrecv(send, dest=dest, recvbuf=recv, source=source)
             self.bytes_sent += send.nbytes
             unpack_ghosts(recv, first, state.x, state.v, state.omega)
+
+    def begin_ghost_update(self, state):
+        """update_ghosts in two halves: post the contact ghosts' messages (both
+        directions, non-blocking) so that the forces of the pairs without a ghost are
+        computed while they travel; finish_ghost_update waits and unpacks."""
+        self._pending, self._arriving = [], []
+        for tag, (dest, source, index, shift, send, first, recv, near, received_near) in enumerate(self._send):
+            index, send, recv = index[:near], send[:near], recv[:received_near]
+            pack_ghosts(state.x, state.v, state.omega, index, self.axis, shift, send)
+            # a tag per direction: on two ranks both directions join the same pair of ranks
+            self._pending.append(self.comm.Irecv(recv, source=source, tag=_GHOST_TAG + tag))
+            self._pending.append(self.comm.Isend(send, dest=dest, tag=_GHOST_TAG + tag))
+            self._arriving.append((recv, first))
+            self.bytes_sent += send.nbytes
+
+    def finish_ghost_update(self, state):
+        """Wait for the messages of begin_ghost_update and write the ghosts' x, v, omega
+        (also before a rebuild: no request may outlive its buffers)."""
+        if not self._pending:
+            return
+        MPI.Request.Waitall(self._pending)
+        for recv, first in self._arriving:
+            unpack_ghosts(recv, first, state.x, state.v, state.omega)
+        self._pending, self._arriving = [], []
 
     def update_ghost_values(self, values):
         """One value per particle (e.g. surface temperatures) from owners to ghosts;

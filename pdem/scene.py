@@ -104,8 +104,10 @@ SCHEMA = {
         "axis": Key("str", "z", "slab axis; z (vorticity) keeps the Lees-Edwards images on each rank; y only without Lees-Edwards",
                     choices=("z", "x", "y")),
         "balance_interval": Key("int", 0, "steps between load-balancing moves of the slab faces (0: fixed equal slabs)", _range(0, None)),
-        "balance_weight": Key("str", "count", "what the balance equalises: owned particles or their neighbour pairs",
-                              choices=("count", "pairs")),
+        "balance_weight": Key("str", "count", "what the balance equalises: owned particles, their neighbour pairs, "
+                              "or the compute time each rank measured since the last balance (uneven or shared cores; the slabs "
+                              "then follow timings, the results differ only in round-off)",
+                              choices=("count", "pairs", "time")),
         "snapshots": Key("str", "gathered", "gathered: one rank writes all particles; per_rank: one file per rank joined by an HDF5 virtual dataset",
                          choices=("gathered", "per_rank")),
     },

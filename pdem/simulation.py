@@ -14,7 +14,7 @@ import numpy as np
 
 from .box import Box, wrap_all
 from . import faults
-from .contacts import ContactHistory, Walls
+from .contacts import GHOST_PARTNERS, OWNED_PARTNERS, ContactHistory, Walls
 from .diagnostics import sample
 from .errors import RunError
 from .health import CHECKPOINT, MEASURE, STOP, Health
@@ -104,6 +104,7 @@ class Simulation:
         self.health = Health(scene)
         self.fault = faults.from_environment()
         self.last_balance = 0
+        self._compute_at_balance = 0.0      # compute seconds at the last balance (balance_weight = "time")
         self.offset_at_build = self.build_offset = self.time_since_build = 0.0
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
         self.stream_rate = d.shear_rate if scene.box.boundary != "periodic" else 0.0
@@ -194,9 +195,7 @@ class Simulation:
             t0 = _time.perf_counter()
             if self.balance_every and self.step_count - self.last_balance >= self.balance_every:
                 self.last_balance = self.step_count
-                cost = (np.ones(n) if self.scene.decomposition.balance_weight == "count"
-                        else 1.0 + np.diff(self.nlist.start).astype(np.float64))
-                domain.balance(st, cost)
+                domain.balance(st, self.balance_cost(n))
                 self.nlist.set_frame(domain.frame)
             fields = {("motion", "force"): self.force[:n], ("motion", "torque"): self.torque[:n]}
             pairs = {}
@@ -228,6 +227,23 @@ class Simulation:
         self.offset_at_build = self.box.strain_offset
         self.build_offset = self.box.offset
 
+    COMPUTE_PHASES = ("force", "integrate", "neighbour", "thermal", "radiation")
+
+    def balance_cost(self, n):
+        """Cost of each owned particle for domain.balance. time: this rank's compute
+        seconds (waits excluded) since the last balance spread evenly over its
+        particles, so a rank on a slower or busier core gets a thinner slab (LAMMPS'
+        `balance weight time`); count until there is a time to go by."""
+        weight = self.scene.decomposition.balance_weight
+        if weight == "pairs":
+            return 1.0 + np.diff(self.nlist.start).astype(np.float64)
+        if weight == "time":
+            spent = sum(self.timers[k] for k in self.COMPUTE_PHASES)
+            since, self._compute_at_balance = spent - self._compute_at_balance, spent
+            if since > 0.0 and n:
+                return np.full(n, since / n)
+        return np.ones(n)
+
     def rebuild_measure(self, worst_disp2):
         """Upper bound of how much closer any two particles got since the rebuild:
         both non-affine displacements plus the affine drift of neighbours, at most
@@ -241,11 +257,22 @@ class Simulation:
         offset at the rebuild plus the shear since (continuous, never re-reduced)."""
         return self.build_offset + (self.box.strain_offset - self.offset_at_build)
 
-    def compute_forces(self, with_stress):
+    def compute_forces(self, with_stress, ghosts_travelling=False):
+        """ghosts_travelling: the ghosts' update was posted (domain.begin_ghost_update);
+        the pairs without a ghost are computed while it travels, then the rest."""
         self.force[:] = 0.0
         self.torque[:] = 0.0
+        if not ghosts_travelling:
+            for model in self.contact_models:
+                model.forces(self, with_stress)
+            return
         for model in self.contact_models:
-            model.forces(self, with_stress)
+            model.forces(self, with_stress, OWNED_PARTNERS)
+        t0 = _time.perf_counter()
+        self.domain.finish_ghost_update(self.state)
+        self.ghost_wait = _time.perf_counter() - t0
+        for model in self.contact_models:
+            model.forces(self, with_stress, GHOST_PARTNERS)
 
     def step(self, with_stress=False):
         box, t = self.box, self.timers
@@ -259,15 +286,18 @@ class Simulation:
         t1 = _time.perf_counter()
         self.time_since_build += self.dt
         measure = self.rebuild_measure(worst2) if math.isfinite(probe) else math.inf
+        self.domain.begin_ghost_update(st)          # travels during the reduction and the owned pairs' forces
         requests = self.checkpointer.requests() if self.checkpointer is not None else (0.0, 0.0)
         reduced = self.health.reduce(self, measure, requests)
         self.requested = reduced[CHECKPOINT] > 0.0, int(reduced[STOP])     # STOP: the signal number
         t2 = _time.perf_counter()
+        measure = reduced[MEASURE]
+        rebuilt = not measure <= self.nlist.skin
+        if rebuilt or self.health.broken(reduced):
+            self.domain.finish_ghost_update(st)         # no request outlives its buffers
         if self.health.broken(reduced):
             self.health.fail(self, reduced)
-        measure = reduced[MEASURE]
         comm_before = t["communicate"]
-        rebuilt = not measure <= self.nlist.skin
         if rebuilt:
             if self.time_since_build == self.dt:
                 raise RunError(f"unstable at step {self.step_count + 1}: particles moved more than half the "
@@ -275,10 +305,9 @@ class Simulation:
                                "or raise integration.steps_per_contact", collective=True)
             self.rebuild()
             st = self.state
-        else:
-            self.domain.update_ghosts(st)
         t3 = _time.perf_counter()
-        self.compute_forces(with_stress)
+        self.ghost_wait = 0.0
+        self.compute_forces(with_stress, ghosts_travelling=not rebuilt and st.n_owned < len(st.radius))
         t4 = _time.perf_counter()
         kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned, self.dt)
         t5 = _time.perf_counter()
@@ -286,9 +315,8 @@ class Simulation:
         t["communicate"] += t2 - t1                       # the step's one reduction
         if rebuilt:
             t["neighbour"] += (t3 - t2) - (t["communicate"] - comm_before - (t2 - t1))
-        else:
-            t["communicate"] += t3 - t2                   # the ghost update
-        t["force"] += t4 - t3
+        t["communicate"] += self.ghost_wait               # what the ghost update was not hidden by
+        t["force"] += t4 - t3 - self.ghost_wait
         self.step_count += 1
         self.time += self.dt
         for model in self.stepping_models:

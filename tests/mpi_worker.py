@@ -94,6 +94,36 @@ def case_balance(boundary):
     return f"imbalance {before:.2f} -> {after:.3f}"
 
 
+def case_balance_time(boundary):
+    """balance_weight = "time": rank 0 spent three times the compute seconds of rank 1
+    (as on a busier core) for the same count, so its particles cost 3 c, the others c:
+    the face moves to where that cost splits evenly (3 z = 3 (L/2 - z) + L/2:
+    z = L/3), leaving rank 0 a third of the
+    particles (repeated balances go on towards the quarter at which the times are
+    equal), to the resolution of the histogram and the particles' discreteness."""
+    tables = scene(boundary)
+    tables.raw.setdefault("decomposition", {}).update({"balance_interval": 1, "balance_weight": "time"})
+    timed = load_scene(text=tomli_w.dumps(tables.raw))
+    sim = Simulation(timed, make_domain(timed))
+    comm = sim.domain.comm
+    if sim.domain.size != 2:
+        return "needs two ranks"
+    sim.step()
+    for key in sim.timers:
+        sim.timers[key] = 0.0
+    sim.timers["force"] = 3.0 if sim.domain.rank == 0 else 1.0
+    sim._compute_at_balance = 0.0
+    sim.rebuild()
+    share = sim.state.n_owned / comm.allreduce(sim.state.n_owned)
+    expected = 1.0 / 3.0 if sim.domain.rank == 0 else 2.0 / 3.0
+    assert abs(share - expected) < 0.03, (sim.domain.rank, share)
+    for _ in range(20):
+        sim.step()
+    ids = np.concatenate(comm.allgather(sim.state.ids[:sim.state.n_owned]))
+    assert len(np.unique(ids)) == sim.n_global
+    return f"slab shares {comm.allgather(round(share, 3))} for compute times 3 : 1"
+
+
 if __name__ == "__main__":
     case, boundary = sys.argv[1], sys.argv[2]
     comm, size, rank = world()

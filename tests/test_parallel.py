@@ -136,7 +136,7 @@ snapshot_interval = 30
     assert_same_run(one, two)
 
 
-@pytest.mark.parametrize("case", ["ids_conserved", "ghost_partners", "balance"])
+@pytest.mark.parametrize("case", ["ids_conserved", "ghost_partners", "balance", "balance_time"])
 @pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
 def test_inside_an_mpi_job(case, boundary):
     result = subprocess.run([MPIEXEC, "-n", "2", sys.executable, WORKER, case, boundary],

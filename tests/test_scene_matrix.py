@@ -68,6 +68,7 @@ RECIPES = {
     ("decomposition.axis", "y"): [{"box": {"boundary": "walls"}}],
     ("decomposition.balance_weight", "count"): [{"decomposition": {"balance_interval": 1}}],
     ("decomposition.balance_weight", "pairs"): [{"decomposition": {"balance_interval": 1}}],
+    ("decomposition.balance_weight", "time"): [{"decomposition": {"balance_interval": 1}}],
     ("decomposition.snapshots", "gathered"): [],
     ("decomposition.snapshots", "per_rank"): [],
     ("thermal.model", "none"): [],

@@ -5,6 +5,7 @@ Lees-Edwards, slabs along z), printed as one JSON object.
     python jobs/bench/scaling.py --n 50000 --ranks 1,2
     python jobs/bench/scaling.py --n 50000 --ranks 1,2,4,8,16 --weak     # a 16-core machine
     python jobs/bench/scaling.py --ranks 1,2 --data prep.data --lammps LMP --deck in.shear.lammps
+    python jobs/bench/scaling.py --n 50000 --ranks 1,2 --balance-interval 200   # slabs by measured time
 
 `runs` (strong scaling, fixed N) has per rank count: ranks, n_particles,
 particle_steps_per_second, speedup, capacity_particle_steps_per_second,
@@ -66,6 +67,8 @@ def pdem_worker(ranks, data, box, args, concurrent=1):
     """Throughput of `concurrent` simultaneous runs (one JSON row each)."""
     command = [sys.executable, os.path.join(HERE, "scaling_run.py"), "--data", data,
                "--steps", str(args.steps), "--warmup", str(args.warmup)]
+    if args.balance_interval:
+        command += ["--balance-interval", str(args.balance_interval), "--balance-weight", args.balance_weight]
     if ranks > 1:
         command = mpiexec().split() + ["-n", str(ranks)] + command
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -103,6 +106,9 @@ def main():
     parser.add_argument("--weak", action="store_true", help="also weak scaling, n / max(ranks) particles per rank")
     parser.add_argument("--no-capacity", action="store_true", help="skip the concurrent one-rank runs")
     parser.add_argument("--data", help="start state (e.g. the peers' prep.data) instead of a packing")
+    parser.add_argument("--balance-interval", type=int, default=0,
+                        help="decomposition.balance_interval of the runs (0: fixed equal slabs)")
+    parser.add_argument("--balance-weight", default="time", help="decomposition.balance_weight (count, pairs, time)")
     parser.add_argument("--lammps", help="LAMMPS binary: run the peers' deck on the same rank counts")
     parser.add_argument("--lammps-mpiexec", help="mpiexec matching the LAMMPS build (default: ours)")
     parser.add_argument("--deck", help="the peers' in.shear.lammps")

@@ -15,7 +15,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from throughput import SCENE  # noqa: E402  the peers' contact parameters
 
 
-def make_scene(n, stretch, data, box=None):
+def make_scene(n, stretch, data, box=None, balance_interval=0, balance_weight="count"):
     from pdem.scene import load_scene
     if data:
         size = f"size = [{box}]" if box else ""      # LAMMPS data files carry their box
@@ -24,6 +24,8 @@ def make_scene(n, stretch, data, box=None):
         edge = (n / stretch * 3.141592653589793 / 6 / 0.55) ** (1 / 3)   # phi = 0.55
         text = SCENE.format(particles=f"count = {n}\ndiameter = 1.0\nseed = 8723911",
                             box=f"size = [{edge!r}, {edge!r}, {edge * stretch!r}]")
+    if balance_interval:
+        text += f'\n[decomposition]\nbalance_interval = {balance_interval}\nbalance_weight = "{balance_weight}"\n'
     return load_scene(text=text)
 
 
@@ -34,12 +36,14 @@ def main():
     parser.add_argument("--data", help="start state file instead of a packing")
     parser.add_argument("--box", help="Lx,Ly,Lz of a --data file that has no box")
     parser.add_argument("--warmup", type=int, default=200)
+    parser.add_argument("--balance-interval", type=int, default=0)
+    parser.add_argument("--balance-weight", default="count")
     parser.add_argument("--steps", type=int, default=1000)
     args = parser.parse_args()
 
     from decomposition import make_domain
     from pdem.simulation import Simulation
-    scene = make_scene(args.n, args.stretch, args.data, args.box)
+    scene = make_scene(args.n, args.stretch, args.data, args.box, args.balance_interval, args.balance_weight)
     domain = make_domain(scene)
     sim = Simulation(scene, domain)
     sim.run(args.warmup)
