@@ -200,12 +200,15 @@ class NeighbourList:
     """Cell grid + half list over a Frame. `sort_order` gives the order the owned
     particles must be permuted into before `build`."""
 
-    def __init__(self, frame, max_diameter, skin):
+    def __init__(self, frame, max_diameter, skin, index_type=np.int64):
+        """index_type: of the partner indices (np.int32 halves a long-reaching list
+        that is used once, such as the radiation pairs of a view-factor update)."""
         self.skin = float(skin)
         self.cutoff = float(max_diameter) + self.skin
+        self.index_type = index_type
         self.set_frame(frame)
         self.start = np.zeros(1, dtype=np.int64)
-        self.partners = np.zeros(0, dtype=np.int64)
+        self.partners = np.zeros(0, dtype=index_type)
         self.images = np.zeros(0, dtype=np.int8)   # image code of partner j (box.image_shifts)
         self.builds = 0
 
@@ -242,9 +245,9 @@ class NeighbourList:
 
     def drop_pairs(self):
         """Free the pair arrays until the next build (a list used once per update)."""
-        self.partners = np.zeros(0, dtype=np.int64)
+        self.partners = np.zeros(0, dtype=self.index_type)
         self.images = np.zeros(0, dtype=np.int8)
 
     def _allocate(self, capacity):
-        self.partners = np.zeros(capacity, dtype=np.int64)
+        self.partners = np.zeros(capacity, dtype=self.index_type)
         self.images = np.zeros(capacity, dtype=np.int8)

@@ -27,7 +27,7 @@ from thermal.kernels import branch_share_in_region
 from .exact import table as exact_table
 
 from .pair_system import gather_pairs, pair_weight_sums, solve_pair_system
-from .view_factors import equal_area_points, full_adjacency, point_layout, row_view_factors
+from .view_factors import equal_area_points, half_pair_rows, point_layout, row_view_factors, transpose_pairs
 
 SIGMA = 5.670374419e-8
 MAX_BOUNCES = 10000      # successive reflections before the iteration gives up
@@ -39,9 +39,9 @@ def _remap_pairs(lo, hi, af, sorted_ids, order, n_owned, x, radius, skin, box, p
     with an owned end (that end first) and its partner, owned or the ghost copy within
     reach (r_i + r_j + skin, as the list would have found it), with its image code."""
     count = lo.shape[0]
-    rows = np.empty(count, dtype=np.int64)
-    cols = np.empty(count, dtype=np.int64)
-    codes = np.empty(count, dtype=np.int64)
+    rows = np.empty(count, dtype=np.int32)       # what a kept pair costs (see _keep_pairs)
+    cols = np.empty(count, dtype=np.int32)
+    codes = np.empty(count, dtype=np.int8)
     values = np.empty(count)
     m = 0
     for k in range(count):
@@ -70,6 +70,17 @@ def _remap_pairs(lo, hi, af, sorted_ids, order, n_owned, x, radius, skin, box, p
                 m += 1
                 break
     return rows[:m], cols[:m], codes[:m], values[:m]
+
+
+@kernel
+def chord_conductances(pair_i, pair_j, AF, theta):
+    """s_ij = sigma AF (Theta_i + Theta_j)(Theta_i^2 + Theta_j^2) per pair, in one pass
+    (the numpy expression held six pair-sized temporaries at the run's memory peak)."""
+    out = np.empty(pair_i.shape[0])
+    for k in range(pair_i.shape[0]):
+        ti, tj = theta[pair_i[k]], theta[pair_j[k]]
+        out[k] = SIGMA * AF[k] * (ti + tj) * (ti * ti + tj * tj)
+    return out
 
 
 @kernel
@@ -138,43 +149,47 @@ class RadiationModel(Model):
         self.iterations_implicit = 0     # CG iterations of the last implicit step
 
     def _pair_list(self, sim):
-        """The radiation pairs of the current layout from a fresh half list (kept in
-        self.nlist for the view factors): rows (owned), partners (owned or ghost), image codes."""
+        """The radiation pairs of the current layout from a fresh half list: start (CSR
+        over the owned rows), partners (owned or ghost, int32) and image codes (int8);
+        the list's own arrays are freed (rebuilt at the next update)."""
         st, box, domain = sim.state, sim.box, sim.domain
         n = st.n_owned
         if self.nlist is None:
-            self.nlist = NeighbourList(domain.frame, *self.list_args)
+            self.nlist = NeighbourList(domain.frame, *self.list_args, index_type=np.int32)
         self.nlist.set_frame(domain.frame)
         # the images are those of the main list's reference (positions are wrapped only
         # at rebuilds), so the exchange can displace them with sim.pair_offset
         self.nlist.build(st.x, st.radius, n, box.lengths, sim.pair_offset)
         n_pairs = int(self.nlist.start[n])
-        rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(self.nlist.start))
-        return rows, self.nlist.partners[:n_pairs].astype(np.int32), self.nlist.images[:n_pairs]
+        start = self.nlist.start.copy()
+        cols, codes = self.nlist.partners[:n_pairs], self.nlist.images[:n_pairs]   # views: no copies
+        self.nlist.drop_pairs()
+        return start, cols, codes
 
     def _pair_factors(self, sim):
-        """Fresh view factors: AF = (A_i F_ij + A_j F_ji)/2 for every pair."""
+        """Fresh view factors: AF = (A_i F_ij + A_j F_ji)/2 for every pair, each half
+        added by the row that computes it straight into the pair (the update's peak
+        memory is the pair arrays: the half list, its transpose and one value each)."""
         st, box, domain = sim.state, sim.box, sim.domain
         n = st.n_owned
-        rows, cols, codes = self._pair_list(sim)
+        self.pairs = self.stored = self.linearised = None   # replaced below: not held beside the new ones
+        start, cols, codes = self._pair_list(sim)
+        rows = half_pair_rows(start)
+        bstart, bpair = transpose_pairs(n, start, cols)
         shift = np.empty((27, 3))
         image_shifts(box.lengths, sim.pair_offset, shift)
-        row_start, other, code, forward, backward = full_adjacency(n, self.nlist.start, self.nlist.partners,
-                                                                   self.nlist.images)
-        self.nlist.drop_pairs()              # rebuilt at the next update: not kept in between
-        F, F_wall = row_view_factors(st.x, st.radius, n, row_start, other, code, shift, *self.points, self.cutoff,
-                                     self.wall_flags, self.height, self.exact, self.table)
-        del row_start, other, code           # the update's peak memory is this adjacency
         area = 4.0 * math.pi * st.radius ** 2
+        af = np.zeros(len(cols))
+        F_wall = row_view_factors(st.x, st.radius, n, start, rows, cols, codes, bstart, bpair, 0.5 * area, af, af,
+                                  shift, *self.points, self.cutoff, self.wall_flags, self.height, self.exact,
+                                  self.table)
+        del bstart, bpair
         self.wall_af = area[:n, None] * F_wall
-        f_ij = F[forward]
-        f_ji = np.where(backward >= 0, F[np.maximum(backward, 0)], 0.0)
-        del F, forward
-        ghost = backward < 0
-        if ghost.any():       # F_ji of a ghost j was computed on j's own rank
-            f_ji[ghost] = domain.exchange_pair_values(rows[ghost], cols[ghost], f_ij[ghost], st.ids)
-        af = 0.5 * (area[rows] * f_ij + area[cols] * f_ji)
+        ghost = np.nonzero(cols >= n)[0]
+        if len(ghost):       # the ghost's half, A_j F_ji / 2, was computed on j's own rank
+            af[ghost] += domain.exchange_pair_values(rows[ghost], cols[ghost], af[ghost], st.ids)
         self._keep_pairs(sim, rows, cols, af, codes)
+        del rows, cols, codes, af
         keys = self._keys(st.ids, self.pairs[0], self.pairs[1])
         order = np.argsort(keys)
         self.stored = (keys[order], self.pairs[2][order])          # by id pair, to outlive rebuilds
@@ -191,6 +206,7 @@ class RadiationModel(Model):
         A pair split by a slab face is stored on both ranks (its particles carry their
         pairs when they migrate), so both sides keep it alike."""
         st, box = sim.state, sim.box
+        self.pairs = self.linearised = None   # of the old layout, replaced below: not held beside the new ones
         stored_keys, stored_af = self.stored
         order = np.argsort(st.ids, kind="stable")
         rows, cols, codes, af = _remap_pairs(*split_pair_key(stored_keys), stored_af,
@@ -210,7 +226,8 @@ class RadiationModel(Model):
         if not self.periodic:        # no exchange across the box faces (5.5): images and shifted ghosts out
             keep &= (codes == 13) & np.all((st.x[cols] >= 0) & (st.x[cols] < box.lengths), axis=1)
         # int32 indices and int8 image codes: what a pair costs while it is kept
-        self.pairs = (rows[keep].astype(np.int32), cols[keep].astype(np.int32), af[keep], codes[keep].astype(np.int8))
+        self.pairs = (rows[keep].astype(np.int32, copy=False), cols[keep].astype(np.int32, copy=False), af[keep],
+                      codes[keep].astype(np.int8, copy=False))
         seen = np.empty(n)
         pair_weight_sums(self.pairs[0], self.pairs[1], self.pairs[2], n, seen)
         if self.walls:
@@ -297,8 +314,8 @@ class RadiationModel(Model):
             # with chord conductances: AF (J_i - J_j) = s_ij (Theta_i - Theta_j) between surfaces,
             # eps A/(1-eps) (E_b - J) = k_i (T_i - Theta_i) through each grey surface
             theta = np.sqrt(np.sqrt(np.maximum(J, 0.0) / SIGMA))
-            ti, tj = theta[pi], theta[pj]
-            chords = SIGMA * af * (ti + tj) * (ti * ti + tj * tj)
+            self.linearised = None             # the last update's: not held beside the new ones
+            chords = chord_conductances(pi, pj, af, theta)
             if self.eps < 1.0:
                 t, th = T_surface[:n], theta[:n]
                 surface = self.eps * area[:n] / (1.0 - self.eps) * SIGMA * (t + th) * (t * t + th * th)

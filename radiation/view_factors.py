@@ -277,54 +277,47 @@ def visible_share(points, ring_start, ring_theta, taken, free, margin, ux, uy, u
 
 
 @kernel
-def full_adjacency(n_owned, start, partners, images):
-    """Both directions of every pair of a half list, as CSR over the owned rows."""
-    count = np.zeros(n_owned + 1, dtype=np.int64)
-    for i in range(n_owned):
-        for k in range(start[i], start[i + 1]):
-            count[i + 1] += 1
-            j = partners[k]
-            if j < n_owned:
-                count[j + 1] += 1
-    for i in range(n_owned):
-        count[i + 1] += count[i]
-    fill = count[:-1].copy()
-    other = np.empty(count[n_owned], dtype=np.int32)       # int32 / int8: the update's peak memory is here
-    code = np.empty(count[n_owned], dtype=np.int8)
-    forward = np.empty(start[n_owned], dtype=np.int32)    # entry of (i -> j) per half-list pair
-    backward = np.full(start[n_owned], -1, dtype=np.int32)  # entry of (j -> i), -1 for a ghost j
-    for i in range(n_owned):
-        for k in range(start[i], start[i + 1]):
-            j = partners[k]
-            other[fill[i]] = j
-            code[fill[i]] = images[k]
-            forward[k] = fill[i]
-            fill[i] += 1
-            if j < n_owned:
-                other[fill[j]] = i
-                code[fill[j]] = 26 - images[k]     # the opposite image
-                backward[k] = fill[j]
-                fill[j] += 1
-    return count, other, code, forward, backward
+def transpose_pairs(n_owned, start, cols):
+    """The half pairs p (rows i, partners cols[p] = j, CSR by `start`) seen from their
+    other end: bpair[bstart[j]:bstart[j+1]] are the pairs whose partner is owned j.
+    With the half list this is every row's whole neighbourhood without duplicating it
+    (the update's peak memory is its pair arrays)."""
+    bstart = np.zeros(n_owned + 1, dtype=np.int64)
+    for p in range(start[n_owned]):
+        if cols[p] < n_owned:
+            bstart[cols[p] + 1] += 1
+    for j in range(n_owned):
+        bstart[j + 1] += bstart[j]
+    fill = bstart[:-1].copy()
+    bpair = np.empty(bstart[n_owned], dtype=np.int32)
+    for p in range(start[n_owned]):
+        j = cols[p]
+        if j < n_owned:
+            bpair[fill[j]] = p
+            fill[j] += 1
+    return bstart, bpair
 
 
 @kernel
-def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, ring_start, ring_theta, masks,
-                     counts, nearest, cutoff, walls, height, exact, table):
-    """F for every adjacency entry (i -> j): nearest surface first, the unshadowed pair
-    factor scaled by the share of its cap's points no nearer neighbour took, and never
-    more than what the nearer ones left of i's emission (1 - the factors so far), so a
-    row sums to at most 1 by construction: the farthest neighbours, the hidden ones,
-    are the ones that lose. The cap about the line of centres has the area of the pair
-    factor, cos(half-angle) = 1 - 2F (no trigonometry). exact: the pair factor from the
-    exact two-sphere integral (radiation/exact.py, tabulated in `table`), else the
-    fit of 5.21-5.24. walls[0], walls[1]: whether the planes y = 0 and y = height take
-    part; a plane within the cutoff of a centre is one more neighbour, its surface gap
-    y - r, its cap the hemisphere facing it (unshadowed F = 1/2, exact for a sphere and
-    a plane). masks, counts, nearest: the cap masks of point_layout (empty: each cap is
-    tested point by point, visible_share). Returns F and the view factors to the two
-    planes (n_owned, 2)."""
-    F = np.zeros(other.shape[0])
+def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
+                     points, ring_start, ring_theta, masks, counts, nearest, cutoff, walls, height, exact, table):
+    """The view factors of every owned particle i to its neighbours: those of its half
+    list row (pairs p in start[i]:start[i+1], partner cols[p] at image codes[p]) and
+    those whose rows list i (transpose_pairs; seen from i at the opposite image).
+    Nearest surface first, the unshadowed pair factor scaled by the share of its cap's
+    points no nearer neighbour took, and never more than what the nearer ones left of
+    i's emission (1 - the factors so far), so a row sums to at most 1 by construction:
+    the farthest neighbours, the hidden ones, are the ones that lose. The cap about the
+    line of centres has the area of the pair factor, cos(half-angle) = 1 - 2F (no
+    trigonometry). exact: the pair factor from the exact two-sphere integral
+    (radiation/exact.py, tabulated in `table`), else the fit of 5.21-5.24. walls[0],
+    walls[1]: whether the planes y = 0 and y = height take part; a plane within the
+    cutoff of a centre is one more neighbour, its surface gap y - r, its cap the
+    hemisphere facing it (unshadowed F = 1/2, exact for a sphere and a plane). masks,
+    counts, nearest: the cap masks of point_layout (empty: each cap is tested point by
+    point, visible_share). Adds weight[i] F_ij to out_ij[p] for i = rows[p] and
+    weight[j] F_ji to out_ji[p] (the two may be one array: a pair's symmetric factor).
+    Returns the view factors to the two planes (n_owned, 2)."""
     use_masks = masks.shape[0] > 0
     words = (points.shape[0] + 63) // 64
     free_bits = np.zeros(words, dtype=np.uint64)
@@ -335,18 +328,28 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
     log_r = np.log(radius)
     longest = 0
     for i in range(n_owned):
-        longest = max(longest, row_start[i + 1] - row_start[i])
+        longest = max(longest, start[i + 1] - start[i] + bstart[i + 1] - bstart[i])
     gaps = np.empty(longest)
     dists = np.empty(longest)
+    near_j = np.empty(longest, dtype=np.int64)
+    near_code = np.empty(longest, dtype=np.int64)
+    near_pair = np.empty(longest, dtype=np.int64)     # the pair, negative (-1 - p) where i is its partner
     for i in range(n_owned):
-        a, b = row_start[i], row_start[i + 1]
-        for e in range(a, b):
-            j = other[e]
-            dx = x[j, 0] + shift[code[e], 0] - x[i, 0]
-            dy = x[j, 1] + shift[code[e], 1] - x[i, 1]
-            dz = x[j, 2] + shift[code[e], 2] - x[i, 2]
-            dists[e - a] = math.sqrt(dx * dx + dy * dy + dz * dz)
-            gaps[e - a] = dists[e - a] - radius[i] - radius[j]
+        m = 0
+        for p in range(start[i], start[i + 1]):
+            near_j[m], near_code[m], near_pair[m] = cols[p], codes[p], p
+            m += 1
+        for q in range(bstart[i], bstart[i + 1]):
+            p = bpair[q]
+            near_j[m], near_code[m], near_pair[m] = rows[p], 26 - codes[p], -1 - p    # the opposite image
+            m += 1
+        for e in range(m):
+            j, c = near_j[e], near_code[e]
+            dx = x[j, 0] + shift[c, 0] - x[i, 0]
+            dy = x[j, 1] + shift[c, 1] - x[i, 1]
+            dz = x[j, 2] + shift[c, 2] - x[i, 2]
+            dists[e] = math.sqrt(dx * dx + dy * dy + dz * dz)
+            gaps[e] = dists[e] - radius[i] - radius[j]
         # the planes as neighbours, pending until the sorted particles pass their gap
         # (flags, not infinite gaps: the kernels assume finite numbers)
         wall_gap_lo, wall_gap_hi = x[i, 1] - radius[i], height - x[i, 1] - radius[i]
@@ -361,13 +364,13 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
             _reset_free(taken, free)
         untaken = points.shape[0]
         left = 1.0                                # of i's emission, what no nearer neighbour took
-        order = np.argsort(gaps[:b - a])
+        order = np.argsort(gaps[:m])
         o = 0                                     # the next particle in gap order
         while untaken > 0 and left > 0.0:         # all points marked: the rest is hidden
             w = 0 if pending_lo and (not pending_hi or wall_gap_lo <= wall_gap_hi) else 1
             pending = pending_lo if w == 0 else pending_hi
             gap_w = wall_gap_lo if w == 0 else wall_gap_hi
-            if pending and (o >= b - a or gap_w <= gaps[order[o]]):
+            if pending and (o >= m or gap_w <= gaps[order[o]]):
                 if use_masks:
                     visible, marked = masked_share(masks, counts, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
                 else:
@@ -382,22 +385,22 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
                 else:
                     pending_hi = False
                 continue
-            if o >= b - a:
+            if o >= m:
                 break
-            e = a + order[o]
-            dist = dists[order[o]]
+            e = order[o]
+            dist = dists[e]
             o += 1
             if dist > cutoff or dist == 0.0:
                 continue
-            j = other[e]
+            j, c = near_j[e], near_code[e]
             if exact:
                 f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
             else:
                 f = cap_fraction(dist, radius[i], radius[j])[0]
             inv = 1.0 / dist
-            ux = (x[j, 0] + shift[code[e], 0] - x[i, 0]) * inv
-            uy = (x[j, 1] + shift[code[e], 1] - x[i, 1]) * inv
-            uz = (x[j, 2] + shift[code[e], 2] - x[i, 2]) * inv
+            ux = (x[j, 0] + shift[c, 0] - x[i, 0]) * inv
+            uy = (x[j, 1] + shift[c, 1] - x[i, 1]) * inv
+            uz = (x[j, 2] + shift[c, 2] - x[i, 2]) * inv
             if use_masks:
                 visible, marked = masked_share(masks, counts, nearest, free_bits, ux, uy, uz, 1.0 - 2.0 * f)
             else:
@@ -405,9 +408,17 @@ def row_view_factors(x, radius, n_owned, row_start, other, code, shift, points, 
                                                 1.0 - 2.0 * f)
             untaken -= marked
             f = min(f * visible, left)
-            F[e] = f
             left -= f
-    return F, F_wall
+            if near_pair[e] >= 0:
+                out_ij[near_pair[e]] += weight[i] * f
+            else:
+                out_ji[-1 - near_pair[e]] += weight[i] * f
+    return F_wall
+
+
+def half_pair_rows(start):
+    """The row of every half pair (int32: what a pair costs)."""
+    return np.repeat(np.arange(len(start) - 1, dtype=np.int32), np.diff(start))
 
 
 def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="exact", timings=None):
@@ -446,17 +457,24 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
     x = np.ascontiguousarray(np.concatenate([x[:n][order], x[n:]]))
     radius = np.ascontiguousarray(r[sorted_to_original])
     nlist.build(x, radius, n, np.ones(3), 0.0)
-    row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images)
+    start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
+    rows = half_pair_rows(start)
+    bstart, bpair = transpose_pairs(n, start, cols)
     if surface_points not in _POINTS:
         points = equal_area_points(surface_points)
         _POINTS[surface_points] = (points, *point_layout(points))
+    F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
     started = time.perf_counter()
-    F, _ = row_view_factors(x, radius, n, row_start, other, code, np.zeros((27, 3)), *_POINTS[surface_points], cutoff,
-                            np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact", exact_table())
+    row_view_factors(x, radius, n, start, rows, cols, codes, bstart, bpair, np.ones(len(radius)), F_ij, F_ji,
+                     np.zeros((27, 3)), *_POINTS[surface_points], cutoff, np.zeros(2, dtype=np.int64), 0.0,
+                     solid_angle == "exact", exact_table())
     if timings is not None:
         timings["rows"] = time.perf_counter() - started
-    rows = sorted_to_original[np.repeat(np.arange(n), np.diff(row_start))]
-    matrix = scipy.sparse.csr_matrix((F, (rows, sorted_to_original[other])), shape=(n, n))   # images summed
+    owned = cols < n                                   # pairs to the image copies: only i's side is a row
+    i_of, j_of = sorted_to_original[rows], sorted_to_original[cols]
+    matrix = scipy.sparse.csr_matrix((np.concatenate([F_ij, F_ji[owned]]),
+                                      (np.concatenate([i_of, j_of[owned]]), np.concatenate([j_of, i_of[owned]]))),
+                                     shape=(n, n))     # images summed
     matrix.eliminate_zeros()
     return matrix
 

@@ -100,7 +100,8 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     each neighbour gets at most what the nearer ones left. Without that budget a
     dense polydisperse bed reached 1.03 (the ratio of a cap's free points to its
     points overshoots where few points fall inside)."""
-    from radiation.view_factors import full_adjacency, row_view_factors, equal_area_points, point_layout
+    from radiation.view_factors import (half_pair_rows, row_view_factors, equal_area_points, point_layout,
+                                        transpose_pairs)
     from radiation.exact import table
     from pdem.neighbours import Frame, NeighbourList
     scene = scene_from({"particles": {"volume_fraction": 0.6, "density": 1.0, "seed": 3, "size_distribution": "uniform",
@@ -116,12 +117,15 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     order = nlist.sort_order(x, n)
     x, r = np.ascontiguousarray(x[order]), np.ascontiguousarray(r[order])
     nlist.build(x, r, n, np.ones(3), 0.0)
-    row_start, other, code, _, _ = full_adjacency(n, nlist.start, nlist.partners, nlist.images)
+    start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
+    rows = half_pair_rows(start)
     points = equal_area_points(400)
-    F, F_wall = row_view_factors(x, r, n, row_start, other, code, np.zeros((27, 3)), points, *point_layout(points),
-                                 cutoff, np.ones(2, dtype=np.int64), L[1], solid_angle == "exact", table())
-    sums = np.add.reduceat(F, row_start[:-1]) + F_wall.sum(axis=1)
-    assert F.min() >= 0.0 and F_wall.min() >= 0.0
+    F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
+    F_wall = row_view_factors(x, r, n, start, rows, cols, codes, *transpose_pairs(n, start, cols), np.ones(n),
+                              F_ij, F_ji, np.zeros((27, 3)), points, *point_layout(points),
+                              cutoff, np.ones(2, dtype=np.int64), L[1], solid_angle == "exact", table())
+    sums = np.bincount(rows, F_ij, n) + np.bincount(cols, F_ji, n) + F_wall.sum(axis=1)
+    assert F_ij.min() >= 0.0 and F_ji.min() >= 0.0 and F_wall.min() >= 0.0
     assert sums.max() <= 1.0 + 1e-12
     assert np.median(sums) > 0.95                   # and the budget is not what sets them: most are below it
     near_wall = x[:n, 1] < r + 0.1

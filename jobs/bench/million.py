@@ -67,6 +67,8 @@ def main():
     comm = MPI.COMM_WORLD
     thermal = not args.no_thermal
     radiation = thermal and not args.no_radiation
+    import radiation.model, thermal.model  # noqa: F401  the libraries a run imports, before its arrays
+    rss_libraries = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     t0 = time.perf_counter()
     scene = load_scene(text=scene_text(args.n, args.phi, thermal, radiation, args.coupling))
     sim = Simulation(scene, make_domain(scene, comm))
@@ -77,6 +79,7 @@ def main():
     t_first = time.perf_counter()
     sim.run(args.coupling if thermal else 1)
     first = comm.allreduce(time.perf_counter() - t_first, op=MPI.MAX)
+    rss_first = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     for key in sim.timers:
         sim.timers[key] = 0.0
     t1 = time.perf_counter()
@@ -88,7 +91,7 @@ def main():
              "thermal": array_bytes(sim.thermal) - (array_bytes(sim.radiation) if radiation else 0) if thermal else 0,
              "radiation": array_bytes(sim.radiation) if radiation else 0}
     gathered = comm.gather((n_owned, parts, rss_setup, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-                            dict(sim.timers)), root=0)
+                            dict(sim.timers), rss_libraries, rss_first), root=0)
     if comm.rank == 0:
         owned = sum(g[0] for g in gathered)
         timers = {k: max(g[4][k] for g in gathered) / args.steps for k in gathered[0][4]}
@@ -98,7 +101,9 @@ def main():
                "first_window_seconds (to the first thermal step, view factors included)": round(first, 2),
                "peak_rss_bytes_per_rank": [g[3] for g in gathered],
                "peak_rss_bytes_per_particle": sum(g[3] for g in gathered) / owned,
+               "rss_of_interpreter_and_libraries_bytes_per_particle": sum(g[5] for g in gathered) / owned,
                "rss_after_setup_bytes_per_particle": sum(g[2] for g in gathered) / owned,
+               "rss_after_first_window_bytes_per_particle": sum(g[6] for g in gathered) / owned,
                "array_bytes_per_particle": {k: sum(g[1][k] for g in gathered) / owned for k in parts},
                "seconds_per_step": round(wall / args.steps, 4),
                "particle_steps_per_second": owned * args.steps / wall,
