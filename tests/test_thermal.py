@@ -346,3 +346,31 @@ def test_contact_conductance_is_that_of_the_overlap_circle(r_i, r_j, d):
         s = 0.5 * (r_i + r_j + d)
         a = 2.0 * np.sqrt(s * (s - r_i) * (s - r_j) * (s - d)) / d     # the triangle's height on d
     assert contact_conductance(d * d, r_i, r_j, 2.5) == pytest.approx(2.0 * 2.5 * np.sqrt(np.pi) * a, rel=1e-12)
+
+
+def test_shared_shell_factors_give_the_per_particle_step():
+    """ThermalModel.factors keeps one elimination per class of equal (radius, rho c,
+    alpha), and blocks of one class run across particles: a step with the class table
+    equals the step with every particle's own factors to round-off (the two paths fuse
+    different multiply-adds), for one class (monodisperse), a few, and none shared."""
+    from thermal.kernels import advance_shells, shell_factors
+    rng = np.random.default_rng(4)
+    n, shells, lam, dt = 600, 10, 1.3, 1e-3
+    for radii in (np.full(n, 5e-4), rng.choice([3e-4, 5e-4, 8e-4], n), rng.uniform(3e-4, 8e-4, n)):
+        rho_c = np.full(n, 2.0e6)
+        alpha = 300.0 * (5e-4 / radii)              # depends on size, as the correlations do
+        own = shell_factors(n, shells, radii, rho_c, lam, alpha, dt)
+        classes, index = np.unique(np.stack([radii, rho_c, alpha], axis=1), axis=0, return_inverse=True)
+        c_radius, c_rho_c, c_alpha = (np.ascontiguousarray(classes[:, k]) for k in range(3))
+        shared = shell_factors(len(classes), shells, c_radius, c_rho_c, lam, c_alpha, dt)
+        T0 = 300.0 + 50.0 * rng.random((n, shells))
+        q = rng.normal(0.0, 1e-3, n)
+        results = []
+        for factors, which in ((own, np.empty(0, dtype=np.int32)), (shared, index.reshape(-1).astype(np.int32))):
+            T, surface, transfer, response = T0.copy(), np.empty(n), np.empty(n), np.empty(n)
+            total = advance_shells(T, n, radii, rho_c, alpha, 290.0, q, dt, *factors, which, surface, transfer,
+                                   response)
+            results.append((T, surface, transfer, response, total))
+        for a, b in zip(*results):
+            assert np.allclose(a, b, rtol=1e-13, atol=0.0)
+        assert np.ptp(results[0][0]) > 1.0            # the step did move temperatures apart

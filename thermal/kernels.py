@@ -62,13 +62,18 @@ def shell_factors(n_owned, shells, radius, rho_c, lam, alpha, dt):
     return factors, surface
 
 
+SHELL_BLOCK = 32       # particles per block of advance_shells (their shells fit the first cache level)
+
+
 @kernel
-def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, surface_factors, T_surface, transfer,
-                   response):
+def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, surface_factors, factor_class,
+                   T_surface, transfer, response):
     """One implicit (backward Euler) step of every owned particle's shells (T: n x
     shells, in place). alpha: transfer coefficient per particle; q_ext: heat arriving
-    at each surface [W]; factors, surface_factors: shell_factors of the same
-    particles (radial model; unused by the lumped one). Fills T_surface and transfer
+    at each surface [W]; factors, surface_factors: shell_factors of the particles'
+    classes, particle i's being factor_class[i] (empty: row i; radial model; unused by
+    the lumped one): particles of one size, density and alpha share them, so a
+    monodisperse bed reads one table instead of 400 bytes per particle and step. Fills T_surface and transfer
     (heat to the fluid [W], at the new time), and, if `response` has n_owned entries,
     dT_surface/dq_ext [K/W] (the step is linear in q_ext). Returns the sum of transfer
     [W] (finiteness is checked outside: fastmath may assume it here)."""
@@ -89,27 +94,69 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
             if want_response:
                 response[i] = 1.0 / (cap + h * area)
         return total
-    scratch = np.empty(shells)
+    # a block whose particles share one class (equal size, density, alpha) runs the
+    # recurrences across its particles with each shell's factors scalars (SIMD lanes
+    # are particles); other blocks go particle by particle
     last = shells - 1
-    for i in range(n_owned):
-        g, G_s = surface_factors[i, 0], surface_factors[i, 1]
-        d = 0.0
-        for k in range(last):                       # forward elimination
-            d = factors[i, k, 0] * T[i, k] + factors[i, k, 1] * d
-            scratch[k] = d
-        d = (factors[i, last, 0] * T[i, last] + G_s * T_f + g / (g + alpha[i]) * q_ext[i]
-             + factors[i, last, 1] * d)
-        t = d * factors[i, last, 2]                 # back substitution
-        T[i, last] = t
-        for k in range(last - 1, -1, -1):
-            t = scratch[k] * factors[i, k, 2] + factors[i, k, 3] * t
-            T[i, k] = t
-        area = 4.0 * math.pi * radius[i] ** 2
-        T_surface[i] = (g * T[i, last] + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
-        transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
-        total += transfer[i]
-        if want_response:
-            response[i] = surface_factors[i, 2]
+    scratch = np.empty((shells, SHELL_BLOCK))
+    lane = np.empty(SHELL_BLOCK)
+    line = np.empty(shells)
+    own = factor_class.shape[0] != n_owned         # no classes: particle i has row i, one flat loop
+    block = max(1, n_owned) if own else SHELL_BLOCK
+    for first in range(0, n_owned, block):
+        count = min(block, n_owned - first)
+        c = factor_class[first]
+        shared = not own
+        for p in range(count if shared else 0):
+            shared = shared and factor_class[first + p] == c
+        if shared:
+            g, G_s = surface_factors[c, 0], surface_factors[c, 1]
+            f0 = factors[c, 0, 0]
+            for p in range(count):
+                scratch[0, p] = f0 * T[first + p, 0]
+            for k in range(1, last):                    # forward elimination
+                f0, f1 = factors[c, k, 0], factors[c, k, 1]
+                for p in range(count):
+                    scratch[k, p] = f0 * T[first + p, k] + f1 * scratch[k - 1, p]
+            f0, f1, f2 = factors[c, last, 0], factors[c, last, 1], factors[c, last, 2]
+            for p in range(count):
+                i = first + p
+                lane[p] = (f0 * T[i, last] + G_s * T_f + g / (g + alpha[i]) * q_ext[i]
+                           + f1 * scratch[last - 1, p]) * f2
+                T[i, last] = lane[p]
+            for k in range(last - 1, -1, -1):           # back substitution
+                f2, f3 = factors[c, k, 2], factors[c, k, 3]
+                for p in range(count):
+                    lane[p] = scratch[k, p] * f2 + f3 * lane[p]
+                    T[first + p, k] = lane[p]
+            for i in range(first, first + count):
+                area = 4.0 * math.pi * radius[i] ** 2
+                T_surface[i] = (g * T[i, last] + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
+                transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
+                total += transfer[i]
+                if want_response:
+                    response[i] = surface_factors[c, 2]
+        else:
+            for i in range(first, first + count):
+                ci = i if own else factor_class[i]
+                g, G_s = surface_factors[ci, 0], surface_factors[ci, 1]
+                d = 0.0
+                for k in range(last):                   # forward elimination
+                    d = factors[ci, k, 0] * T[i, k] + factors[ci, k, 1] * d
+                    line[k] = d
+                d = (factors[ci, last, 0] * T[i, last] + G_s * T_f + g / (g + alpha[i]) * q_ext[i]
+                     + factors[ci, last, 1] * d)
+                t = d * factors[ci, last, 2]            # back substitution
+                T[i, last] = t
+                for k in range(last - 1, -1, -1):
+                    t = line[k] * factors[ci, k, 2] + factors[ci, k, 3] * t
+                    T[i, k] = t
+                area = 4.0 * math.pi * radius[i] ** 2
+                T_surface[i] = (g * T[i, last] + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
+                transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
+                total += transfer[i]
+                if want_response:
+                    response[i] = surface_factors[ci, 2]
     return total
 
 
@@ -143,6 +190,9 @@ def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom
     """Particles whose centre lies within `thickness` of y = 0 or y = H are held at
     T_bottom or T_top in every shell; returns the energy that took [J]."""
     shells = T.shape[1]
+    volume = np.empty(shells)                 # shell volumes in units of (R / shells)^3 4 pi / 3
+    for k in range(shells):
+        volume[k] = (k + 1.0) ** 3 - k ** 3
     added = 0.0
     for i in range(n_owned):
         y = x[i, 1] - height * math.floor(x[i, 1] / height)
@@ -152,10 +202,11 @@ def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom
             target = T_top
         else:
             continue
-        dr = radius[i] / shells
+        change = 0.0
         for k in range(shells):
-            added += rho_c[i] * (4.0 / 3.0) * math.pi * dr ** 3 * ((k + 1.0) ** 3 - k ** 3) * (target - T[i, k])
+            change += volume[k] * (target - T[i, k])
             T[i, k] = target
+        added += rho_c[i] * (4.0 / 3.0) * math.pi * (radius[i] / shells) ** 3 * change
         T_surface[i] = target
     return added
 

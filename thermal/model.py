@@ -145,10 +145,22 @@ class ThermalModel(Model):
         thermal step they were made for; made afresh each step under Gunn's correlation,
         whose alpha follows the bed."""
         if self.shells == 1:
-            return np.empty((0, 1, 4)), np.empty((0, 3))
+            return np.empty((0, 1, 4)), np.empty((0, 3)), np.empty(0, dtype=np.int32)
         if self._cache.get("factors_dt") == self.dt:
             return self._cache["factors"]
-        factors = shell_factors(n, self.shells, st.radius, rho_c, self.lam, alpha, self.dt)
+        # one elimination per class of equal (radius, rho c, alpha): the kernel then reads a
+        # small table instead of 400 bytes per particle (a polydisperse bed keeps one each)
+        keys = np.stack([st.radius[:n], rho_c[:n], alpha[:n]], axis=1)
+        if n and np.all(keys == keys[0]):
+            classes, factor_class = keys[:1], np.zeros(n, dtype=np.int32)
+        else:
+            classes, factor_class = np.unique(keys, axis=0, return_inverse=True)
+            factor_class = factor_class.reshape(-1).astype(np.int32)
+            if len(classes) > n // 4:                  # hardly shared: the particles' own rows read best
+                classes, factor_class = keys, np.empty(0, dtype=np.int32)
+        radius, rho_c_class, alpha_class = (np.ascontiguousarray(classes[:, k]) for k in range(3))
+        table, surface = shell_factors(len(classes), self.shells, radius, rho_c_class, self.lam, alpha_class, self.dt)
+        factors = (table, surface, factor_class)
         if self.th.nusselt != "gunn":
             self._cache["factors"], self._cache["factors_dt"] = factors, self.dt
         return factors

@@ -9,8 +9,10 @@ Lees-Edwards, slabs along z), printed as one JSON object.
 
 `runs` (strong scaling, fixed N) has per rank count: ranks, n_particles,
 particle_steps_per_second, speedup, capacity_particle_steps_per_second,
-efficiency_vs_capacity, comm_fraction, ghost_fraction, bytes_sent_per_step_per_rank
-and seconds_per_phase. The capacity of K cores is measured in the same invocation:
+efficiency_vs_capacity, comm_fraction, ghost_fraction, bytes_sent_per_step_per_rank,
+seconds_per_phase and step_sync_bound (the ranks' own compute seconds over the sum of
+each step's slowest rank: what a run that synchronises every step could reach were
+communication free; below 1 when the cores' speed varies from step to step). The capacity of K cores is measured in the same invocation:
 K concurrent one-rank runs of N/K particles each (on shared vCPUs two processes do
 not get twice the throughput of one). `weak_runs` keeps N/K fixed, stretching z.
 With --lammps the peers' LAMMPS deck runs on the same rank counts, interleaved.

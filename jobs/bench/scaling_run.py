@@ -10,6 +10,8 @@ import os
 import sys
 import time
 
+import numpy as np
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from throughput import SCENE  # noqa: E402  the peers' contact parameters
@@ -51,6 +53,17 @@ def main():
         sim.timers[key] = 0.0
     bytes0 = domain.bytes_sent
     builds0 = sim.nlist.builds
+    # each step's compute seconds (waits excluded), to see what the per-step
+    # synchronisation costs when the ranks' cores are unevenly fast from step to step
+    work = []
+    step = sim.step
+
+    def timed_step(*a, **k):
+        before = sum(sim.timers[p] for p in sim.COMPUTE_PHASES)
+        step(*a, **k)
+        work.append(sum(sim.timers[p] for p in sim.COMPUTE_PHASES) - before)
+
+    sim.step = timed_step
     if domain.size > 1:
         domain.comm.Barrier()
     t0 = time.perf_counter()
@@ -63,6 +76,11 @@ def main():
     owned = domain.sum(float(sim.state.n_owned))
     ghosts = domain.sum(float(len(sim.state.radius) - sim.state.n_owned))
     sent = domain.sum(float(domain.bytes_sent - bytes0))
+    work = np.asarray(work)
+    slowest = np.asarray(domain.max(work.tolist())) if domain.size > 1 else work
+    # own compute over the sum of each step's slowest rank: the efficiency a run that
+    # synchronises every step could reach with free communication
+    sync_bound = domain.sum(float(work.sum())) / domain.size / max(float(slowest.sum()), 1e-300)
     if domain.is_root:
         print(json.dumps({
             "ranks": domain.size,
@@ -76,6 +94,7 @@ def main():
             "ghost_fraction": ghosts / owned,
             "bytes_sent_per_step_per_rank": sent / args.steps / domain.size,
             "neighbour_builds": sim.nlist.builds - builds0,
+            "step_sync_bound": sync_bound,
         }), flush=True)
 
 
