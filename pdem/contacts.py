@@ -76,12 +76,12 @@ def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
     return fn * nx + ftx, fn * ny + fty, fn * nz + ftz, ftx, fty, ftz, fn, sliding
 
 
-ALL_PARTNERS, OWNED_PARTNERS, GHOST_PARTNERS = 0, 1, 2   # pair_forces: which pairs a pass computes
+ALL_ROWS, ROWS_WITHOUT_GHOSTS, ROWS_WITH_GHOSTS = 0, 1, 2   # the rows a force pass walks
 
 
 @kernel
-def rows_with_ghost_partners(nbr_start, nbr_j, n_owned):
-    """The rows of the list with at least one ghost partner (j >= n_owned)."""
+def rows_by_ghost_partners(nbr_start, nbr_j, n_owned):
+    """The rows of the list without a ghost partner (j >= n_owned), and those with one."""
     n = nbr_start.shape[0] - 1
     found = np.zeros(n, dtype=np.bool_)
     for i in range(n):
@@ -89,13 +89,13 @@ def rows_with_ghost_partners(nbr_start, nbr_j, n_owned):
             if nbr_j[k] >= n_owned:
                 found[i] = True
                 break
-    return np.nonzero(found)[0]
+    return np.nonzero(~found)[0], np.nonzero(found)[0]
 
 
 @kernel
 def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image, hist, touching, force, torque,
                 box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
-                stress, with_stress, with_heat, T_surface, heat_params, q, conductance, flux, rows, partners):
+                stress, with_stress, with_heat, T_surface, heat_params, q, conductance, flux, walk_rows, rows):
     """Adds pair forces and torques on owned particles (force, torque zeroed by the
     caller); returns the number of touching pairs and the largest overlap as a
     fraction of the smaller diameter of its pair (the health guard reads it). Contacts that opened get their
@@ -111,11 +111,10 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
     height, b_lo, b_hi) added to q, G to conductance (for the coupling check), and
     flux += w Q_ij r_ij with w the share of the branch inside region B, halved for a
     ghost partner: the volume average of the conductive flux over region B.
-    partners: ALL_PARTNERS; OWNED_PARTNERS (the pairs computable before the ghosts'
-    positions arrive) or GHOST_PARTNERS (the rest, walking only `rows`, those with a
-    ghost partner; an empty array walks every row) - the two passes add up to one."""
-    n = rows.shape[0] if rows.shape[0] else nbr_start.shape[0] - 1
-    walk_rows = rows.shape[0] > 0
+    walk_rows: only the rows listed in `rows` (the rows without a ghost partner while
+    the ghosts' positions travel, then those with one: the two passes add up to one),
+    else every row."""
+    n = rows.shape[0] if walk_rows else nbr_start.shape[0] - 1
     lam, height, b_lo, b_hi = heat_params[0], heat_params[1], heat_params[2], heat_params[3]
     hx = hy = hz = 0.0
     contacts = 0.0
@@ -131,8 +130,6 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
         qi = gi = 0.0
         for k in range(nbr_start[i], nbr_start[i + 1]):
             j = nbr_j[k]
-            if partners != ALL_PARTNERS and (j < n_owned) != (partners == OWNED_PARTNERS):
-                continue
             code = nbr_image[k]
             dx = xi - x[j, 0] - shift[code, 0]
             dy = yi - x[j, 1] - shift[code, 1]
@@ -361,7 +358,7 @@ def _canonical_springs(id_a, id_b, u):
 
 
 _NO_HEAT = (np.zeros(0), np.zeros(4), np.zeros(0), np.zeros(0), np.zeros(3))
-_ALL_ROWS = np.zeros(0, dtype=np.int64)
+_NO_ROWS = np.zeros(0, dtype=np.int64)
 
 
 class ContactHistory(Model):
@@ -378,7 +375,7 @@ class ContactHistory(Model):
         self.n_contacts = 0.0
         self.worst_overlap = 0.0
         self.lost = 0            # springs whose pair was not found again at a rebuild (diagnostic)
-        self.ghost_rows = _ALL_ROWS
+        self.row_sets = (_NO_ROWS, _NO_ROWS)     # rows without, with a ghost partner (set at adopt)
         self._heat = None
 
     def declare(self, sim):
@@ -403,19 +400,17 @@ class ContactHistory(Model):
         self.lost += restore_history(lo, hi, u, sim.state.ids, nlist.start, nlist.partners, self.hist)
         # a pair with no spring needs no clearing when it opens, whether it touched or not
         self.touching = np.any(self.hist != 0.0, axis=1).astype(np.uint8)
-        self.ghost_rows = rows_with_ghost_partners(nlist.start, nlist.partners, sim.state.n_owned)
+        self.row_sets = rows_by_ghost_partners(nlist.start, nlist.partners, sim.state.n_owned)
 
-    def forces(self, sim, with_stress, partners=ALL_PARTNERS):
-        """partners=OWNED_PARTNERS then GHOST_PARTNERS: the step's pass in two halves,
-        around the arrival of the ghosts' positions."""
+    def forces(self, sim, with_stress, rows=ALL_ROWS):
+        """rows=ROWS_WITHOUT_GHOSTS then ROWS_WITH_GHOSTS: the step's pass in two
+        halves, around the arrival of the ghosts' positions."""
         st, box, nl = sim.state, sim.box, sim.nlist
         k_n, zeta2, k_t, eta_t_ratio, mu = self.params
-        rows = _ALL_ROWS
-        if partners == GHOST_PARTNERS:
-            rows = self.ghost_rows
-            if not len(rows):
-                return
-        else:
+        walk = self.row_sets[rows - 1] if rows != ALL_ROWS else _NO_ROWS
+        if rows == ROWS_WITH_GHOSTS and not len(walk):
+            return
+        if rows != ROWS_WITH_GHOSTS:
             if with_stress:
                 self.stress[:] = 0.0
             self._heat = sim.thermal.contact_heat_targets(sim) if sim.thermal is not None else None
@@ -425,8 +420,8 @@ class ContactHistory(Model):
             st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, nl.start, nl.partners, nl.images,
             self.hist, self.touching, sim.force, sim.torque, box.lengths, sim.pair_offset, box.vshift,
             k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt, self.stress, with_stress,
-            with_heat, T_surface, heat_params, q, conductance, flux, rows, partners)
-        if partners == GHOST_PARTNERS:
+            with_heat, T_surface, heat_params, q, conductance, flux, rows != ALL_ROWS, walk)
+        if rows == ROWS_WITH_GHOSTS:
             self.n_contacts += contacts
             self.worst_overlap = max(self.worst_overlap, worst)
         else:
@@ -452,8 +447,8 @@ class Walls(Model):
     def adopt(self, sim, fields, pairs):
         self.hist = fields["springs"]
 
-    def forces(self, sim, with_stress, partners=ALL_PARTNERS):
-        if partners == GHOST_PARTNERS:           # the walls need no ghosts
+    def forces(self, sim, with_stress, rows=ALL_ROWS):
+        if rows == ROWS_WITH_GHOSTS:             # the walls need no ghosts
             return
         st, box = sim.state, sim.box
         k_n, zeta2, k_t, eta_t_ratio, mu = self.params

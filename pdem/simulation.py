@@ -14,7 +14,7 @@ import numpy as np
 
 from .box import Box, wrap_all
 from . import faults
-from .contacts import GHOST_PARTNERS, OWNED_PARTNERS, ContactHistory, Walls
+from .contacts import ROWS_WITH_GHOSTS, ROWS_WITHOUT_GHOSTS, ContactHistory, Walls
 from .diagnostics import sample
 from .errors import RunError
 from .health import CHECKPOINT, MEASURE, STOP, Health
@@ -259,7 +259,7 @@ class Simulation:
 
     def compute_forces(self, with_stress, ghosts_travelling=False):
         """ghosts_travelling: the ghosts' update was posted (domain.begin_ghost_update);
-        the pairs without a ghost are computed while it travels, then the rest."""
+        the rows without a ghost partner are computed while it travels, then the rest."""
         self.force[:] = 0.0
         self.torque[:] = 0.0
         if not ghosts_travelling:
@@ -267,12 +267,12 @@ class Simulation:
                 model.forces(self, with_stress)
             return
         for model in self.contact_models:
-            model.forces(self, with_stress, OWNED_PARTNERS)
+            model.forces(self, with_stress, ROWS_WITHOUT_GHOSTS)
         t0 = _time.perf_counter()
         self.domain.finish_ghost_update(self.state)
         self.ghost_wait = _time.perf_counter() - t0
         for model in self.contact_models:
-            model.forces(self, with_stress, GHOST_PARTNERS)
+            model.forces(self, with_stress, ROWS_WITH_GHOSTS)
 
     def step(self, with_stress=False):
         box, t = self.box, self.timers
