@@ -178,6 +178,8 @@ def main():
     if lammps_heat:
         out["lammps_heat_overhead_vs_hooke"] = statistics.median(v / h - 1.0 for v, h in zip(lammps, lammps_heat))
         out["lammps_granular_heat_particle_steps_per_second"] = statistics.median(lammps_heat)
+        out["heat_ratio_to_lammps_granular_heat"] = statistics.median(     # heat against heat
+            r["particle_steps_per_second"] / h for r, h in zip(runs, lammps_heat))
     if lammps:
         out["lammps_particle_steps_per_second_all"] = [round(v) for v in lammps]
         out["lammps_particle_steps_per_second"] = statistics.median(lammps)
