@@ -194,8 +194,9 @@ def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom
     for k in range(shells):
         volume[k] = (k + 1.0) ** 3 - k ** 3
     added = 0.0
+    per_height = 1.0 / height
     for i in range(n_owned):
-        y = x[i, 1] - height * math.floor(x[i, 1] / height)
+        y = x[i, 1] - height * math.floor(x[i, 1] * per_height)
         if y < thickness:
             target = T_bottom
         elif y >= height - thickness:
@@ -306,14 +307,15 @@ def wall_heat(x, radius, n_owned, height, lam, T_bottom, T_top, T_surface, q, co
 
 
 @kernel
-def coupling_ratios(conductance, surface_conductance, capacity):
-    """Largest G / (A g) of the surface node (empty surface_conductance: no shells) and
-    largest G / C of the surface shell over the particles, in one pass."""
+def coupling_ratios(conductance, inverse_surface_conductance, inverse_capacity):
+    """Largest G / (A g) of the surface node (empty inverse_surface_conductance: no
+    shells) and largest G / C of the surface shell over the particles, in one pass
+    (the inverses are kept per layout: products, not divisions, every step)."""
     thin = 0.0
     worst = 0.0
-    with_shells = surface_conductance.shape[0] == conductance.shape[0]
+    with_shells = inverse_surface_conductance.shape[0] == conductance.shape[0]
     for i in range(conductance.shape[0]):
         if with_shells:
-            thin = max(thin, conductance[i] / surface_conductance[i])
-        worst = max(worst, conductance[i] / capacity[i])
+            thin = max(thin, conductance[i] * inverse_surface_conductance[i])
+        worst = max(worst, conductance[i] * inverse_capacity[i])
     return thin, worst

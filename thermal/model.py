@@ -237,10 +237,13 @@ class ThermalModel(Model):
         rank alike (the limits are reduced, so no rank waits for one that stopped)."""
         # the surface node has no capacity: T_s = T_last + Q / (A g), g = 2 lambda n / R; an
         # exchange conductance above A g would make it overshoot whatever the step
-        if "surface_conductance" not in self._cache:
-            self._cache["surface_conductance"] = (4.0 * math.pi * st.radius[:n] ** 2 * 2.0 * self.lam * self.shells
-                                                  / st.radius[:n]) if self.shells > 1 else np.empty(0)
-        thin, worst = coupling_ratios(conductance, self._cache["surface_conductance"], self.surface_capacity(st, n))
+        if "inverse_surface_conductance" not in self._cache:
+            self._cache["inverse_surface_conductance"] = (
+                1.0 / (4.0 * math.pi * st.radius[:n] ** 2 * 2.0 * self.lam * self.shells / st.radius[:n])
+                if self.shells > 1 else np.empty(0))
+            self._cache["inverse_capacity"] = 1.0 / self.surface_capacity(st, n)
+        thin, worst = coupling_ratios(conductance, self._cache["inverse_surface_conductance"],
+                                      self._cache["inverse_capacity"])
         worst *= self.dt
         thin, worst = domain.max(np.array([thin, worst]))
         if thin > 1.0:
