@@ -212,8 +212,13 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
     return sweeps.x, sweeps.radius
 
 
-def lattice_positions(diameters, box_lengths, walls, rng):
-    """Simple-cubic sites filling the box; n sites chosen at random when there are more."""
+def lattice_positions(diameters, box_lengths, walls, seed, z_range=None):
+    """Simple-cubic sites filling the box. With more sites than particles, each z plane
+    of sites gets an equal share of the particles (floor((k+1) n / planes) - floor(k n /
+    planes)) on sites drawn from its own stream ([seed, 3, k]), so a rank builds only
+    the planes in z_range = (lo, hi) (None: all) and the state is the same for any
+    number of ranks. Returns x, ids (plane by plane), and the id range of every plane
+    (the velocities are drawn per plane from these)."""
     box = np.asarray(box_lengths, dtype=np.float64)
     n = len(diameters)
     d_max = float(np.max(diameters))
@@ -242,9 +247,23 @@ def lattice_positions(diameters, box_lengths, walls, rng):
         spacing = span[a] / counts[a]
         first = (0.5 * d_max if (walls and a == 1) else 0.0) + 0.5 * spacing
         axes.append(first + spacing * np.arange(counts[a]))
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    pick = np.sort(rng.choice(len(grid), size=n, replace=False))
-    return grid[pick]
+    planes = int(counts[2])
+    ranges = (np.arange(planes + 1, dtype=np.int64) * n) // planes
+    plane_sites = np.stack(np.meshgrid(axes[0], axes[1], indexing="ij"), axis=-1).reshape(-1, 2)
+    lo, hi = (-np.inf, np.inf) if z_range is None else z_range
+    xs, ids = [], []
+    for k in range(planes):
+        z = axes[2][k]
+        if not lo <= z < hi:
+            continue
+        want = int(ranges[k + 1] - ranges[k])
+        pick = plane_sites if want == len(plane_sites) else plane_sites[
+            np.sort(np.random.default_rng([seed, 3, k]).choice(len(plane_sites), size=want, replace=False))]
+        xs.append(np.column_stack([pick, np.full(want, z)]))
+        ids.append(ranges[k] + np.arange(want, dtype=np.int64))
+    if not xs:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), ranges
+    return np.concatenate(xs), np.concatenate(ids), ranges
 
 
 # ----- start states built block by block (each rank only the blocks of its slab)

@@ -33,9 +33,10 @@ PHASES = ("neighbour", "force", "integrate", "communicate", "thermal", "radiatio
 
 def initial_state(scene, box, z_range=None):
     """Particles of the start state, inside the box, with the initial velocity profile.
-    z_range = (lo, hi): only those with lo <= z < hi, and a random packing too large for
-    one generation block is then built only where they lie (pdem.packing.blocked_packing:
-    memory O(N/K), the same particles for any number of ranks)."""
+    z_range = (lo, hi): only those with lo <= z < hi; a lattice, and a random packing
+    too large for one generation block, are then built only where they lie
+    (pdem.packing.lattice_positions, blocked_packing: memory O(N/K), the same particles
+    for any number of ranks)."""
     p, d = scene.particles, scene.derived
     rng = np.random.default_rng([p.seed, 1])    # positions and velocities (sizes: stream 0)
     walls = scene.box.boundary == "walls"
@@ -49,10 +50,12 @@ def initial_state(scene, box, z_range=None):
     faces = block_faces(d.box[2], float(diameters.max()))
     ids = None
     if p.arrangement == "lattice":
-        x = lattice_positions(diameters, d.box, walls, rng)
-        radius = 0.5 * diameters
+        x, ids, ranges = lattice_positions(diameters, d.box, walls, p.seed, z_range)
+        radius = 0.5 * diameters[ids]
+        stream = 4                   # velocities per z plane of sites
     elif len(faces) > 2:
         x, radius, ids = blocked_packing(diameters, d.box, walls, p.overlap_tolerance, p.seed, z_range)
+        ranges, stream = block_ranges(diameters, faces), 2    # per generation block
     else:
         x, radius = random_packing(diameters, d.box, walls, p.overlap_tolerance, rng)
     v = np.zeros_like(x)
@@ -60,12 +63,11 @@ def initial_state(scene, box, z_range=None):
         if ids is None:
             v = rng.normal(0.0, p.velocity_fluctuation, x.shape)
             v -= v.mean(axis=0)
-        else:                        # per block, from its own stream: the same for any z_range
-            ranges = block_ranges(diameters, faces)
+        else:                        # per block or plane, from its own stream: the same for any z_range
             block = np.searchsorted(ranges, ids, side="right") - 1
             for b in np.unique(block):
-                drawn = np.random.default_rng([p.seed, 2, b]).normal(0.0, p.velocity_fluctuation,
-                                                                    (ranges[b + 1] - ranges[b], 3))
+                drawn = np.random.default_rng([p.seed, stream, b]).normal(0.0, p.velocity_fluctuation,
+                                                                         (ranges[b + 1] - ranges[b], 3))
                 drawn -= drawn.mean(axis=0)
                 mine = block == b
                 v[mine] = drawn[ids[mine] - ranges[b]]

@@ -131,3 +131,39 @@ def test_healing_moves_only_the_layer_at_the_face_and_keeps_it_there(sizes):
     overlap = (radius[pairs[:, 0]] + radius[pairs[:, 1]] - np.linalg.norm(gap, axis=1)) / (
         2.0 * np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]]))
     assert overlap.max() < TOLERANCE
+
+
+@pytest.mark.parametrize("walls", [False, True])
+def test_a_lattice_is_built_per_slab_the_same_for_any_slabs(walls):
+    """Lattice start states per slab (initial_state with the slab's z range): the same
+    particles, ids, sizes and velocities for 1, 2, 3 and 5 slabs, each slab holding only
+    its own, every site used at most once, and each z plane of sites holding its equal
+    share of the particles (the sites left empty are drawn per plane)."""
+    from conftest import scene_from
+    from pdem.box import Box
+    from pdem.simulation import initial_state
+    boundary = "walls" if walls else "lees_edwards"
+    scene = scene_from({"particles": {"count": 500, "density": 1.0, "seed": 5,
+                                      "arrangement": "lattice", "velocity_fluctuation": 0.2,
+                                      "size_distribution": "uniform", "min_diameter": 0.8, "max_diameter": 1.0},
+                        "box": {"boundary": boundary, "size_in_diameters": [10, 10, 12]},
+                        "shear": {"rate": 1.0} if not walls else {"wall_velocity": 1.0},
+                        "contact": {"stiffness": 1e4}})
+    box = Box(scene.derived.box, boundary, scene.derived.shear_rate, scene.derived.wall_velocity)
+    whole = initial_state(scene, box)
+    assert np.array_equal(np.sort(whole.ids), np.arange(500))
+    assert len(np.unique(np.round(whole.x, 9), axis=0)) == 500            # one particle per site
+    z_planes, per_plane = np.unique(np.round(whole.x[:, 2], 9), return_counts=True)
+    assert per_plane.max() - per_plane.min() <= 1 and len(z_planes) > 5
+    a = np.argsort(whole.ids)
+    for ranks in (2, 3, 5):
+        bounds = np.linspace(0.0, scene.derived.box[2], ranks + 1)
+        parts = [initial_state(scene, box, (bounds[k], bounds[k + 1])) for k in range(ranks)]
+        for k, part in enumerate(parts):
+            assert np.all((part.x[:, 2] >= bounds[k]) & (part.x[:, 2] < bounds[k + 1]))
+        ids = np.concatenate([p.ids for p in parts])
+        b = np.argsort(ids)
+        assert np.array_equal(whole.ids[a], ids[b])
+        for field in ("x", "v", "radius"):
+            got = np.concatenate([getattr(p, field) for p in parts])
+            assert np.array_equal(getattr(whole, field)[a], got[b]), field
