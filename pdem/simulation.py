@@ -264,9 +264,14 @@ class Simulation:
         the rows without a ghost partner are computed while it travels, then the rest."""
         self.force[:] = 0.0
         self.torque[:] = 0.0
-        if not ghosts_travelling:
+        split = ghosts_travelling and self.state.n_owned < len(self.state.radius)
+        if not split:
             for model in self.contact_models:
                 model.forces(self, with_stress)
+            if ghosts_travelling:    # no ghosts arrive here, but what this rank sent must complete
+                t0 = _time.perf_counter()
+                self.domain.finish_ghost_update(self.state)
+                self.ghost_wait = _time.perf_counter() - t0
             return
         for model in self.contact_models:
             model.forces(self, with_stress, ROWS_WITHOUT_GHOSTS)
@@ -309,7 +314,7 @@ class Simulation:
             st = self.state
         t3 = _time.perf_counter()
         self.ghost_wait = 0.0
-        self.compute_forces(with_stress, ghosts_travelling=not rebuilt and st.n_owned < len(st.radius))
+        self.compute_forces(with_stress, ghosts_travelling=not rebuilt)
         t4 = _time.perf_counter()
         kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned, self.dt)
         t5 = _time.perf_counter()

@@ -124,6 +124,42 @@ def case_balance_time(boundary):
     return f"slab shares {comm.allgather(round(share, 3))} for compute times 3 : 1"
 
 
+def case_one_rank_without_ghosts(boundary):
+    """All particles in the lower half of the box (z < 0.4 Lz): the upper rank owns
+    none and the lower one receives no ghosts, while the lower one still sends its
+    face particles up (so its non-blocking sends must be completed on a path that has
+    no ghosts to wait for). The run matches one rank's to round-off."""
+    from decomposition import SerialDomain
+    from pdem.simulation import initial_state
+    tables = scene(boundary, n_diameters=(8, 8, 16))
+    sim_scene = load_scene(text=tomli_w.dumps(tables.raw))
+    domain = make_domain(sim_scene)
+    comm = domain.comm
+    from pdem.box import Box
+    d = sim_scene.derived
+    full = initial_state(sim_scene, Box(d.box, boundary, d.shear_rate, d.wall_velocity))
+    lower = full.x[:, 2] < 0.4 * d.box[2]
+    from pdem.particles import ParticleState
+    part = ParticleState.from_fields(full.fields(lower))
+    serial = Simulation(sim_scene, SerialDomain(), state=ParticleState.from_fields(full.fields(lower)))
+    sim = Simulation(sim_scene, domain, state=part)
+    sim.step()
+    serial.step()
+    owned = comm.allgather(sim.state.n_owned)
+    ghosts = comm.allgather(len(sim.state.radius) - sim.state.n_owned)
+    for _ in range(60):
+        sim.step()
+        serial.step()
+    ids, x, _, _, _ = sim.wrapped_owned()
+    all_ids, all_x = np.concatenate(comm.allgather(ids)), np.concatenate(comm.allgather(x))
+    s_ids, s_x, _, _, _ = serial.wrapped_owned()
+    a, b = np.argsort(all_ids), np.argsort(s_ids)
+    assert np.array_equal(all_ids[a], s_ids[b])
+    assert np.abs(all_x[a] - s_x[b]).max() < 1e-9, np.abs(all_x[a] - s_x[b]).max()
+    assert 0 in owned and 0 in ghosts, (owned, ghosts)        # the case the test is for
+    return f"owned {owned}, ghosts {ghosts}: matches one rank"
+
+
 if __name__ == "__main__":
     case, boundary = sys.argv[1], sys.argv[2]
     comm, size, rank = world()

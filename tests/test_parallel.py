@@ -136,13 +136,16 @@ snapshot_interval = 30
     assert_same_run(one, two)
 
 
-@pytest.mark.parametrize("case", ["ids_conserved", "ghost_partners", "balance", "balance_time"])
+@pytest.mark.parametrize("case", ["ids_conserved", "ghost_partners", "balance", "balance_time",
+                                  "one_rank_without_ghosts"])
 @pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
 def test_inside_an_mpi_job(case, boundary):
     result = subprocess.run([MPIEXEC, "-n", "2", sys.executable, WORKER, case, boundary],
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.startswith("ok"), result.stdout
+    # a request never completed (a non-blocking ghost send nobody waited for) shows here
+    assert "pending" not in result.stderr, result.stderr[-3000:]
 
 
 def test_per_rank_snapshot_files_join_into_the_gathered_layout(tmp_path):
