@@ -90,12 +90,14 @@ def cube_cell(ux, uy, uz):
 
 @kernel
 def cap_masks(points):
-    """(masks (cells, LEVELS + 1, words) uint64, counts (cells, LEVELS + 1), nearest point
-    of each cell's centre)."""
+    """(masks (cells, LEVELS + 1, words + 1) uint64, counts (cells, LEVELS + 1), nearest
+    point of each cell's centre). The last word of a mask repeats its count, so a test
+    reads one 64-byte line (at N_p <= 448) instead of the mask and the count apart: the
+    table is 16 MB and each neighbour's lookup is a miss."""
     n = points.shape[0]
     words = (n + 63) // 64
     cells = 6 * CUBE * CUBE
-    masks = np.zeros((cells, LEVELS + 1, words), dtype=np.uint64)
+    masks = np.zeros((cells, LEVELS + 1, words + 1), dtype=np.uint64)
     counts = np.zeros((cells, LEVELS + 1), dtype=np.int64)
     nearest = np.zeros(cells, dtype=np.int64)
     cosines = np.empty(LEVELS + 1)
@@ -125,6 +127,9 @@ def cap_masks(points):
                         if dot > cosines[level]:
                             masks[cell, level, p >> 6] |= np.uint64(1) << np.uint64(p & 63)
                             counts[cell, level] += 1
+    for cell in range(cells):
+        for level in range(LEVELS + 1):
+            masks[cell, level, words] = np.uint64(counts[cell, level])
     return masks, counts, nearest
 
 
@@ -137,13 +142,14 @@ def _popcount(v):
 
 
 @inline
-def masked_share(masks, counts, nearest, free_bits, ux, uy, uz, cos_star):
+def masked_share(masks, nearest, free_bits, ux, uy, uz, cos_star):
     """visible_share by the cap masks: (share of the cap's points still free, points
     newly taken); the free bits of the points inside are cleared."""
     half = _rough_acos(cos_star)
     level = min(LEVELS, int(half / (0.5 * math.pi / LEVELS) + 0.5))
     cell = cube_cell(ux, uy, uz)
-    inside = counts[cell, level]
+    words = free_bits.shape[0]
+    inside = int(masks[cell, level, words])       # the count, on the mask's own cache line
     if inside == 0:                  # narrower than the point spacing: its nearest point decides
         p = nearest[cell]
         bit = np.uint64(1) << np.uint64(p & 63)
@@ -152,7 +158,7 @@ def masked_share(masks, counts, nearest, free_bits, ux, uy, uz, cos_star):
             return 1.0, 1
         return 0.0, 0
     free = 0
-    for w in range(free_bits.shape[0]):
+    for w in range(words):
         hit = masks[cell, level, w] & free_bits[w]
         if hit:
             free += _popcount(hit)
@@ -347,7 +353,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     cutoff of a centre is one more neighbour, its surface gap y - r, its cap the
     hemisphere facing it (unshadowed F = 1/2, exact for a sphere and a plane). masks,
     counts, nearest: the cap masks of point_layout (empty: each cap is tested point by
-    point, visible_share). Adds weight[i] F_ij to out_ij[p] for i = rows[p] and
+    point, visible_share; the masks carry their counts, so `counts` is not read here). Adds weight[i] F_ij to out_ij[p] for i = rows[p] and
     weight[j] F_ji to out_ji[p] (the two may be one array: a pair's symmetric factor).
     Returns the view factors to the two planes (n_owned, 2)."""
     use_masks = masks.shape[0] > 0
@@ -406,7 +412,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
             gap_w = wall_gap_lo if w == 0 else wall_gap_hi
             if pending and (o >= m or gap_w <= gaps[order[o]]):
                 if use_masks:
-                    visible, marked = masked_share(masks, counts, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
+                    visible, marked = masked_share(masks, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
                 else:
                     visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, 0.0,
                                                     2.0 * w - 1.0, 0.0, 0.0)
@@ -436,7 +442,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
             uy = (x[j, 1] + shift[c, 1] - x[i, 1]) * inv
             uz = (x[j, 2] + shift[c, 2] - x[i, 2]) * inv
             if use_masks:
-                visible, marked = masked_share(masks, counts, nearest, free_bits, ux, uy, uz, 1.0 - 2.0 * f)
+                visible, marked = masked_share(masks, nearest, free_bits, ux, uy, uz, 1.0 - 2.0 * f)
             else:
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, ux, uy, uz,
                                                 1.0 - 2.0 * f)
