@@ -72,6 +72,7 @@ def point_rings(points):
 # well inside the point spacing (10 deg at N_p = 400). Unshadowed caps are unaffected
 # (all their points are free, so the share is 1 whatever the mask holds).
 CUBE, LEVELS, MASK_POINTS = 31, 48, 640
+MASK_AHEAD = 4     # neighbours ahead whose mask read starts early (each read misses in the table)
 
 
 @kernel
@@ -142,12 +143,21 @@ def _popcount(v):
 
 
 @inline
+def mask_level(cos_star):
+    """The half-angle step of a cap of cos(half-angle) cos_star in the mask table."""
+    return min(LEVELS, int(_rough_acos(cos_star) / (0.5 * math.pi / LEVELS) + 0.5))
+
+
+@inline
 def masked_share(masks, nearest, free_bits, ux, uy, uz, cos_star):
     """visible_share by the cap masks: (share of the cap's points still free, points
     newly taken); the free bits of the points inside are cleared."""
-    half = _rough_acos(cos_star)
-    level = min(LEVELS, int(half / (0.5 * math.pi / LEVELS) + 0.5))
-    cell = cube_cell(ux, uy, uz)
+    return masked_share_at(masks, nearest, free_bits, cube_cell(ux, uy, uz), mask_level(cos_star))
+
+
+@inline
+def masked_share_at(masks, nearest, free_bits, cell, level):
+    """masked_share of the cap in table cell `cell` at half-angle step `level`."""
     words = free_bits.shape[0]
     inside = int(masks[cell, level, words])       # the count, on the mask's own cache line
     if inside == 0:                  # narrower than the point spacing: its nearest point decides
@@ -374,6 +384,10 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     near_pair = np.empty(longest, dtype=np.int64)     # the pair, negative (-1 - p) where i is its partner
     order = np.empty(longest, dtype=np.int64)
     bucket_fill = np.empty(longest + 1, dtype=np.int64)
+    pair_f = np.empty(longest)                         # in gap order: the pair factor, -1 beyond the cutoff
+    key_cell = np.zeros(longest, dtype=np.int64)
+    key_level = np.zeros(longest, dtype=np.int64)
+    sink = np.uint64(0)                                # the reads ahead, kept from being optimised away
     for i in range(n_owned):
         m = 0
         for p in range(start[i], start[i + 1]):
@@ -405,6 +419,25 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
         untaken = points.shape[0]
         left = 1.0                                # of i's emission, what no nearer neighbour took
         order_by_gap(gaps, m, order, bucket_fill)
+        if use_masks:
+            # every neighbour's pair factor and mask entry before the walk, so the walk can
+            # start the read of the mask a few neighbours ahead (each is a miss in the table)
+            for q in range(m):
+                e = order[q]
+                dist = dists[e]
+                pair_f[q] = -1.0
+                if dist > cutoff or dist == 0.0:
+                    continue
+                j, c = near_j[e], near_code[e]
+                if exact:
+                    f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
+                else:
+                    f = cap_fraction(dist, radius[i], radius[j])[0]
+                pair_f[q] = f
+                inv = 1.0 / dist
+                key_cell[q] = cube_cell((x[j, 0] + shift[c, 0] - x[i, 0]) * inv, (x[j, 1] + shift[c, 1] - x[i, 1]) * inv,
+                                        (x[j, 2] + shift[c, 2] - x[i, 2]) * inv)
+                key_level[q] = mask_level(1.0 - 2.0 * f)
         o = 0                                     # the next particle in gap order
         while untaken > 0 and left > 0.0:         # all points marked: the rest is hidden
             w = 0 if pending_lo and (not pending_hi or wall_gap_lo <= wall_gap_hi) else 1
@@ -430,20 +463,26 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
             e = order[o]
             dist = dists[e]
             o += 1
-            if dist > cutoff or dist == 0.0:
-                continue
-            j, c = near_j[e], near_code[e]
-            if exact:
-                f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
-            else:
-                f = cap_fraction(dist, radius[i], radius[j])[0]
-            inv = 1.0 / dist
-            ux = (x[j, 0] + shift[c, 0] - x[i, 0]) * inv
-            uy = (x[j, 1] + shift[c, 1] - x[i, 1]) * inv
-            uz = (x[j, 2] + shift[c, 2] - x[i, 2]) * inv
             if use_masks:
-                visible, marked = masked_share(masks, nearest, free_bits, ux, uy, uz, 1.0 - 2.0 * f)
+                f = pair_f[o - 1]
+                if f < 0.0:
+                    continue
+                ahead = o - 1 + MASK_AHEAD
+                if ahead < m and pair_f[ahead] >= 0.0:
+                    sink ^= masks[key_cell[ahead], key_level[ahead], 0]
+                visible, marked = masked_share_at(masks, nearest, free_bits, key_cell[o - 1], key_level[o - 1])
             else:
+                if dist > cutoff or dist == 0.0:
+                    continue
+                j, c = near_j[e], near_code[e]
+                if exact:
+                    f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
+                else:
+                    f = cap_fraction(dist, radius[i], radius[j])[0]
+                inv = 1.0 / dist
+                ux = (x[j, 0] + shift[c, 0] - x[i, 0]) * inv
+                uy = (x[j, 1] + shift[c, 1] - x[i, 1]) * inv
+                uz = (x[j, 2] + shift[c, 2] - x[i, 2]) * inv
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, ux, uy, uz,
                                                 1.0 - 2.0 * f)
             untaken -= marked
@@ -453,6 +492,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 out_ij[near_pair[e]] += weight[i] * f
             else:
                 out_ji[-1 - near_pair[e]] += weight[i] * f
+    if sink == np.uint64(0x9E3779B97F4A7C15) and n_owned:    # never in practice; adds nothing if it is
+        F_wall[0, 0] += 0.0
     return F_wall
 
 
