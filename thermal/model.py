@@ -32,6 +32,10 @@ class ThermalModel(Model):
         self.radiation = None        # the stiff heat source (radiation.model.RadiationModel), if enabled
         self.walls = scene.box.boundary == "walls"
         self.height = scene.derived.box[1]
+        # sizes drawn from a continuous distribution (or alpha following the bed) share no
+        # shell factors: those runs skip looking for classes (a sort per layout)
+        self.may_share = (th.nusselt != "gunn" and (scene.particles.arrangement == "file"
+                          or scene.particles.size_distribution in ("monodisperse", "discrete")))
         self.T = np.full((n_owned, self.shells), th.initial)
         self.T_surface = np.full(n_owned, th.initial)     # owned, then ghosts after exchanges
         self.transfer = np.zeros(n_owned)
@@ -153,6 +157,8 @@ class ThermalModel(Model):
         keys = np.stack([st.radius[:n], rho_c[:n], alpha[:n]], axis=1)
         if n and np.all(keys == keys[0]):
             classes, factor_class = keys[:1], np.zeros(n, dtype=np.int32)
+        elif not self.may_share:
+            classes, factor_class = keys, np.empty(0, dtype=np.int32)
         else:
             classes, factor_class = np.unique(keys, axis=0, return_inverse=True)
             factor_class = factor_class.reshape(-1).astype(np.int32)
