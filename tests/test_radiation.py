@@ -252,7 +252,6 @@ def test_metre_sized_hot_particles_with_thin_shells_stay_bounded():
                           "top_temperature": 1000.0, "bottom_temperature": 300.0, "fixed_region_thickness": 1.5},
               "radiation": {"model": "view_factor"}}
     sim = simulation(tables)
-    n = sim.state.n_owned
     for _ in range(5):
         sim.thermal.step(sim)
         assert np.all(sim.thermal.T <= 1000.0 + 1e-9) and np.all(sim.thermal.T >= 300.0 - 1e-9)
