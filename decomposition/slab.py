@@ -249,21 +249,17 @@ class SlabDomain:
     def update_ghosts(self, state, deep=False):
         """Positions, velocities and spins of the ghosts within the contact halo, once
         per step; with deep=True of all ghosts (before a radiation update)."""
-        for dest, source, index, shift, send, first, recv, near, received_near in self._send:
-            if not deep:
-                index, send, recv = index[:near], send[:near], recv[:received_near]
-            pack_ghosts(state.x, state.v, state.omega, index, self.axis, shift, send)
-            self.comm.Sendrecv(send, dest=dest, recvbuf=recv, source=source)
-            self.bytes_sent += send.nbytes
-            unpack_ghosts(recv, first, state.x, state.v, state.omega)
+        self.begin_ghost_update(state, deep)
+        self.finish_ghost_update(state)
 
-    def begin_ghost_update(self, state):
-        """update_ghosts in two halves: post the contact ghosts' messages (both
-        directions, non-blocking) so that the forces of the pairs without a ghost are
-        computed while they travel; finish_ghost_update waits and unpacks."""
+    def begin_ghost_update(self, state, deep=False):
+        """update_ghosts in two halves: post the messages (both directions, non-blocking)
+        so that the forces of the rows without a ghost partner are computed while they
+        travel; finish_ghost_update waits and unpacks."""
         self._pending, self._arriving = [], []
         for tag, (dest, source, index, shift, send, first, recv, near, received_near) in enumerate(self._send):
-            index, send, recv = index[:near], send[:near], recv[:received_near]
+            if not deep:
+                index, send, recv = index[:near], send[:near], recv[:received_near]
             pack_ghosts(state.x, state.v, state.omega, index, self.axis, shift, send)
             # a tag per direction: on two ranks both directions join the same pair of ranks
             self._pending.append(self.comm.Irecv(recv, source=source, tag=_GHOST_TAG + tag))

@@ -385,6 +385,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     order = np.empty(longest, dtype=np.int64)
     bucket_fill = np.empty(longest + 1, dtype=np.int64)
     pair_f = np.empty(longest)                         # in gap order: the pair factor, -1 beyond the cutoff
+    direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
     key_cell = np.zeros(longest, dtype=np.int64)
     key_level = np.zeros(longest, dtype=np.int64)
     sink = np.uint64(0)                                # the reads ahead, kept from being optimised away
@@ -419,24 +420,25 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
         untaken = points.shape[0]
         left = 1.0                                # of i's emission, what no nearer neighbour took
         order_by_gap(gaps, m, order, bucket_fill)
-        if use_masks:
-            # every neighbour's pair factor and mask entry before the walk, so the walk can
-            # start the read of the mask a few neighbours ahead (each is a miss in the table)
-            for q in range(m):
-                e = order[q]
-                dist = dists[e]
-                pair_f[q] = -1.0
-                if dist > cutoff or dist == 0.0:
-                    continue
-                j, c = near_j[e], near_code[e]
-                if exact:
-                    f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
-                else:
-                    f = cap_fraction(dist, radius[i], radius[j])[0]
-                pair_f[q] = f
-                inv = 1.0 / dist
-                key_cell[q] = cube_cell((x[j, 0] + shift[c, 0] - x[i, 0]) * inv, (x[j, 1] + shift[c, 1] - x[i, 1]) * inv,
-                                        (x[j, 2] + shift[c, 2] - x[i, 2]) * inv)
+        # every neighbour's pair factor, direction and mask entry before the walk, so the
+        # walk can start the read of the mask a few neighbours ahead (each is a miss in the table)
+        for q in range(m):
+            e = order[q]
+            dist = dists[e]
+            pair_f[q] = -1.0
+            if dist > cutoff or dist == 0.0:
+                continue
+            j, c = near_j[e], near_code[e]
+            if exact:
+                f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
+            else:
+                f = cap_fraction(dist, radius[i], radius[j])[0]
+            pair_f[q] = f
+            inv = 1.0 / dist
+            for k in range(3):
+                direction[q, k] = (x[j, k] + shift[c, k] - x[i, k]) * inv
+            if use_masks:
+                key_cell[q] = cube_cell(direction[q, 0], direction[q, 1], direction[q, 2])
                 key_level[q] = mask_level(1.0 - 2.0 * f)
         o = 0                                     # the next particle in gap order
         while untaken > 0 and left > 0.0:         # all points marked: the rest is hidden
@@ -460,31 +462,20 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 continue
             if o >= m:
                 break
-            e = order[o]
-            dist = dists[e]
+            q = o
+            e = order[q]
             o += 1
+            f = pair_f[q]
+            if f < 0.0:                           # beyond the cutoff
+                continue
             if use_masks:
-                f = pair_f[o - 1]
-                if f < 0.0:
-                    continue
-                ahead = o - 1 + MASK_AHEAD
+                ahead = q + MASK_AHEAD
                 if ahead < m and pair_f[ahead] >= 0.0:
                     sink ^= masks[key_cell[ahead], key_level[ahead], 0]
-                visible, marked = masked_share_at(masks, nearest, free_bits, key_cell[o - 1], key_level[o - 1])
+                visible, marked = masked_share_at(masks, nearest, free_bits, key_cell[q], key_level[q])
             else:
-                if dist > cutoff or dist == 0.0:
-                    continue
-                j, c = near_j[e], near_code[e]
-                if exact:
-                    f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
-                else:
-                    f = cap_fraction(dist, radius[i], radius[j])[0]
-                inv = 1.0 / dist
-                ux = (x[j, 0] + shift[c, 0] - x[i, 0]) * inv
-                uy = (x[j, 1] + shift[c, 1] - x[i, 1]) * inv
-                uz = (x[j, 2] + shift[c, 2] - x[i, 2]) * inv
-                visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, ux, uy, uz,
-                                                1.0 - 2.0 * f)
+                visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[q, 0],
+                                                direction[q, 1], direction[q, 2], 1.0 - 2.0 * f)
             untaken -= marked
             f = min(f * visible, left)
             left -= f

@@ -130,10 +130,7 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
                     lane[p] = scratch[k, p] * f2 + f3 * lane[p]
                     T[first + p, k] = lane[p]
             for i in range(first, first + count):
-                area = 4.0 * math.pi * radius[i] ** 2
-                T_surface[i] = (g * T[i, last] + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
-                transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
-                total += transfer[i]
+                total += _surface_node(i, g, T[i, last], radius, alpha, T_f, q_ext, T_surface, transfer)
                 if want_response:
                     response[i] = surface_factors[c, 2]
         else:
@@ -151,13 +148,20 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
                 for k in range(last - 1, -1, -1):
                     t = line[k] * factors[ci, k, 2] + factors[ci, k, 3] * t
                     T[i, k] = t
-                area = 4.0 * math.pi * radius[i] ** 2
-                T_surface[i] = (g * T[i, last] + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
-                transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
-                total += transfer[i]
+                total += _surface_node(i, g, T[i, last], radius, alpha, T_f, q_ext, T_surface, transfer)
                 if want_response:
                     response[i] = surface_factors[ci, 2]
     return total
+
+
+@inline
+def _surface_node(i, g, T_last, radius, alpha, T_f, q_ext, T_surface, transfer):
+    """Particle i's surface temperature from its last shell, the fluid and the heat
+    arriving (the node has no capacity), and its heat to the fluid, returned too."""
+    area = 4.0 * math.pi * radius[i] ** 2
+    T_surface[i] = (g * T_last + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
+    transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
+    return transfer[i]
 
 
 @kernel
