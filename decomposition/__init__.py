@@ -26,6 +26,31 @@ def world():
     return comm, comm.Get_size(), comm.Get_rank()
 
 
+def on_root(read, comm=None, shared=None):
+    """read() on the root of `comm` only (on this process without one), its result
+    broadcast to every rank (through `shared(result)`: what the others need of it), and
+    an error it raises raised on every rank alike: a file is read once, and every rank
+    stops with the same message or goes on with the same values."""
+    if comm is None or comm.Get_size() == 1:
+        return read()
+    if comm.Get_rank() == 0:
+        try:
+            result = read()
+        except Exception as err:
+            from pdem.errors import InputFileError
+            # these pickle as themselves; anything else is a bug, reported where it happened
+            sent = err if isinstance(err, (InputFileError, ArithmeticError, ValueError)) else \
+                RuntimeError(f"rank 0 failed reading: {type(err).__name__}: {err}")
+            comm.bcast((False, sent), root=0)
+            raise
+        comm.bcast((True, shared(result) if shared is not None else result), root=0)
+        return result
+    ok, value = comm.bcast(None, root=0)
+    if not ok:
+        raise value
+    return value
+
+
 def abort_job(code):
     """End every rank of the job now (a failure seen by one rank only)."""
     comm, size, _ = world()

@@ -37,6 +37,13 @@ class SerialDomain:
     def owned_part(self, state):
         return state
 
+    def scatter_owned(self, state):
+        return state
+
+    def repeated_ids(self, ids):
+        values, counts = np.unique(np.asarray(ids, dtype=np.int64), return_counts=True)
+        return values[counts > 1]
+
     def sum(self, value):
         """Sum over ranks of a scalar or array (identity on one rank)."""
         return np.asarray(value, dtype=np.float64).copy() if np.ndim(value) else value

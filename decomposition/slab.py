@@ -99,6 +99,27 @@ class SlabDomain:
         """This rank's share of a full state that every rank built identically."""
         return ParticleState.from_fields(state.fields(self.owns(state.x)))
 
+    def scatter_owned(self, state):
+        """Each rank's rows of a start-state file the root parsed whole (a FileState,
+        positions wrapped into the box; None elsewhere): read once, sent in pieces."""
+        pieces = None
+        if self.is_root:
+            if state is None:
+                raise RuntimeError("the root of the run's ranks holds no parsed start-state file; "
+                                   "load the scene on the same ranks as the run")
+            owner = self.owner(state.x[:, self.axis])
+            pieces = [state.rows(owner == r) for r in range(self.size)]
+        return self.comm.scatter(pieces, root=0)
+
+    def repeated_ids(self, ids):
+        """The ids (sorted) held by more than one particle over all ranks, on every rank:
+        each id is counted on rank id mod size (memory O(N/K))."""
+        ids = np.asarray(ids, dtype=np.int64)
+        home = ids % self.size
+        mine = np.concatenate(self.comm.alltoall([ids[home == r] for r in range(self.size)]))
+        values, counts = np.unique(mine, return_counts=True)
+        return np.sort(np.concatenate(self.comm.allgather(values[counts > 1])))
+
     # ----- declared state (checkpoints)
     def declare(self):
         return Declared(scalars={"axis": self.axis, "bounds": self.bounds.copy()},

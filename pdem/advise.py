@@ -152,7 +152,7 @@ def _advise_radiation(scene, tol, table, thermal, warnings):
     if thermal["model"] == "none" or th is None:
         return out | none | {"reason": "no thermal model: radiation needs particle temperatures"}
     t_low, t_high = _temperature_scale(th)
-    file_temperatures = scene.initial_state is not None and scene.initial_state.temperature is not None
+    file_temperatures = scene.initial_state is not None and scene.initial_state.has_temperature
     if th.top is None and not file_temperatures:
         return out | none | {"reason": "no temperature difference is imposed across the bed (no top and bottom "
                                         "temperatures, one start temperature): the particles stay alike, so "

@@ -18,11 +18,15 @@ def _default_scene_text():
 
 
 def _load(args, extra=()):
+    """The scene, loaded by every rank of the job together (its particle file scanned by
+    the root alone)."""
+    from decomposition import world
     from .scene import load_scene
     overrides = list(args.set or []) + list(extra)
+    comm = world()[0]
     if getattr(args, "scene", None):
-        return load_scene(args.scene, overrides)
-    return load_scene(text=_default_scene_text(), overrides=overrides)
+        return load_scene(args.scene, overrides, comm=comm)
+    return load_scene(text=_default_scene_text(), overrides=overrides, comm=comm)
 
 
 def _check_output_path(scene):
@@ -165,7 +169,9 @@ def run_scene(scene, checkpoint=None, comm=None, quiet=False):
 
 
 def cmd_validate(args):
+    from .derive import check_start_file
     scene = _load(args)
+    check_start_file(scene)        # what a run checks on its slabs at the start, on the whole file
     d = scene.derived
     print(f"{args.scene}: ok ({d.n_particles} particles, {scene.box.boundary}, dt = {d.dt:.4g} s)")
     return 0

@@ -9,7 +9,7 @@ from . import contact_law
 from .errors import InputFileError, SceneError
 from .ids import ID_LIMIT
 from .packing import draw_diameters
-from .particles import check_placement, read_state_file
+from .particles import StartFile
 
 # particles.overlap_tolerance when not given: generated packings are made to it; saved
 # states of dense sheared flow (pdem results, LAMMPS data) carry real contact overlaps
@@ -54,7 +54,8 @@ def _size_moments(p):
     return float(fs @ ds), float(fs @ ds ** 3), float(ds.min()), float(ds.max())
 
 
-def derive(scene):
+def derive(scene, comm=None):
+    """comm: the ranks deriving together (their root scans a particle file: decomposition.on_root)."""
     p, b, s, c, it = scene.particles, scene.box, scene.shear, scene.contact, scene.integration
     d = SimpleNamespace()
 
@@ -79,18 +80,13 @@ def derive(scene):
         if p.size_distribution != "monodisperse":
             raise SceneError("particles.size_distribution", p.size_distribution, "comes from particles.file; remove it")
         path = p.file if os.path.isabs(p.file) else os.path.join(scene.source_dir, p.file)
-        try:
-            state = read_state_file(path)
-        except InputFileError as err:
-            raise SceneError("particles.file", p.file, str(err)) from None
-        scene.initial_state = state
-        diam = 2 * state.radius
-        with np.errstate(over="ignore"):    # absurd radii: refused below by the box, not by a warning
-            d.mean_diameter, mean_d3 = float(diam.mean()), float(np.mean(diam ** 3))
-        d.min_diameter, d.max_diameter = float(diam.min()), float(diam.max())
-        if p.density is None and state.density is None:
+        start = _from_file(p, lambda: StartFile.scan(path), comm, StartFile.summary)
+        scene.initial_state = start
+        d.mean_diameter, mean_d3 = start.mean_diameter, start.mean_d3
+        d.min_diameter, d.max_diameter = start.min_diameter, start.max_diameter
+        if p.density is None and start.density is None:
             raise SceneError("particles.density", None, "required: the particle file gives no density")
-        d.density = p.density if p.density is not None else float(np.mean(state.density))
+        d.density = p.density if p.density is not None else start.density
     else:
         if p.file is not None:
             raise SceneError("particles.file", p.file, "only used with arrangement = 'file'")
@@ -113,7 +109,7 @@ def derive(scene):
     # --- count and volume fraction
     mean_volume = math.pi / 6.0 * mean_d3
     if p.arrangement == "file":
-        d.n_particles = len(scene.initial_state.radius)
+        d.n_particles = scene.initial_state.n
         d.volume_fraction = d.n_particles * mean_volume / volume
     else:
         if (p.count is None) == (p.volume_fraction is None):
@@ -209,8 +205,10 @@ def derive(scene):
     if walls and d.box[1] < 2.0 * d.max_diameter:
         raise SceneError("box.size", d.box, f"the wall gap must hold at least two diameters ({2 * d.max_diameter:.4g} m)")
     if p.arrangement == "file":
-        problem = check_placement(scene.initial_state, d.box, walls, p.overlap_tolerance,
-                                  lees_edwards=b.boundary == "lees_edwards")
+        # each particle here; pairs (and ids repeated across chunks) where the slabs are
+        # read, at the start: Simulation.check_start_file, or check_start_file below
+        start = scene.initial_state
+        problem = _from_file(p, lambda: start.placement_problem(d.box, walls, p.overlap_tolerance), comm)
         if problem:
             raise SceneError("particles.file", p.file, problem)
     from thermal.setup import derive_thermal
@@ -243,6 +241,37 @@ def derive(scene):
         d.models.append("radiation")
     scene.derived = d
     return d
+
+
+def _from_file(p, read, comm, shared=None):
+    """read() of the particle file on the root of comm, shared with every rank; a file
+    that cannot be used is refused naming particles.file."""
+    from decomposition import on_root
+    try:
+        return on_root(read, comm, shared)
+    except InputFileError as err:
+        raise SceneError("particles.file", p.file, str(err)) from None
+
+
+def check_start_file(scene):
+    """Refuse (SceneError naming particles.file) a start-state file whose pairs overlap
+    beyond the tolerance or whose ids repeat: the checks a run makes on its slabs at the
+    start, here on the whole file on this process (`pdem validate`)."""
+    from .particles import check_placement, read_state_file
+    p, d = scene.particles, scene.derived
+    if p.arrangement != "file":
+        return
+    start = scene.initial_state
+    state = start.whole
+    if state is None:
+        try:
+            state = read_state_file(start.path)     # repeated ids: refused here
+        except InputFileError as err:
+            raise SceneError("particles.file", p.file, str(err)) from None
+    problem = check_placement(state, d.box, scene.box.boundary == "walls", p.overlap_tolerance,
+                              lees_edwards=scene.box.boundary == "lees_edwards")
+    if problem:
+        raise SceneError("particles.file", p.file, problem)
 
 
 def info_dict(scene):

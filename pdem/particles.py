@@ -73,14 +73,164 @@ class FileState:
         self.x, self.v, self.radius = x, v, radius
         self.omega, self.ids, self.density, self.box = omega, ids, density, box
         self.temperature = temperature      # per particle [K], for the thermal models
+        self.first_row = 0                  # of a chunk of the file: its rows' number when it has no ids
 
-    def temperatures_of(self, ids):
-        """Start temperature of the particles with these ids (None if the file has none)."""
-        if self.temperature is None:
-            return None
-        file_ids = self.ids if self.ids is not None else np.arange(len(self.radius))
-        order = np.argsort(file_ids)
-        return self.temperature[order[np.searchsorted(file_ids[order], ids)]]
+    @classmethod
+    def join(cls, parts):
+        """One state of the rows of `parts` (chunks of one file, in order)."""
+        def joined(name):
+            values = [getattr(p, name) for p in parts]
+            return None if values[0] is None else np.concatenate(values)
+        return cls(joined("x"), joined("v"), joined("radius"), joined("omega"), joined("ids"),
+                   joined("density"), parts[0].box, joined("temperature"))
+
+    def rows(self, keep):
+        """The particles where `keep` (a mask or indices) holds, ids made explicit."""
+        def part(value):
+            return None if value is None else value[keep]
+        return FileState(part(self.x), part(self.v), part(self.radius), part(self.omega), _ids(self)[keep],
+                         part(self.density), self.box, part(self.temperature))
+
+
+# rows per read of an HDF5 start-state file: memory O(chunk) however many particles it holds
+CHUNK_ROWS = 1 << 18
+
+
+class StartFile:
+    """A start-state file as a run sees it. derive needs its summary (count, sizes,
+    density, box, whether it has temperatures) and the per-particle checks; the start
+    needs each rank's slab of it. An HDF5 file (columns or a pdem results file) is read
+    in hyperslabs of CHUNK_ROWS rows wherever it is needed, so no rank holds more than a
+    chunk and its slab; a text file (CSV, LAMMPS data) is parsed whole, once, by the
+    rank that scans it (`whole`), which hands each rank its slab (domain.scatter_owned)."""
+
+    def __init__(self, path):
+        self.path = path
+        self.hdf5 = os.path.splitext(path)[1].lower() in (".h5", ".hdf5")
+        self.whole = None
+        self.n = 0
+        self.box = self.density = None      # where the format has them (LAMMPS data)
+        self.has_temperature = False
+
+    @classmethod
+    def scan(cls, path):
+        """Summary of the file and every per-particle value check (InputFileError, one
+        line, naming the ids); ids unique within the file are checked whole for a text
+        file and per chunk for HDF5 (wholly at the start: domain.repeated_ids)."""
+        start = cls(path)
+        if not start.hdf5:
+            start.whole = read_state_file(path)
+        count, d_sum, d3_sum, d_min, d_max = 0, 0.0, 0.0, np.inf, 0.0
+        for chunk in start.chunks():
+            diameter = 2.0 * chunk.radius
+            count += len(diameter)
+            with np.errstate(over="ignore"):    # absurd radii: refused later by the box, not by a warning
+                d_sum += float(diameter.sum())
+                d3_sum += float(np.sum(diameter ** 3))
+            d_min, d_max = min(d_min, float(diameter.min())), max(d_max, float(diameter.max()))
+            start.has_temperature = chunk.temperature is not None
+            start.box = chunk.box
+            if chunk.density is not None:
+                start.density = float(np.mean(chunk.density))    # LAMMPS data: one chunk, the whole file
+        if count == 0:
+            raise InputFileError("holds no particles")
+        if count >= ID_LIMIT:
+            raise InputFileError(f"holds {count} particles; at most {ID_LIMIT - 1} are supported")
+        start.n = count
+        start.mean_diameter, start.mean_d3 = d_sum / count, d3_sum / count
+        start.min_diameter, start.max_diameter = d_min, d_max
+        return start
+
+    def summary(self):
+        """This summary without the parsed text (what the other ranks are sent)."""
+        copy = StartFile.__new__(StartFile)
+        copy.__dict__.update(self.__dict__, whole=None)
+        return copy
+
+    def chunks(self):
+        """The file as FileStates of at most CHUNK_ROWS rows (a parsed text file: one),
+        each value-checked."""
+        if self.whole is not None:
+            yield self.whole
+            return
+        if not self.hdf5:
+            raise InputFileError("a text start-state file is parsed by one rank only")   # a bug, not bad input
+        import h5py
+        try:
+            with h5py.File(self.path, "r") as f:
+                n, rows = _hdf5_rows(f)
+                for first in range(0, n, CHUNK_ROWS):
+                    chunk = rows(first, min(n, first + CHUNK_ROWS))
+                    _check_values(chunk)
+                    yield chunk
+        except InputFileError:
+            raise
+        except (ValueError, KeyError, IndexError, OSError, TypeError) as err:
+            raise InputFileError(f"cannot read it ({' '.join(str(err).split())})") from None
+
+    def placement_problem(self, box, walls, tolerance):
+        """None, or why some particle cannot start in this box (centres outside the
+        walls, or far outside a periodic box): check_placement's per-particle checks,
+        chunk by chunk. Pairs are checked at the start, on each rank's slab."""
+        box = np.asarray(box, dtype=np.float64)
+        bad = {"far": [], "walls": []}
+        counts = {"far": 0, "walls": 0}
+        for chunk in self.chunks():
+            for kind, mask in _misplaced(chunk, box, walls, tolerance).items():
+                ids = _ids(chunk)[mask]
+                counts[kind] += len(ids)
+                bad[kind].extend(ids[:5 - len(bad[kind])].tolist())      # the first five named
+        return _misplaced_message(bad, counts, box, tolerance)
+
+    def slab(self, box, owns):
+        """The rows of the particles this rank owns (`owns` of the wrapped positions),
+        positions wrapped into the box, read chunk by chunk."""
+        from .box import wrap_all
+        parts = []
+        for chunk in self.chunks():
+            x, v = chunk.x.copy(), chunk.v.copy()
+            wrap_all(x, v, box.lengths, box.periodic_y, 0.0, 0.0)
+            chunk.x, chunk.v = x, v
+            parts.append(chunk.rows(owns(x)))
+        return FileState.join(parts)
+
+
+def _ids(state):
+    """A file's ids, or its row numbers where it has none (chunks: counted from their first row)."""
+    if state.ids is not None:
+        return state.ids
+    return np.arange(state.first_row, state.first_row + len(state.radius), dtype=np.int64)
+
+
+def _hdf5_rows(f):
+    """(number of particles, rows(first, stop) -> FileState) of an open HDF5 start-state
+    file: a pdem results file (its last snapshot) or columns x,y,z,vx,vy,vz,radius
+    (optional id, wx,wy,wz, T). Every dataset read must hold one row per particle."""
+    if "snapshots" in f:
+        last = f["snapshots"][max(f["snapshots"], key=int)]
+        names = ["x", "v", "radius", "omega", "id"] + (["T_vol"] if "T_vol" in last else [])
+        source = last
+    else:
+        missing = [c for c in _COLUMNS if c not in f]
+        if missing:
+            raise InputFileError(f"missing columns {missing}; needed: x,y,z,vx,vy,vz,radius (optional id, T)")
+        names = [c for c in _COLUMNS + ("wx", "wy", "wz", "id", "T") if c in f]
+        source = f
+    n = len(source["radius"]) if hasattr(source["radius"], "shape") and source["radius"].shape else 0
+    for name in names:
+        if not hasattr(source[name], "shape") or source[name].shape[:1] != (n,):
+            raise InputFileError(f"{name} must hold one row per particle like radius ({n}), "
+                                 f"got shape {getattr(source[name], 'shape', 'a group')}")
+
+    def rows(first, stop):
+        if source is f:
+            state = _columns_to_state(lambda c: f[c][first:stop], lambda c: c in f)
+        else:
+            state = FileState(*(source[name][first:stop] for name in ("x", "v", "radius", "omega", "id")),
+                              temperature=source["T_vol"][first:stop] if "T_vol" in source else None)
+        state.first_row = first
+        return state
+    return n, rows
 
 
 def read_state_file(path):
@@ -108,7 +258,7 @@ def read_state_file(path):
     return state
 
 
-def _listing(values, limit=5):
+def listing(values, limit=5):
     """'3, 7, 12 (14 in all)': at most `limit` of them, plus the count."""
     values = list(values)
     shown = ", ".join(str(v) for v in values[:limit])
@@ -134,7 +284,7 @@ def _integer_ids(column):
         raise InputFileError(f"ids must be integers, not {raw.dtype}")
     if bad.any():
         raise InputFileError(f"ids must be whole numbers in [0, {ID_LIMIT - 1}] (pdem's id range): "
-                             f"{_listing(_number(v) for v in raw[bad])}; renumber the particles, "
+                             f"{listing(_number(v) for v in raw[bad])}; renumber the particles, "
                              "or drop the id column (rows are then numbered from 0)")
     return raw.astype(np.int64)
 
@@ -164,82 +314,129 @@ def _check_values(state):
         state.ids = _integer_ids(state.ids)
         unique, counts = np.unique(state.ids, return_counts=True)
         if len(unique) != n:
-            raise InputFileError(f"particle ids must be unique; repeated: {_listing(unique[counts > 1])}")
-    ids = state.ids if state.ids is not None else np.arange(n)
+            raise InputFileError(f"particle ids must be unique; repeated: {listing(unique[counts > 1])}")
+    ids = _ids(state)
     for name, what in (("x", "position x,y,z"), ("v", "velocity vx,vy,vz"), ("omega", "spin wx,wy,wz")):
         value = getattr(state, name)
         if value is not None:
             bad = ~np.all(np.isfinite(value), axis=1)
             if bad.any():
-                raise InputFileError(f"every {what} must be finite; not so for ids {_listing(ids[bad])}")
+                raise InputFileError(f"every {what} must be finite; not so for ids {listing(ids[bad])}")
     bad = ~(np.isfinite(radius) & (radius > 0))
     if bad.any():
-        raise InputFileError(f"every radius must be positive and finite; not so for ids {_listing(ids[bad])}")
+        raise InputFileError(f"every radius must be positive and finite; not so for ids {listing(ids[bad])}")
     if state.density is not None:
         bad = ~(np.isfinite(state.density) & (state.density > 0))
         if bad.any():
-            raise InputFileError(f"every density must be positive and finite; not so for ids {_listing(ids[bad])}")
+            raise InputFileError(f"every density must be positive and finite; not so for ids {listing(ids[bad])}")
     if state.temperature is not None:
         bad = ~(np.isfinite(state.temperature) & (state.temperature > 0))
         if bad.any():
-            raise InputFileError(f"every temperature T must be positive and finite [K]; not so for ids {_listing(ids[bad])}")
+            raise InputFileError(f"every temperature T must be positive and finite [K]; not so for ids {listing(ids[bad])}")
     if state.box is not None:
         if np.shape(state.box) != (3,) or not np.all(np.isfinite(state.box) & (np.asarray(state.box) > 0)):
             raise InputFileError(f"the box must have three positive finite edges, got {list(np.ravel(state.box))}")
 
 
-def check_placement(state, box, walls, tolerance, lees_edwards=False):
-    """None, or why the particles of a start state cannot start in this box: centres
-    outside the walls (or overlapping one by more than `tolerance` of the diameter),
-    more than a box length outside a periodic box, or pairs overlapping by more than
-    `tolerance` of the smaller diameter (coincident ones included). Pairs are found
-    with scipy's cKDTree, periodic along the periodic axes (for walls not along y)."""
-    from scipy.spatial import cKDTree
-    box = np.asarray(box, dtype=np.float64)
+def _misplaced(state, box, walls, tolerance):
+    """{"far": mask, "walls": mask} of the particles that cannot start in this box:
+    more than a box length outside a periodic box (a results file is wrapped only at
+    rebuilds; farther out is another origin or junk, and the wrap x - L floor(x/L) loses
+    the position), centres outside the walls or deeper in one than `tolerance` d."""
     x, radius = np.asarray(state.x, dtype=np.float64), np.asarray(state.radius, dtype=np.float64)
-    n = len(radius)
-    ids = state.ids if state.ids is not None else np.arange(n)
     periodic = np.array([True, not walls, True])
-    # a results file is wrapped only at rebuilds; farther out is an other origin or junk
-    # (and the wrap x - L floor(x/L) loses the position far out)
-    far = np.any(periodic & ((x < -box) | (x >= 2 * box)), axis=1)
-    if far.any():
-        return (f"particles with ids {_listing(ids[far])} lie more than one box length outside the periodic box "
-                f"{[float(v) for v in box]} m (pdem boxes start at the origin); shift the positions or fix box.size")
+    out = {"far": np.any(periodic & ((x < -box) | (x >= 2 * box)), axis=1)}
     if walls:
         y, gap, height = x[:, 1], tolerance * 2 * radius, box[1]
-        out = (y < 0) | (y > height) | (y - radius < -gap) | (y + radius > height + gap)
-        if out.any():
-            return (f"particles with ids {_listing(ids[out])} lie outside the walls at y = 0 and y = H = {height:.6g} m "
-                    f"or overlap one by more than particles.overlap_tolerance = {tolerance:g} of their diameter; "
-                    "move them between the walls, enlarge box.size, or raise particles.overlap_tolerance")
-    wrapped = x.copy()
-    for axis in np.flatnonzero(periodic):
-        wrapped[:, axis] = np.mod(wrapped[:, axis], box[axis])
-        wrapped[wrapped[:, axis] >= box[axis], axis] = 0.0     # -tiny mod L rounds to L
-    tree = cKDTree(wrapped, boxsize=np.where(periodic, box, 0.0))
+        out["walls"] = ~out["far"] & ((y < 0) | (y > height) | (y - radius < -gap) | (y + radius > height + gap))
+    return out
+
+
+def _misplaced_message(bad, counts, box, tolerance):
+    """The line for the first kind of misplaced particle found (bad: up to five ids each)."""
+    def listing(kind):
+        shown = ", ".join(str(v) for v in bad[kind])
+        return shown + (f" ... ({counts[kind]} in all)" if counts[kind] > len(bad[kind]) else "")
+    if counts["far"]:
+        return (f"particles with ids {listing('far')} lie more than one box length outside the periodic box "
+                f"{[float(v) for v in box]} m (pdem boxes start at the origin); shift the positions or fix box.size")
+    if counts["walls"]:
+        return (f"particles with ids {listing('walls')} lie outside the walls at y = 0 and y = H = {box[1]:.6g} m "
+                f"or overlap one by more than particles.overlap_tolerance = {tolerance:g} of their diameter; "
+                "move them between the walls, enlarge box.size, or raise particles.overlap_tolerance")
+    return None
+
+
+SHOWN_PAIRS = 5      # the deepest overlaps a refusal names
+
+
+def overlapping_pairs(x, radius, ids, counted, lengths, periodic, tolerance):
+    """The pairs overlapping by more than `tolerance` of the smaller diameter that this
+    set counts: those whose particle of the smaller id is `counted` (a rank counts the
+    pairs of its owned particles, ghosts only as partners, so a pair across slab faces
+    is counted once). Positions within [0, L) along the `periodic` axes (nearest image
+    there; edges >= 2 d_max). Returns (number, the SHOWN_PAIRS deepest as (overlap, id_a,
+    id_b, coincident), how many of them meet across the y faces), found with cKDTree."""
+    from scipy.spatial import cKDTree
+    if len(radius) < 2:
+        return 0, [], 0
+    lengths = np.asarray(lengths, dtype=np.float64)
+    periodic = np.asarray(periodic, dtype=bool)
+    inside = np.where(periodic, np.minimum(x, np.nextafter(lengths, 0.0)), x)     # -tiny mod L rounds to L
+    tree = cKDTree(inside, boxsize=np.where(periodic, lengths, 0.0))
     pairs = tree.query_pairs(2.0 * radius.max(), output_type="ndarray")
     if len(pairs) == 0:
-        return None
+        return 0, [], 0
     i, j = pairs[:, 0], pairs[:, 1]
-    delta = wrapped[i] - wrapped[j]
-    delta -= periodic * np.rint(delta / box) * box          # nearest image (edges >= 2 d_max)
+    first = np.where(ids[i] < ids[j], i, j)
+    delta = inside[i] - inside[j]
+    delta -= periodic * np.rint(delta / lengths) * lengths           # nearest image
     overlap = (radius[i] + radius[j] - np.sqrt(np.sum(delta ** 2, axis=1))) / (2 * np.minimum(radius[i], radius[j]))
-    bad = np.flatnonzero(overlap > tolerance)
-    if len(bad) == 0:
+    bad = np.flatnonzero((overlap > tolerance) & counted[first])
+    across_y = int(np.sum(np.abs(inside[i[bad], 1] - inside[j[bad], 1]) > 0.5 * lengths[1]))
+    deepest = bad[np.argsort(-overlap[bad], kind="stable")][:SHOWN_PAIRS]
+    shown = [(float(overlap[k]), *sorted((int(ids[i[k]]), int(ids[j[k]]))), bool(not np.any(delta[k])))
+             for k in deepest]
+    return len(bad), shown, across_y
+
+
+def overlap_message(found, tolerance, lees_edwards):
+    """None, or the line naming the pairs overlapping beyond the tolerance; `found`: the
+    overlapping_pairs of every rank."""
+    count = sum(f[0] for f in found)
+    if count == 0:
         return None
-    bad = bad[np.argsort(-overlap[bad], kind="stable")]
-    def pair(k):
-        a, b = sorted((int(ids[i[k]]), int(ids[j[k]])))
-        same = np.array_equal(wrapped[i[k]], wrapped[j[k]]) or not np.any(delta[k])
-        return f"{a} and {b} ({'coincident' if same else f'{overlap[k]:.3g}'})"
+    shown = sorted((s for f in found for s in f[1]), key=lambda s: (-s[0], s[1], s[2]))[:SHOWN_PAIRS]
     hint = ""
-    if lees_edwards and np.mean(np.abs(wrapped[i[bad], 1] - wrapped[j[bad], 1]) > 0.5 * box[1]) > 0.5:
+    if lees_edwards and sum(f[2] for f in found) > 0.5 * count:
         hint = (" (most of them meet across the y faces: a Lees-Edwards state saved at a strain is read "
                 "with a zero image offset, so its images no longer match)")
-    return (f"{len(bad)} pair(s) of particles overlap by more than particles.overlap_tolerance = {tolerance:g} "
-            f"of the smaller diameter{hint}; ids (overlap / d): {_listing([pair(k) for k in bad])}; "
+    pairs = ", ".join(f"{a} and {b} ({'coincident' if same else f'{overlap:.3g}'})" for overlap, a, b, same in shown)
+    more = f" ... ({count} in all)" if count > len(shown) else ""
+    return (f"{count} pair(s) of particles overlap by more than particles.overlap_tolerance = {tolerance:g} "
+            f"of the smaller diameter{hint}; ids (overlap / d): {pairs}{more}; "
             "move them apart (or remove duplicates), or raise particles.overlap_tolerance")
+
+
+def check_placement(state, box, walls, tolerance, lees_edwards=False):
+    """None, or why the particles of a whole start state cannot start in this box:
+    misplaced particles (_misplaced), or pairs overlapping by more than `tolerance` of the
+    smaller diameter (coincident ones included), periodic along the periodic axes."""
+    box = np.asarray(box, dtype=np.float64)
+    masks = _misplaced(state, box, walls, tolerance)
+    ids = _ids(state)
+    problem = _misplaced_message({k: ids[m][:5].tolist() for k, m in masks.items()},
+                                 {k: int(m.sum()) for k, m in masks.items()} | ({} if walls else {"walls": 0}),
+                                 box, tolerance)
+    if problem:
+        return problem
+    periodic = np.array([True, not walls, True])
+    x = np.asarray(state.x, dtype=np.float64).copy()
+    for axis in np.flatnonzero(periodic):
+        x[:, axis] = np.mod(x[:, axis], box[axis])
+    radius = np.asarray(state.radius, dtype=np.float64)
+    found = overlapping_pairs(x, radius, ids, np.ones(len(radius), dtype=bool), box, periodic, tolerance)
+    return overlap_message([found], tolerance, lees_edwards)
 
 
 _COLUMNS = ("x", "y", "z", "vx", "vy", "vz", "radius")
@@ -285,13 +482,9 @@ def _read_csv(path):
 
 def _read_hdf5(path):
     import h5py
-    with h5py.File(path, "r") as f:
-        if "snapshots" in f:      # a pdem results file: start from its last snapshot
-            last = f["snapshots"][max(f["snapshots"], key=int)]
-            return FileState(last["x"][()], last["v"][()], last["radius"][()],
-                             last["omega"][()], last["id"][()],
-                             temperature=last["T_vol"][()] if "T_vol" in last else None)
-        return _columns_to_state(lambda c: f[c][()], lambda c: c in f)
+    with h5py.File(path, "r") as f:     # a pdem results file starts from its last snapshot
+        n, rows = _hdf5_rows(f)
+        return rows(0, n)
 
 
 def _read_lammps_data(path):

@@ -235,9 +235,11 @@ class Scene:
         return tomli_w.dumps(self.raw)
 
 
-def load_scene(path=None, overrides=(), text=None, source_dir=None):
+def load_scene(path=None, overrides=(), text=None, source_dir=None, comm=None):
     """Read, override, validate and derive. Raises SceneError with one-line messages.
-    source_dir: where relative paths of a scene given as text lead (default: here)."""
+    source_dir: where relative paths of a scene given as text lead (default: here).
+    comm: the ranks that load this scene together (collective): its particle file is
+    then scanned by their root alone (pdem.particles.StartFile)."""
     if text is None:
         try:
             with open(path, "rb") as fh:
@@ -273,7 +275,7 @@ def load_scene(path=None, overrides=(), text=None, source_dir=None):
         # scene error naming the extreme keys, not a traceback (numpy warnings raise
         # here too, so none is printed beside the one line)
         with np.errstate(over="raise", divide="raise", invalid="raise", under="ignore"):
-            derive(scene)
+            derive(scene, comm)
     except (OverflowError, ZeroDivisionError, FloatingPointError, ValueError) as err:
         extreme = _extreme_values(raw)
         if isinstance(err, ValueError) and "math domain" not in str(err) and not extreme:

@@ -16,14 +16,14 @@ from .box import Box, wrap_all
 from . import faults
 from .contacts import ROWS_WITH_GHOSTS, ROWS_WITHOUT_GHOSTS, ContactHistory, Walls
 from .diagnostics import sample
-from .errors import RunError
+from .errors import RunError, SceneError
 from .health import CHECKPOINT, MEASURE, STOP, Health
 from .integrator import kick, kick_drift
 from .models import Declared, Model, Timers
 from .neighbours import NeighbourList
 from .packing import block_faces, block_ranges, blocked_packing, lattice_positions, random_packing
 from .output import add_virtual_snapshot
-from .particles import ParticleState
+from .particles import ParticleState, listing, overlap_message, overlapping_pairs
 from radiation.model import RadiationModel
 from thermal.model import ThermalModel
 
@@ -41,10 +41,7 @@ def initial_state(scene, box, z_range=None):
     rng = np.random.default_rng([p.seed, 1])    # positions and velocities (sizes: stream 0)
     walls = scene.box.boundary == "walls"
     if p.arrangement == "file":
-        f = scene.initial_state
-        density = p.density if p.density is not None else (f.density if f.density is not None else d.density)
-        state = ParticleState(f.x.copy(), f.v.copy(), f.radius.copy(), density, f.omega, f.ids)
-        wrap_all(state.x, state.v, box.lengths, box.periodic_y, 0.0, 0.0)
+        state = file_particles(scene, scene.initial_state.slab(box, lambda x: np.ones(len(x), dtype=bool)))
         return state if z_range is None else _within(state, z_range)
     diameters = scene.diameters
     faces = block_faces(d.box[2], float(diameters.max()))
@@ -75,6 +72,23 @@ def initial_state(scene, box, z_range=None):
         v[:, 0] += box.streaming_velocity(x[:, 1])
     state = ParticleState(x, v, radius, d.density, ids=ids)
     return state if z_range is None or ids is not None else _within(state, z_range)
+
+
+def file_particles(scene, piece):
+    """The particles of a piece of the start-state file (pdem.particles.FileState)."""
+    p, d = scene.particles, scene.derived
+    density = p.density if p.density is not None else (piece.density if piece.density is not None else d.density)
+    return ParticleState(piece.x, piece.v, piece.radius, density, piece.omega, piece.ids)
+
+
+def file_slab(scene, box, domain):
+    """This rank's rows of the start-state file: an HDF5 file read chunk by chunk by every
+    rank (hyperslabs, keeping its own rows), a text file parsed once and scattered."""
+    start = scene.initial_state
+    if start.hdf5:
+        return start.slab(box, domain.owns)
+    whole = start.slab(box, lambda x: np.ones(len(x), dtype=bool)) if start.whole is not None else None
+    return domain.scatter_owned(whole)
 
 
 def _within(state, z_range):
@@ -110,7 +124,13 @@ class Simulation:
         self.offset_at_build = self.build_offset = self.time_since_build = 0.0
         # the flow that neighbours follow: exact for Lees-Edwards, nominal between walls
         self.stream_rate = d.shear_rate if scene.box.boundary != "periodic" else 0.0
-        if checkpoint is None:
+        self.checking_start = False     # a file's start state: pairs and ids checked at the first rebuild
+        start_temperature = None
+        if checkpoint is None and state is None and scene.particles.arrangement == "file":
+            piece = file_slab(scene, self.box, domain)
+            self.state, start_temperature = file_particles(scene, piece), piece.temperature
+            self.n_global, self.checking_start = d.n_particles, True
+        elif checkpoint is None:
             # a rank builds only its slab of a generated start state (see initial_state)
             full = state if state is not None else initial_state(scene, self.box, domain.start_range())
             self.n_global = len(full) if state is not None else d.n_particles
@@ -131,11 +151,10 @@ class Simulation:
         if checkpoint is None:
             if self.thermal is not None:
                 self.thermal.start_profile(self.state.x[:self.state.n_owned, 1])
-            if self.thermal is not None and scene.particles.arrangement == "file" and state is None:
-                start = scene.initial_state.temperatures_of(self.state.ids[:self.state.n_owned])
-                if start is not None:          # a T column: each particle's start temperature
-                    self.thermal.T[:] = start[:, None]
-                    self.thermal.T_surface[:self.state.n_owned] = start
+            if self.thermal is not None and start_temperature is not None:
+                # a T column: each particle's start temperature (rows as the state's)
+                self.thermal.T[:] = start_temperature[:, None]
+                self.thermal.T_surface[:self.state.n_owned] = start_temperature
             self.rebuild()
             self.rebuild()          # the second one compiles the history transfer too
             self.compute_forces(with_stress=True)
@@ -213,6 +232,8 @@ class Simulation:
         domain.exchange_ghosts(st)
         self.timers["communicate"] += _time.perf_counter() - t0
         self.state = st
+        if self.checking_start:
+            self.check_start_file()
         n = st.n_owned
         self.force, self.torque = fields[("motion", "force")], fields[("motion", "torque")]   # until the next force pass
         self.disp = np.zeros_like(self.force)
@@ -228,6 +249,25 @@ class Simulation:
         self.time_since_build = 0.0
         self.offset_at_build = self.box.strain_offset
         self.build_offset = self.box.offset
+
+    def check_start_file(self):
+        """A start state from a file, once its slabs and ghosts are in place and before
+        any model sees it: ids repeated anywhere in the file, pairs overlapping beyond the
+        tolerance (each counted by the rank owning its smaller id). The same SceneError,
+        naming particles.file, on every rank."""
+        self.checking_start = False
+        p, st, domain = self.scene.particles, self.state, self.domain
+        repeated = domain.repeated_ids(st.ids[:st.n_owned])
+        if len(repeated):
+            raise SceneError("particles.file", p.file, f"particle ids must be unique; repeated: {listing(repeated)}")
+        counted = np.arange(len(st.radius)) < st.n_owned
+        found = overlapping_pairs(st.x, st.radius, st.ids, counted, self.box.lengths, domain.frame.periodic,
+                                  p.overlap_tolerance)
+        everyone = domain.gather_objects(found)
+        problem = domain.broadcast(overlap_message(everyone, p.overlap_tolerance, self.scene.box.boundary == "lees_edwards")
+                                   if domain.is_root else None)
+        if problem:
+            raise SceneError("particles.file", p.file, problem)
 
     COMPUTE_PHASES = ("force", "integrate", "neighbour", "thermal", "radiation")
 

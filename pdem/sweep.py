@@ -107,6 +107,7 @@ def load_sweep(path, out_dir=None):
     """Parse the sweep file and every point's scene (writing under out_dir/points/, by
     default default_out(path)); any invalid point is refused now, naming the point and the key."""
     from .api import _override_text
+    from .derive import check_start_file
     from .scene import load_scene
     try:
         with open(path, "rb") as fh:
@@ -169,6 +170,7 @@ def load_sweep(path, out_dir=None):
         point = Point(index, values, overrides, name=name)
         try:
             point.scene = load_scene(scene_path, overrides + [f"output.file={json.dumps(out)}"])
+            check_start_file(point.scene)       # a particle file's pairs and ids too, before anything runs
         except SceneError as err:
             raise SceneError(f"point {index} ({point.label}): {err.key}", err.value, err.allowed) from None
         sweep.points.append(point)

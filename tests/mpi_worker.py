@@ -160,6 +160,60 @@ def case_one_rank_without_ghosts(boundary):
     return f"owned {owned}, ghosts {ghosts}: matches one rank"
 
 
+def case_start_file_per_slab(boundary):
+    """A particle file on two ranks: an HDF5 file is read by each rank in chunks of
+    CHUNK_ROWS rows, keeping only its slab; a CSV file is parsed by the root alone (the
+    other rank never holds it) and scattered. Every particle starts on exactly one rank,
+    as the file has it."""
+    import tempfile
+    import pdem.particles as particles
+    from conftest import write_state_file
+    from pdem.box import Box
+    from pdem.simulation import initial_state
+    comm = world()[0]
+    packed = scene(boundary)
+    d = packed.derived
+    box = Box(d.box, boundary, d.shear_rate, d.wall_velocity)
+    state = initial_state(packed, box)
+    folder = comm.bcast(tempfile.mkdtemp() if comm.Get_rank() == 0 else None)
+    particles.CHUNK_ROWS = 100
+    largest = [0]
+    rows_of = particles._hdf5_rows
+
+    def spied(f):                  # every read of the file, by its size
+        n, rows = rows_of(f)
+
+        def read(first, stop):
+            largest[0] = max(largest[0], stop - first)
+            return rows(first, stop)
+        return n, read
+    particles._hdf5_rows = spied
+    order = np.random.default_rng(2).permutation(len(state.radius))
+    held = {}
+    for fmt in ("h5", "csv"):
+        path = os.path.join(folder, f"start.{fmt}")
+        if comm.Get_rank() == 0:
+            write_state_file(path, state, d.box, order=order)
+        comm.Barrier()
+        tables = dict(packed.raw)
+        tables["particles"] = {"arrangement": "file", "file": path, "density": 1.0}
+        tables["box"] = {"boundary": boundary, "size": list(d.box)}
+        file_scene = load_scene(text=tomli_w.dumps(tables), comm=comm)
+        held[fmt] = file_scene.initial_state.whole is not None
+        sim = Simulation(file_scene, make_domain(file_scene))
+        n = sim.state.n_owned
+        ids = np.concatenate(comm.allgather(sim.state.ids[:n]))
+        assert np.array_equal(np.sort(ids), np.arange(len(state.radius))), fmt
+        mine = sim.state.ids[:n]
+        assert np.array_equal(sim.state.radius[:n], state.radius[mine]), fmt
+        assert 0.3 < n / len(state.radius) < 0.7, n           # a slab, not the whole
+    assert 0 < largest[0] <= 100, largest[0]
+    everyone = comm.allgather(held)
+    assert not any(h["h5"] for h in everyone), everyone                   # nobody holds the HDF5 file
+    assert everyone[0]["csv"] and not any(h["csv"] for h in everyone[1:]), everyone   # the root parsed the CSV
+    return f"{len(state.radius)} particles from HDF5 in reads of <= {largest[0]} rows, CSV parsed once"
+
+
 if __name__ == "__main__":
     case, boundary = sys.argv[1], sys.argv[2]
     comm, size, rank = world()

@@ -269,3 +269,31 @@ def test_a_tolerance_above_the_health_guard_is_refused(tmp_path):
     refused(tmp_path, scene, "particles.overlap_tolerance", "integration.max_overlap",
             sets=["particles.overlap_tolerance=0.3", "integration.max_overlap=0.2"])
     accepted(scene, "particles.overlap_tolerance=0.3", "integration.max_overlap=0.4")
+
+
+def test_an_hdf5_file_is_checked_chunk_by_chunk(tmp_path, monkeypatch):
+    """An HDF5 file is read in chunks (here 3 rows): a bad value in the last chunk is
+    named by its id, an id repeated in two chunks is refused by the run and by
+    validate, and the count covers every chunk."""
+    import pdem.particles as particles
+    monkeypatch.setattr(particles, "CHUNK_ROWS", 3)
+    rows = lattice_rows()
+    def write(rows):
+        table = np.array(rows, dtype=float)
+        with h5py.File(tmp_path / "state.h5", "w") as f:
+            for k, name in enumerate(COLUMNS.split(",")):
+                f[name] = table[:, k].astype(np.int64) if name == "id" else table[:, k]
+        scene = tmp_path / "scene.toml"
+        scene.write_text(scene_text("state.h5"))
+        return scene
+    scene = write(rows)
+    code, stdout, stderr, _ = cli(["validate", str(scene)])
+    assert code == 0 and "8 particles" in stdout, stderr
+    bad = [row[:] for row in rows]
+    bad[7][7] = float("nan")                             # radius of id 7, in the third chunk
+    refused(tmp_path, write(bad), "particles.file", "radius", "ids 7")
+    repeated = [row[:] for row in rows]
+    repeated[6][0] = 1                                   # id 1 in the first and the third chunk
+    line = refused(tmp_path, write(repeated), "particles.file", "repeated: 1")
+    code, _, stderr, _ = cli(["validate", str(write(repeated))])
+    assert code == 2 and stderr.strip() == line

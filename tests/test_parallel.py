@@ -137,7 +137,7 @@ snapshot_interval = 30
 
 
 @pytest.mark.parametrize("case", ["ids_conserved", "ghost_partners", "balance", "balance_time",
-                                  "one_rank_without_ghosts"])
+                                  "one_rank_without_ghosts", "start_file_per_slab"])
 @pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
 def test_inside_an_mpi_job(case, boundary):
     result = subprocess.run([MPIEXEC, "-n", "2", sys.executable, WORKER, case, boundary],
@@ -230,3 +230,119 @@ def test_a_start_state_built_per_slab_is_the_one_rank_state(tmp_path):
         for field in ("id", "x", "v", "radius"):
             assert np.array_equal(a["snapshots/0"][field][()], b["snapshots/0"][field][()]), field
     assert_same_run(one, two)
+
+
+FILE_SCENE = """
+[particles]
+arrangement = "file"
+file = "{file}"
+density = 2500.0
+[box]
+boundary = "lees_edwards"
+size = {box}
+[shear]
+rate = 10.0
+gdot_star = 0.05
+[contact]
+restitution = 0.9
+friction = 0.1
+[integration]
+steps = 200
+[output]
+series_interval = 20
+snapshot_interval = 100
+[thermal]
+model = "radial"
+shells = 4
+peclet = 1.0
+biot = 1.0
+conductivity = 1.0
+top_temperature = 400.0
+bottom_temperature = 300.0
+fixed_region_thickness = 1.5e-3
+"""
+
+
+def test_a_start_file_read_per_slab_runs_as_on_one_rank(tmp_path):
+    """A start state (2,000 particles, rows shuffled, a T column) as CSV, HDF5 columns and
+    LAMMPS data: on two ranks an HDF5 file is read by both in chunks keeping their slab,
+    a text file parsed by the root and scattered (pdem.particles.StartFile); each starts
+    from exactly the file's state and runs as the one-rank run of the CSV file does."""
+    from conftest import write_state_file
+    from pdem.box import Box
+    from pdem.scene import load_scene
+    from pdem.simulation import initial_state
+    packed = load_scene(os.path.join(SCENES, "sheared_box.toml"), [s for s in SMALL if s != "--set"])
+    d = packed.derived
+    state = initial_state(packed, Box(d.box, "lees_edwards", d.shear_rate))
+    rng = np.random.default_rng(5)
+    temperature = 300.0 + 100.0 * state.x[:, 1] / d.box[1] + rng.uniform(0, 5, len(state.radius))
+    order = rng.permutation(len(state.radius))
+    runs = {}
+    for fmt, ranks in (("csv", 1), ("csv", 2), ("h5", 2), ("data", 2)):
+        start = write_state_file(tmp_path / f"start.{fmt}", state, d.box, temperature, order)
+        scene = tmp_path / f"{fmt}.toml"
+        scene.write_text(FILE_SCENE.format(file=os.path.basename(start), box=list(d.box)))
+        out = tmp_path / f"{fmt}_{ranks}.h5"
+        result = pdem_run(ranks, str(scene), out)
+        assert result.returncode == 0, result.stderr
+        runs[fmt, ranks] = out
+    with h5py.File(runs["csv", 1]) as f:
+        first = {k: f["snapshots/0"][k][()] for k in ("id", "x", "v", "omega", "radius", "T_vol")}
+    by_id = np.argsort(state.ids)
+    assert np.array_equal(first["x"], state.x[by_id]) and np.array_equal(first["v"], state.v[by_id])
+    assert np.allclose(first["T_vol"], temperature[by_id], rtol=1e-12)     # each particle's own T
+    for fmt in ("csv", "h5", "data"):
+        with h5py.File(runs[fmt, 2]) as f:
+            snap = f["snapshots/0"]
+            ids = snap["id"][()] - (1 if fmt == "data" else 0)      # LAMMPS ids count from 1
+            assert np.array_equal(ids, first["id"]), fmt
+            for field in ("x", "v", "omega", "radius") + (("T_vol",) if fmt != "data" else ()):
+                assert np.array_equal(snap[field][()], first[field]), (fmt, field)
+    assert_same_run(runs["csv", 1], runs["csv", 2])
+    assert_same_run(runs["csv", 1], runs["h5", 2])
+
+
+def test_overlaps_and_repeated_ids_across_slab_faces_are_refused_on_two_ranks(tmp_path):
+    """The pair check runs on each rank's slab with its ghosts: a pair across the face
+    between the two slabs is found and counted once, ids repeated in different slabs
+    are found; every rank stops with the same one line and nothing is written."""
+    from conftest import write_state_file
+    from pdem.particles import ParticleState
+    d = 1e-3
+    L = 8 * d
+    grid = (np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(-1, 3) * 3 + 1.5) * d
+    cases = {"pair": ([[3.5 * d, 3.5 * d, 3.6 * d], [3.5 * d, 3.5 * d, 4.5 * d]], [41, 42],
+                      ["1 pair(s)", "41 and 42 (0.1)"]),
+             "ids": ([[3.5 * d, 3.5 * d, 3.0 * d], [3.5 * d, 3.5 * d, 6.5 * d]], [41, 41],
+                     ["ids must be unique", "repeated: 41"])}
+    for name, (extra, extra_ids, words) in cases.items():
+        for fmt in ("csv", "h5"):
+            x = np.vstack([grid, extra])
+            n = len(x)
+            state = ParticleState(x, np.zeros((n, 3)), np.full(n, 0.5 * d), 2500.0,
+                                  ids=np.r_[np.arange(8), extra_ids])
+            start = write_state_file(tmp_path / f"{name}.{fmt}", state, [L] * 3)
+            scene = tmp_path / "scene.toml"
+            scene.write_text(f"""
+[particles]
+arrangement = "file"
+file = "{os.path.basename(start)}"
+density = 2500.0
+[box]
+boundary = "periodic"
+size = [{L!r}, {L!r}, {L!r}]
+[contact]
+stiffness = 1000.0
+[integration]
+steps = 2
+""")
+            out = tmp_path / "out" / "r.h5"
+            out.parent.mkdir(exist_ok=True)
+            result = pdem_run(2, str(scene), out)
+            lines = [line for line in result.stderr.splitlines() if line.strip()]
+            assert result.returncode == 2 and len(lines) == 1, result.stderr
+            assert lines[0].startswith("pdem: scene error: particles.file") and "Traceback" not in result.stderr
+            for word in words:
+                assert word in lines[0], (name, fmt, word, lines[0])
+            assert os.listdir(out.parent) == []
