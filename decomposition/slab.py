@@ -18,6 +18,7 @@ from pdem.neighbours import Frame
 from pdem.particles import ParticleState
 
 _GHOST_FIELDS = 9          # x, v, omega per ghost and step
+_SCATTER_TAG = 16          # the pieces of a start-state file the root parsed
 _GHOST_TAG = 17            # point-to-point tags of the non-blocking ghost update (one per direction)
 
 
@@ -102,14 +103,15 @@ class SlabDomain:
     def scatter_owned(self, state):
         """Each rank's rows of a start-state file the root parsed whole (a FileState,
         positions wrapped into the box; None elsewhere): read once, sent in pieces."""
-        pieces = None
-        if self.is_root:
-            if state is None:
-                raise RuntimeError("the root of the run's ranks holds no parsed start-state file; "
-                                   "load the scene on the same ranks as the run")
-            owner = self.owner(state.x[:, self.axis])
-            pieces = [state.rows(owner == r) for r in range(self.size)]
-        return self.comm.scatter(pieces, root=0)
+        if not self.is_root:
+            return self.comm.recv(source=0, tag=_SCATTER_TAG)
+        if state is None:
+            raise RuntimeError("the root of the run's ranks holds no parsed start-state file; "
+                               "load the scene on the same ranks as the run")
+        owner = self.owner(state.x[:, self.axis])
+        for r in range(1, self.size):        # one piece at a time: the root holds the file and one piece
+            self.comm.send(state.rows(owner == r), dest=r, tag=_SCATTER_TAG)
+        return state.rows(owner == 0)
 
     def repeated_ids(self, ids):
         """The ids (sorted) held by more than one particle over all ranks, on every rank:

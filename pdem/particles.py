@@ -1,5 +1,6 @@
 """Particle state (structure of arrays) and the readers of start-state files."""
 import csv
+import itertools
 import os
 
 import numpy as np
@@ -446,38 +447,65 @@ def _columns_to_state(get, has):
     missing = [c for c in _COLUMNS if not has(c)]
     if missing:
         raise InputFileError(f"missing columns {missing}; needed: x,y,z,vx,vy,vz,radius (optional id, T)")
-    x = np.column_stack([get("x"), get("y"), get("z")]).astype(np.float64)
-    v = np.column_stack([get("vx"), get("vy"), get("vz")]).astype(np.float64)
-    omega = None
-    if has("wx") and has("wy") and has("wz"):
-        omega = np.column_stack([get("wx"), get("wy"), get("wz")]).astype(np.float64)
-    ids = np.asarray(get("id")) if has("id") else None       # checked, then int64: _integer_ids
-    temperature = np.asarray(get("T"), dtype=np.float64) if has("T") else None
-    return FileState(x, v, np.asarray(get("radius"), dtype=np.float64), omega, ids, temperature=temperature)
+    # contiguous copies of the columns: a parsed block is not kept alive by a view of it
+    def vector(names):
+        return np.column_stack([get(c) for c in names]).astype(np.float64, copy=False)
+
+    def column(name, dtype=np.float64):
+        return np.ascontiguousarray(get(name), dtype=dtype)
+    x, v = vector("xyz"), vector(("vx", "vy", "vz"))
+    omega = vector(("wx", "wy", "wz")) if has("wx") and has("wy") and has("wz") else None
+    ids = column("id", None) if has("id") else None       # checked, then int64: _integer_ids
+    temperature = column("T") if has("T") else None
+    return FileState(x, v, column("radius"), omega, ids, temperature=temperature)
+
+
+CSV_BLOCK = 1 << 16       # lines converted at a time: a file is held as floats, not as strings
 
 
 def _read_csv(path):
     # utf-8-sig: a byte-order mark must not hide the first column name
     with open(path, newline="", encoding="utf-8-sig") as fh:
-        rows = list(csv.reader(line for line in fh if line.strip() and not line.startswith("#")))
-    if not rows:
-        raise InputFileError("is empty; it needs a header line x,y,z,vx,vy,vz,radius (optional id, T) and a line per particle")
-    header = [h.strip() for h in rows[0]]
-    repeated = sorted({h for h in header if header.count(h) > 1})
-    if repeated:
-        raise InputFileError(f"repeated columns {repeated} in the header line")
-    data = np.empty((len(rows) - 1, len(header)), dtype=np.float64)
-    for k, row in enumerate(rows[1:]):
-        # every row exactly as long as the header (a reshape would shift short rows silently)
-        if len(row) != len(header):
-            raise InputFileError(f"data line {k + 1} has {len(row)} values, the header line {len(header)} columns")
-        try:
-            data[k] = [float(v) for v in row]
-        except ValueError:
-            text = ",".join(row)
-            raise InputFileError(f"data line {k + 1} holds a value that is not a number: {text[:60]!r}") from None
+        reader = csv.reader(line for line in fh if line.strip() and not line.startswith("#"))
+        header = next(reader, None)
+        if header is None:
+            raise InputFileError("is empty; it needs a header line x,y,z,vx,vy,vz,radius (optional id, T) and a line per particle")
+        header = [h.strip() for h in header]
+        repeated = sorted({h for h in header if header.count(h) > 1})
+        if repeated:
+            raise InputFileError(f"repeated columns {repeated} in the header line")
+        blocks, line = [], 0
+        while True:
+            rows = list(itertools.islice(reader, CSV_BLOCK))
+            if not rows:
+                break
+            blocks.append(_csv_block(rows, len(header), line))
+            line += len(rows)
+    data = np.concatenate(blocks) if blocks else np.empty((0, len(header)))
     index = {name: k for k, name in enumerate(header)}
     return _columns_to_state(lambda c: data[:, index[c]], lambda c: c in index)
+
+
+def _csv_block(rows, width, first_line):
+    """Rows of text as floats (numpy converts them in C); a row of another length or a
+    value that is no number is named by its data line."""
+    try:
+        block = np.array(rows, dtype=np.float64)
+        if block.shape == (len(rows), width):
+            return block
+    except ValueError:
+        pass
+    block = np.empty((len(rows), width))
+    for k, row in enumerate(rows):
+        # every row exactly as long as the header (a reshape would shift short rows silently)
+        if len(row) != width:
+            raise InputFileError(f"data line {first_line + k + 1} has {len(row)} values, the header line {width} columns")
+        try:
+            block[k] = [float(v) for v in row]
+        except ValueError:
+            text = ",".join(row)
+            raise InputFileError(f"data line {first_line + k + 1} holds a value that is not a number: {text[:60]!r}") from None
+    return block
 
 
 def _read_hdf5(path):
