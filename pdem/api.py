@@ -128,7 +128,7 @@ class Simulation:
         fields = {"ids": ids.copy(), "x": x, "v": v, "radius": radius.copy()}
         if engine.thermal is not None:
             from thermal.model import volume_mean
-            fields["T"] = np.array(volume_mean(engine.thermal.T, engine.state.n_owned))
+            fields["T"] = np.array(volume_mean(engine.thermal.T_shells, engine.state.n_owned))
         for value in fields.values():
             value.flags.writeable = False
         return SimpleNamespace(**fields)

@@ -16,14 +16,19 @@ import numpy as np
 from pdem.jit import inline, kernel
 
 
+SURFACE_COLUMNS = 7     # per class: g, G_s, dT_s/dq_ext, g/(g+alpha), 1/(g+alpha), A, alpha
+
+
 @kernel
 def shell_factors(n_owned, shells, radius, rho_c, lam, alpha, dt):
     """The elimination of every particle's tridiagonal system (radial model), which
     changes only with the layout (and with alpha under Gunn's correlation), so a step
     is two short recurrences per particle. Per shell k: the capacity rate
     C_k = rho c V_k / dt, the forward multiplier w_k, 1/B'_k of the eliminated diagonal
-    and the back-substitution coupling R face_k+1 / B'_k; per particle g = 2 lambda/dr,
-    G_s = A g alpha / (g + alpha) and dT_s/dq_ext (the response). Returns (n, shells, 4), (n, 3)."""
+    and the back-substitution coupling R face_k+1 / B'_k; per particle (SURFACE_COLUMNS)
+    g = 2 lambda/dr, G_s = A g alpha / (g + alpha), dT_s/dq_ext (the response), and the
+    surface node's constants g/(g+alpha), 1/(g+alpha), A and alpha, so that a step
+    divides nothing. Returns (n, shells, 4), (n, SURFACE_COLUMNS)."""
     vol = np.empty(shells)
     face = np.empty(shells + 1)
     for k in range(shells):
@@ -32,7 +37,7 @@ def shell_factors(n_owned, shells, radius, rho_c, lam, alpha, dt):
         face[k] = 4.0 * math.pi * lam * k * k / shells     # conductance between shells k-1 and k, / R
     face[shells] = 0.0
     factors = np.empty((n_owned, shells, 4))
-    surface = np.empty((n_owned, 3))
+    surface = np.empty((n_owned, SURFACE_COLUMNS))
     for i in range(n_owned):
         R = radius[i]
         g = 2.0 * lam * shells / R
@@ -59,26 +64,32 @@ def shell_factors(n_owned, shells, radius, rho_c, lam, alpha, dt):
         surface[i, 1] = G_s
         # a unit q_ext enters only the last row, which no elimination step scales
         surface[i, 2] = (g * share / b_prev + 1.0 / area) / (g + alpha[i])
+        surface[i, 3] = share
+        surface[i, 4] = 1.0 / (g + alpha[i])
+        surface[i, 5] = area
+        surface[i, 6] = alpha[i]
     return factors, surface
 
 
-SHELL_BLOCK = 32       # particles per block of advance_shells (their shells fit the first cache level)
+SHELL_BLOCK = 256      # particles per block of advance_shells: a block's shells (20 kB) stay in the first cache level
 
 
 @kernel
 def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, surface_factors, factor_class,
                    T_surface, transfer, response):
-    """One implicit (backward Euler) step of every owned particle's shells (T: n x
-    shells, in place). alpha: transfer coefficient per particle; q_ext: heat arriving
-    at each surface [W]; factors, surface_factors: shell_factors of the particles'
-    classes, particle i's being factor_class[i] (empty: row i; radial model; unused by
-    the lumped one): particles of one size, density and alpha share them, so a
-    monodisperse bed reads one table instead of 400 bytes per particle and step. Fills T_surface and transfer
+    """One implicit (backward Euler) step of every owned particle's shells, in place.
+    T is shells-major (shells x n: one shell's temperatures of consecutive particles
+    are contiguous), so the recurrences over the shells run across particles in SIMD
+    lanes. alpha: transfer coefficient per particle (lumped model); q_ext: heat
+    arriving at each surface [W]; factors, surface_factors: shell_factors of the
+    particles' classes, particle i's being factor_class[i] (empty: row i; radial model):
+    particles of one size, density and alpha share them, so a monodisperse bed reads
+    one table instead of 400 bytes per particle and step. Fills T_surface and transfer
     (heat to the fluid [W], at the new time), and, if `response` has n_owned entries,
     dT_surface/dq_ext [K/W] (the step is linear in q_ext). Returns the sum of transfer
     [W] (finiteness is checked outside: fastmath may assume it here)."""
     want_response = response.shape[0] == n_owned
-    shells = T.shape[1]
+    shells = T.shape[0]
     total = 0.0
     if shells == 1:       # lumped: uniform temperature
         for i in range(n_owned):
@@ -86,114 +97,115 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
             area = 4.0 * math.pi * R * R
             h = alpha[i]
             cap = rho_c[i] * (4.0 / 3.0) * math.pi * R ** 3 / dt
-            t_new = (cap * T[i, 0] + q_ext[i] + h * area * T_f) / (cap + h * area)
-            T[i, 0] = t_new
+            t_new = (cap * T[0, i] + q_ext[i] + h * area * T_f) / (cap + h * area)
+            T[0, i] = t_new
             T_surface[i] = t_new
             transfer[i] = h * area * (t_new - T_f)
             total += transfer[i]
             if want_response:
                 response[i] = 1.0 / (cap + h * area)
         return total
-    # a block whose particles share one class (equal size, density, alpha) runs the
-    # recurrences across its particles with each shell's factors scalars (SIMD lanes
-    # are particles); other blocks go particle by particle
+    # a block whose particles share one class (equal size, density, alpha) reads each
+    # shell's factors as scalars; other blocks read them per particle (a gather)
     last = shells - 1
     scratch = np.empty((shells, SHELL_BLOCK))
-    lane = np.empty(SHELL_BLOCK)
-    line = np.empty(shells)
-    own = factor_class.shape[0] != n_owned         # no classes: particle i has row i, one flat loop
-    block = max(1, n_owned) if own else SHELL_BLOCK
-    for first in range(0, n_owned, block):
-        count = min(block, n_owned - first)
-        c = factor_class[first]
+    lanes = np.empty(SHELL_BLOCK, dtype=np.int64)
+    own = factor_class.shape[0] != n_owned         # no classes: particle i has row i
+    for first in range(0, n_owned, SHELL_BLOCK):
+        count = min(SHELL_BLOCK, n_owned - first)
+        stop = first + count
+        c = first if own else factor_class[first]
         shared = not own
-        for p in range(count if shared else 0):
-            shared = shared and factor_class[first + p] == c
+        for p in range(count):
+            lanes[p] = first + p if own else factor_class[first + p]
+            shared = shared and lanes[p] == c
+        q = q_ext[first:stop]
         if shared:
-            g, G_s = surface_factors[c, 0], surface_factors[c, 1]
+            g, G_s, share = surface_factors[c, 0], surface_factors[c, 1], surface_factors[c, 3]
+            source = G_s * T_f
+            row, s0 = T[0, first:stop], scratch[0]
             f0 = factors[c, 0, 0]
             for p in range(count):
-                scratch[0, p] = f0 * T[first + p, 0]
+                s0[p] = f0 * row[p]
             for k in range(1, last):                    # forward elimination
                 f0, f1 = factors[c, k, 0], factors[c, k, 1]
+                row, sk, sp = T[k, first:stop], scratch[k], scratch[k - 1]
                 for p in range(count):
-                    scratch[k, p] = f0 * T[first + p, k] + f1 * scratch[k - 1, p]
+                    sk[p] = f0 * row[p] + f1 * sp[p]
             f0, f1, f2 = factors[c, last, 0], factors[c, last, 1], factors[c, last, 2]
+            row, sp = T[last, first:stop], scratch[last - 1]
             for p in range(count):
-                i = first + p
-                lane[p] = (f0 * T[i, last] + G_s * T_f + g / (g + alpha[i]) * q_ext[i]
-                           + f1 * scratch[last - 1, p]) * f2
-                T[i, last] = lane[p]
+                row[p] = (f0 * row[p] + source + share * q[p] + f1 * sp[p]) * f2
             for k in range(last - 1, -1, -1):           # back substitution
                 f2, f3 = factors[c, k, 2], factors[c, k, 3]
+                row, up, sk = T[k, first:stop], T[k + 1, first:stop], scratch[k]
                 for p in range(count):
-                    lane[p] = scratch[k, p] * f2 + f3 * lane[p]
-                    T[first + p, k] = lane[p]
-            for i in range(first, first + count):
-                total += _surface_node(i, g, T[i, last], radius, alpha, T_f, q_ext, T_surface, transfer)
-                if want_response:
-                    response[i] = surface_factors[c, 2]
+                    row[p] = sk[p] * f2 + f3 * up[p]
         else:
-            for i in range(first, first + count):
-                ci = i if own else factor_class[i]
-                g, G_s = surface_factors[ci, 0], surface_factors[ci, 1]
-                d = 0.0
-                for k in range(last):                   # forward elimination
-                    d = factors[ci, k, 0] * T[i, k] + factors[ci, k, 1] * d
-                    line[k] = d
-                d = (factors[ci, last, 0] * T[i, last] + G_s * T_f + g / (g + alpha[i]) * q_ext[i]
-                     + factors[ci, last, 1] * d)
-                t = d * factors[ci, last, 2]            # back substitution
-                T[i, last] = t
-                for k in range(last - 1, -1, -1):
-                    t = line[k] * factors[ci, k, 2] + factors[ci, k, 3] * t
-                    T[i, k] = t
-                total += _surface_node(i, g, T[i, last], radius, alpha, T_f, q_ext, T_surface, transfer)
-                if want_response:
-                    response[i] = surface_factors[ci, 2]
+            row, s0 = T[0, first:stop], scratch[0]
+            for p in range(count):
+                s0[p] = factors[lanes[p], 0, 0] * row[p]
+            for k in range(1, last):
+                row, sk, sp = T[k, first:stop], scratch[k], scratch[k - 1]
+                for p in range(count):
+                    sk[p] = factors[lanes[p], k, 0] * row[p] + factors[lanes[p], k, 1] * sp[p]
+            row, sp = T[last, first:stop], scratch[last - 1]
+            for p in range(count):
+                cp = lanes[p]
+                row[p] = (factors[cp, last, 0] * row[p] + surface_factors[cp, 1] * T_f
+                          + surface_factors[cp, 3] * q[p] + factors[cp, last, 1] * sp[p]) * factors[cp, last, 2]
+            for k in range(last - 1, -1, -1):
+                row, up, sk = T[k, first:stop], T[k + 1, first:stop], scratch[k]
+                for p in range(count):
+                    row[p] = sk[p] * factors[lanes[p], k, 2] + factors[lanes[p], k, 3] * up[p]
+        # the surface node (no capacity) from the last shell, the fluid and the heat arriving
+        row = T[last, first:stop]
+        for p in range(count):
+            cp = c if shared else lanes[p]
+            g, inverse, area, h = (surface_factors[cp, 0], surface_factors[cp, 4], surface_factors[cp, 5],
+                                   surface_factors[cp, 6])
+            t_s = (g * row[p] + h * T_f + q[p] / area) * inverse
+            T_surface[first + p] = t_s
+            transfer[first + p] = h * area * (t_s - T_f)
+            if want_response:
+                response[first + p] = surface_factors[cp, 2]
+        for p in range(count):
+            total += transfer[first + p]
     return total
-
-
-@inline
-def _surface_node(i, g, T_last, radius, alpha, T_f, q_ext, T_surface, transfer):
-    """Particle i's surface temperature from its last shell, the fluid and the heat
-    arriving (the node has no capacity), and its heat to the fluid, returned too."""
-    area = 4.0 * math.pi * radius[i] ** 2
-    T_surface[i] = (g * T_last + alpha[i] * T_f + q_ext[i] / area) / (g + alpha[i])
-    transfer[i] = alpha[i] * area * (T_surface[i] - T_f)
-    return transfer[i]
 
 
 @kernel
 def shell_energy(T, n_owned, radius, rho_c):
-    """Thermal energy sum rho c_p V_k T_k of the owned particles [J]."""
-    shells = T.shape[1]
+    """Thermal energy sum rho c_p V_k T_k of the owned particles [J] (T shells-major)."""
+    shells = T.shape[0]
     total = 0.0
     for i in range(n_owned):
         dr = radius[i] / shells
         for k in range(shells):
-            total += rho_c[i] * (4.0 / 3.0) * math.pi * dr ** 3 * ((k + 1.0) ** 3 - k ** 3) * T[i, k]
+            total += rho_c[i] * (4.0 / 3.0) * math.pi * dr ** 3 * ((k + 1.0) ** 3 - k ** 3) * T[k, i]
     return total
 
 
 @kernel
 def volume_mean(T, n_owned):
-    """Volume-averaged temperature of each owned particle (equal-thickness shells)."""
-    shells = T.shape[1]
-    out = np.empty(n_owned)
+    """Volume-averaged temperature of each owned particle (equal-thickness shells; T
+    shells-major)."""
+    shells = T.shape[0]
+    out = np.zeros(n_owned)
+    for k in range(shells):        # the sum per particle in shell order, as row by row
+        weight = (k + 1.0) ** 3 - k ** 3
+        for i in range(n_owned):
+            out[i] += weight * T[k, i]
     for i in range(n_owned):
-        s = 0.0
-        for k in range(shells):
-            s += ((k + 1.0) ** 3 - k ** 3) * T[i, k]
-        out[i] = s / shells ** 3
+        out[i] = out[i] / shells ** 3
     return out
 
 
 @kernel
 def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom, T_top, T_surface):
     """Particles whose centre lies within `thickness` of y = 0 or y = H are held at
-    T_bottom or T_top in every shell; returns the energy that took [J]."""
-    shells = T.shape[1]
+    T_bottom or T_top in every shell (T shells-major); returns the energy that took [J]."""
+    shells = T.shape[0]
     volume = np.empty(shells)                 # shell volumes in units of (R / shells)^3 4 pi / 3
     for k in range(shells):
         volume[k] = (k + 1.0) ** 3 - k ** 3
@@ -209,8 +221,8 @@ def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom
             continue
         change = 0.0
         for k in range(shells):
-            change += volume[k] * (target - T[i, k])
-            T[i, k] = target
+            change += volume[k] * (target - T[k, i])
+            T[k, i] = target
         added += rho_c[i] * (4.0 / 3.0) * math.pi * (radius[i] / shells) ** 3 * change
         T_surface[i] = target
     return added

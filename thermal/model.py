@@ -36,7 +36,9 @@ class ThermalModel(Model):
         # shell factors: those runs skip looking for classes (a sort per layout)
         self.may_share = (th.nusselt != "gunn" and (scene.particles.arrangement == "file"
                           or scene.particles.size_distribution in ("monodisperse", "discrete")))
-        self.T = np.full((n_owned, self.shells), th.initial)
+        # shells-major (shells x n), what the kernels run across particles; `T` is its
+        # particle-major view (n x shells) for everything else
+        self.T_shells = np.full((self.shells, n_owned), th.initial)
         self.T_surface = np.full(n_owned, th.initial)     # owned, then ghosts after exchanges
         self.transfer = np.zeros(n_owned)
         self.flux_cond = np.zeros(3)
@@ -51,6 +53,15 @@ class ThermalModel(Model):
 
     def attach(self, source):
         self.radiation = source
+
+    @property
+    def T(self):
+        """Shell temperatures per owned particle (n x shells; a view: writes go through)."""
+        return self.T_shells.T
+
+    @T.setter
+    def T(self, value):
+        self.T_shells = np.ascontiguousarray(np.asarray(value, dtype=np.float64).T)
 
     def start_profile(self, y):
         """initial_profile = linear: T from bottom to top temperature across y, held at the
@@ -68,7 +79,7 @@ class ThermalModel(Model):
     def declare(self, sim):
         n = sim.state.n_owned
         energy0 = math.nan if self.energy0 is None else self.energy0
-        return Declared(fields={"T": self.T[:n], "T_surface": self.T_surface[:n]},
+        return Declared(fields={"T": np.ascontiguousarray(self.T[:n]), "T_surface": self.T_surface[:n]},
                         scalars={"steps": self.steps},
                         accumulators={"transferred": self.transferred, "boundary": self.boundary,
                                       "energy0": energy0, "flux_cond": self.flux_cond,
@@ -84,7 +95,7 @@ class ThermalModel(Model):
 
     def adopt(self, sim, fields, pairs):
         self._cache = {}                       # per-particle constants follow the new layout
-        self.T = np.ascontiguousarray(fields["T"])
+        self.T = fields["T"]
         self.T_surface = np.ascontiguousarray(fields["T_surface"])     # owned and ghosts
 
     def after_step(self, sim):
@@ -105,7 +116,12 @@ class ThermalModel(Model):
             return None
         n = sim.state.n_owned
         self.flux_cond[:] = 0.0
-        self._contact = (np.zeros(n), np.zeros(n))
+        buffers = self._cache.get("contact")          # reused: fresh zeros would fault in new pages every step
+        if buffers is None or buffers[0].shape[0] != n:
+            buffers = self._cache["contact"] = (np.empty(n), np.empty(n))
+        for buffer in buffers:
+            buffer.fill(0.0)
+        self._contact = buffers
         return (self.T_surface, np.array([self.lam, self.height, *self.region_bounds()]), *self._contact,
                 self.flux_cond)
 
@@ -216,15 +232,15 @@ class ThermalModel(Model):
             # radiation is stiff (T^3, Pi2 up to 1e6): a trial step gives the surface
             # temperatures and their response to heat, the exchange is then taken implicitly
             response = np.empty(n)
-            advance_shells(self.T.copy(), n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors, surface,
+            advance_shells(self.T_shells.copy(), n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors, surface,
                            self.transfer, response)
             with sim.timers.phase("radiation"):
                 q += self.radiation.implicit_heat(sim, self, surface, response, b_lo, b_hi)
-        transferred = advance_shells(self.T, n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors,
+        transferred = advance_shells(self.T_shells, n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors,
                                      surface, self.transfer, np.empty(0))
         added = 0.0
         if self.th.region:     # a pass of its own: fused into the shell loop it cost that loop its speed
-            added = hold_regions(self.T, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
+            added = hold_regions(self.T_shells, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
                                  self.th.bottom, self.th.top, surface)
         self.T_surface[:n] = surface
         domain.update_ghost_values(self.T_surface)       # for the next force pass (and radiation)
@@ -234,7 +250,9 @@ class ThermalModel(Model):
             from_walls += self.radiation.wall_heat           # radiating walls (explicit + implicit part)
         self.boundary += self.dt * from_walls + added
         self.steps += 1
-        if n and not np.all(np.isfinite(surface)):       # in numpy: fastmath kernels may assume finite
+        # a NaN or inf surface temperature makes its transfer, hence the sum, non-finite
+        # (checked here: fastmath kernels may assume finite values)
+        if n and not math.isfinite(transferred):
             sim.health.flag_temperature()       # reduced with the next step's check: no extra message
 
     def _check_coupling(self, st, n, conductance, domain):
@@ -270,14 +288,14 @@ class ThermalModel(Model):
     # ----- diagnostics
     def energy(self, st):
         n = st.n_owned
-        return shell_energy(self.T, n, st.radius, self.rho_c(st, n))
+        return shell_energy(self.T_shells, n, st.radius, self.rho_c(st, n))
 
     def sample(self, sim):
         """The thermal series (5.43-5.47); radiation adds its own columns."""
         st, domain, box = sim.state, sim.domain, sim.box
         n = st.n_owned
         rho_c = self.rho_c(st, n)
-        t_vol = volume_mean(self.T, n)
+        t_vol = volume_mean(self.T_shells, n)
         in_b = self.region_b(st.x, n)
         heat = st.mass[:n] * self.cp * t_vol                          # m c_p T_vol per particle
         n_b = domain.sum(float(np.sum(in_b)))
@@ -293,8 +311,8 @@ class ThermalModel(Model):
         volume_b = box.lengths[0] * box.lengths[2] * height_b
         q_conv = (mcTv - v_drift * mcT) / volume_b
         q_cond = domain.sum(self.flux_cond) / volume_b
-        energy = domain.sum(shell_energy(self.T, n, st.radius, rho_c))
-        initial = domain.sum(self.energy0 if self.energy0 is not None else shell_energy(self.T, n, st.radius, rho_c))
+        energy = domain.sum(shell_energy(self.T_shells, n, st.radius, rho_c))
+        initial = domain.sum(self.energy0 if self.energy0 is not None else shell_energy(self.T_shells, n, st.radius, rho_c))
         transferred, boundary = domain.sum(self.transferred), domain.sum(self.boundary)
         row = {
             "q_conv": q_conv,
@@ -318,7 +336,8 @@ class ThermalModel(Model):
 
     def snapshot_fields(self, sim):
         n = sim.state.n_owned
-        return {"T": self.T[:n], "T_surface": self.T_surface[:n], "T_vol": volume_mean(self.T, n)}
+        return {"T": np.ascontiguousarray(self.T[:n]), "T_surface": self.T_surface[:n],
+                "T_vol": volume_mean(self.T_shells, n)}
 
     def shell_radii(self):
         """Node radii relative to the particle radius (the centre for the lumped model)."""
