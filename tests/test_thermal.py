@@ -168,6 +168,14 @@ def test_energy_budget_closes_in_a_sheared_box_with_regions_and_transfer():
     assert sim.thermal.steps > 10 and rows[-1]["n_region_b"] > 0
     T = sim.thermal.T[:sim.state.n_owned]
     assert T.min() >= 300.0 - 1e-9 and T.max() <= 400.0 + 1e-9    # maximum principle
+    # the held regions are searched only among the rows near them (fixed at rebuilds):
+    # after the last thermal step every particle in a region is at its temperature
+    n, height = sim.state.n_owned, sim.box.lengths[1]
+    y = np.mod(sim.state.x[:n, 1], height)
+    bottom, top = y < 1.5e-3, y >= height - 1.5e-3
+    assert sim.nlist.builds > 3 and bottom.sum() > 10 and top.sum() > 10 and sim.step_count % sim.thermal.interval == 0
+    assert np.all(T[bottom] == 300.0) and np.all(T[top] == 400.0)
+    assert np.all(sim.thermal.T_surface[:n][bottom] == 300.0) and np.all(sim.thermal.T_surface[:n][top] == 400.0)
 
 
 def _chain_bed(biot, layers=9):

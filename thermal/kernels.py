@@ -202,16 +202,34 @@ def volume_mean(T, n_owned):
 
 
 @kernel
-def hold_regions(T, n_owned, x, mass, radius, rho_c, height, thickness, T_bottom, T_top, T_surface):
-    """Particles whose centre lies within `thickness` of y = 0 or y = H are held at
-    T_bottom or T_top in every shell (T shells-major); returns the energy that took [J]."""
+def rows_near_regions(x, n_owned, height, reach):
+    """The owned rows whose centre lies within `reach` of y = 0 or y = H (periodic in
+    y): the only ones that can be in a held region until the next rebuild, when reach
+    exceeds the region's thickness by the skin (no centre moves half a skin in y
+    between rebuilds: the flow streams along x)."""
+    out = np.empty(n_owned, dtype=np.int64)
+    count = 0
+    per_height = 1.0 / height
+    for i in range(n_owned):
+        y = x[i, 1] - height * math.floor(x[i, 1] * per_height)
+        out[count] = i
+        count += (y < reach) | (y >= height - reach)
+    return out[:count]
+
+
+@kernel
+def hold_regions(T, rows, x, mass, radius, rho_c, height, thickness, T_bottom, T_top, T_surface):
+    """Particles (of `rows`, see rows_near_regions) whose centre lies within `thickness`
+    of y = 0 or y = H are held at T_bottom or T_top in every shell (T shells-major);
+    returns the energy that took [J]."""
     shells = T.shape[0]
     volume = np.empty(shells)                 # shell volumes in units of (R / shells)^3 4 pi / 3
     for k in range(shells):
         volume[k] = (k + 1.0) ** 3 - k ** 3
     added = 0.0
     per_height = 1.0 / height
-    for i in range(n_owned):
+    for row in range(rows.shape[0]):
+        i = rows[row]
         y = x[i, 1] - height * math.floor(x[i, 1] * per_height)
         if y < thickness:
             target = T_bottom

@@ -10,8 +10,8 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (advance_shells, contact_heat, coupling_ratios, hold_regions, shell_energy, shell_factors,
-                      volume_mean, wall_heat)
+from .kernels import (advance_shells, contact_heat, coupling_ratios, hold_regions, rows_near_regions, shell_energy,
+                      shell_factors, volume_mean, wall_heat)
 from .setup import nusselt
 
 
@@ -97,6 +97,9 @@ class ThermalModel(Model):
         self._cache = {}                       # per-particle constants follow the new layout
         self.T = fields["T"]
         self.T_surface = np.ascontiguousarray(fields["T_surface"])     # owned and ghosts
+        if self.th.region:     # the rows that can reach a held region before the next rebuild
+            self.region_rows = rows_near_regions(sim.state.x, sim.state.n_owned, self.height,
+                                                 self.th.region + sim.nlist.skin)
 
     def after_step(self, sim):
         if sim.step_count % self.interval == 0:
@@ -240,7 +243,7 @@ class ThermalModel(Model):
                                      surface, self.transfer, np.empty(0))
         added = 0.0
         if self.th.region:     # a pass of its own: fused into the shell loop it cost that loop its speed
-            added = hold_regions(self.T_shells, n, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
+            added = hold_regions(self.T_shells, self.region_rows, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
                                  self.th.bottom, self.th.top, surface)
         self.T_surface[:n] = surface
         domain.update_ghost_values(self.T_surface)       # for the next force pass (and radiation)
