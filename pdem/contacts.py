@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from thermal.kernels import contact_conductance, region_weight
+from thermal.kernels import contact_conductance_at, region_weight
 
 from .box import image_shifts
 from .ids import split_pair_key, unordered_pair_key
@@ -107,7 +107,7 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
     it instead of its 24-byte spring, which made the list walk twice as long).
     with_heat: contact conduction of the touching pairs too, where their geometry
     already is (the thermal step does not walk the list again): Q_ij =
-    G (T_s,j - T_s,i) into i (thermal.kernels.contact_conductance; heat_params = lambda,
+    G (T_s,j - T_s,i) into i (thermal.kernels.contact_conductance_at; heat_params = lambda,
     height, b_lo, b_hi) added to q, G to conductance (for the coupling check), and
     flux += w Q_ij r_ij with w the share of the branch inside region B, halved for a
     ghost partner: the volume average of the conductive flux over region B.
@@ -162,7 +162,7 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
                 ri * omega[i, 2] + rj * omega[j, 2],
                 mi * mj / (mi + mj), k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k)
             if with_heat:
-                g = contact_conductance(r2, ri, rj, lam)
+                g = contact_conductance_at(r2, inv * inv, ri, rj, lam)
                 heat = g * (T_surface[j] - T_surface[i])
                 qi += heat
                 gi += g

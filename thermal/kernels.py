@@ -263,19 +263,26 @@ def branch_share_in_region(y, dy, height, b_lo, b_hi):
 
 
 @inline
-def contact_conductance(d2, r_i, r_j, lam):
+def contact_conductance_at(d2, inverse_d2, r_i, r_j, lam):
     """G = 2 lambda sqrt(A_co) of a touching pair (d2 < (r_i + r_j)^2), A_co = pi a^2 of
     the geometric overlap circle: Q_ij = G (T_s,j - T_s,i) flows into i. From the squared
-    centre distance alone, so the force pass can call it where the pair geometry
-    already is (pdem/contacts.py): a^2 = ((r_i + r_j)^2 - d^2)(d^2 - (r_i - r_j)^2) / (4 d^2);
-    one sphere inside the other conducts through the smaller cross-section."""
+    centre distance (and its inverse, which the force pass has from 1/d) alone, so the
+    force pass can call it where the pair geometry already is (pdem/contacts.py):
+    a^2 = ((r_i + r_j)^2 - d^2)(d^2 - (r_i - r_j)^2) / (4 d^2); one sphere inside the
+    other conducts through the smaller cross-section."""
     outer = (r_i + r_j) * (r_i + r_j) - d2
     inner = d2 - (r_i - r_j) * (r_i - r_j)
     if inner <= 0.0:
         a2 = min(r_i, r_j) ** 2
     else:
-        a2 = outer * inner / (4.0 * d2)
+        a2 = 0.25 * outer * inner * inverse_d2
     return 2.0 * lam * math.sqrt(math.pi * a2)
+
+
+@inline
+def contact_conductance(d2, r_i, r_j, lam):
+    """contact_conductance_at of the squared centre distance alone."""
+    return contact_conductance_at(d2, 1.0 / d2, r_i, r_j, lam)
 
 
 @inline

@@ -125,8 +125,9 @@ class ThermalModel(Model):
         for buffer in buffers:
             buffer.fill(0.0)
         self._contact = buffers
-        return (self.T_surface, np.array([self.lam, self.height, *self.region_bounds()]), *self._contact,
-                self.flux_cond)
+        if "heat_params" not in self._cache:
+            self._cache["heat_params"] = np.array([self.lam, self.height, *self.region_bounds()])
+        return (self.T_surface, self._cache["heat_params"], *self._contact, self.flux_cond)
 
     # ----- helpers
     def region_b(self, x, n):
@@ -271,8 +272,7 @@ class ThermalModel(Model):
             self._cache["inverse_capacity"] = 1.0 / self.surface_capacity(st, n)
         thin, worst = coupling_ratios(conductance, self._cache["inverse_surface_conductance"],
                                       self._cache["inverse_capacity"])
-        worst *= self.dt
-        thin, worst = domain.max(np.array([thin, worst]))
+        thin, worst = domain.max([thin, worst * self.dt])
         if thin > 1.0:
             raise RunError(f"the surface shell is too thin for the heat exchanged through it ({thin:.2f}x "
                            f"its conductance): lower thermal.shells (now {self.shells}) or use thermal.model = 'lumped'",
