@@ -76,14 +76,22 @@ class FileState:
         self.temperature = temperature      # per particle [K], for the thermal models
         self.first_row = 0                  # of a chunk of the file: its rows' number when it has no ids
 
+    FIELDS = ("x", "v", "radius", "omega", "ids", "density", "temperature")
+
     @classmethod
-    def join(cls, parts):
-        """One state of the rows of `parts` (chunks of one file, in order)."""
-        def joined(name):
-            values = [getattr(p, name) for p in parts]
-            return None if values[0] is None else np.concatenate(values)
-        return cls(joined("x"), joined("v"), joined("radius"), joined("omega"), joined("ids"),
-                   joined("density"), parts[0].box, joined("temperature"))
+    def empty_like(cls, piece, n):
+        """n rows of the fields `piece` has, to be filled (put)."""
+        def empty(name):
+            value = getattr(piece, name)
+            return None if value is None else np.empty((n,) + value.shape[1:], dtype=value.dtype)
+        return cls(*(empty(name) for name in cls.FIELDS[:5]), empty("density"), piece.box, empty("temperature"))
+
+    def put(self, first, piece):
+        """piece's rows into rows first, first + 1, ... of this state."""
+        for name in self.FIELDS:
+            value = getattr(piece, name)
+            if value is not None:
+                getattr(self, name)[first:first + len(value)] = value
 
     def rows(self, keep):
         """The particles where `keep` (a mask or indices) holds, ids made explicit."""
@@ -94,7 +102,7 @@ class FileState:
 
 
 # rows per read of an HDF5 start-state file: memory O(chunk) however many particles it holds
-CHUNK_ROWS = 1 << 18
+CHUNK_ROWS = 1 << 16
 
 
 class StartFile:
@@ -185,15 +193,44 @@ class StartFile:
 
     def slab(self, box, owns):
         """The rows of the particles this rank owns (`owns` of the wrapped positions),
-        positions wrapped into the box, read chunk by chunk."""
+        positions wrapped into the box, read chunk by chunk. From an HDF5 file the rows
+        are counted first from the positions alone, so the slab is filled in place: a
+        rank holds its slab once, plus a chunk."""
         from .box import wrap_all
-        parts = []
-        for chunk in self.chunks():
-            x, v = chunk.x.copy(), chunk.v.copy()
+
+        def wrapped(x, v):
+            x, v = x.copy(), v.copy()
             wrap_all(x, v, box.lengths, box.periodic_y, 0.0, 0.0)
-            chunk.x, chunk.v = x, v
-            parts.append(chunk.rows(owns(x)))
-        return FileState.join(parts)
+            return x, v
+        if self.whole is not None:
+            chunk = self.whole
+            x, v = wrapped(chunk.x, chunk.v)
+            keep = owns(x)
+            chunk = FileState(x, v, chunk.radius, chunk.omega, _ids(chunk), chunk.density, chunk.box,
+                              chunk.temperature)
+            return chunk.rows(keep)
+        count = 0
+        for x in self._positions():
+            count += int(np.count_nonzero(owns(wrapped(x, np.zeros_like(x))[0])))
+        slab, at = None, 0
+        for chunk in self.chunks():
+            chunk.x, chunk.v = wrapped(chunk.x, chunk.v)
+            piece = chunk.rows(owns(chunk.x))
+            if slab is None:
+                slab = FileState.empty_like(piece, count)
+            slab.put(at, piece)
+            at += len(piece.radius)
+        if at != count:
+            raise InputFileError(f"changed while it was read ({count} then {at} rows of this slab)")
+        return slab
+
+    def _positions(self):
+        """The positions of an HDF5 file, chunk by chunk (values checked by chunks())."""
+        import h5py
+        with h5py.File(self.path, "r") as f:
+            n, rows = _hdf5_rows(f)
+            for first in range(0, n, CHUNK_ROWS):
+                yield np.asarray(rows.positions(first, min(n, first + CHUNK_ROWS)), dtype=np.float64)
 
 
 def _ids(state):
@@ -231,6 +268,12 @@ def _hdf5_rows(f):
                               temperature=source["T_vol"][first:stop] if "T_vol" in source else None)
         state.first_row = first
         return state
+
+    def positions(first, stop):
+        if source is f:
+            return np.column_stack([f[c][first:stop] for c in "xyz"])
+        return source["x"][first:stop]
+    rows.positions = positions
     return n, rows
 
 

@@ -186,6 +186,11 @@ def case_start_file_per_slab(boundary):
         def read(first, stop):
             largest[0] = max(largest[0], stop - first)
             return rows(first, stop)
+
+        def positions(first, stop):
+            largest[0] = max(largest[0], stop - first)
+            return rows.positions(first, stop)
+        read.positions = positions
         return n, read
     particles._hdf5_rows = spied
     order = np.random.default_rng(2).permutation(len(state.radius))
