@@ -113,8 +113,9 @@ def wrap_into_box(x, box, periodic):
 
 NOT_FIXED = np.zeros(0, dtype=np.bool_)
 NO_LIMITS = (-np.inf, np.inf)
-PACKING_SKIN = 0.15         # list skin of the packing sweeps, in largest diameters
-RELAX = 1.3                 # of each overlap per Gauss-Seidel visit (over-relaxed: fewer sweeps)
+PACKING_SKIN = 0.5          # list skin of the packing sweeps, in largest diameters (over-relaxed moves are long: rebuilds, not sweeps, were the cost)
+RELAX = 1.8                 # of each overlap per Gauss-Seidel visit (over-relaxed: half the sweeps of 1.3)
+JAMMED_RELAX = 1.3          # the same near random close packing, where 1.8 diverges
 STAGE_TOLERANCE = 0.1       # overlaps left at the inflation stages (only the last one is held to the tolerance)
 
 
@@ -173,7 +174,7 @@ class OverlapSweeps:
         return worst
 
 
-def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
+def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=20):
     """Positions for spheres of the given diameters with overlaps below `tolerance`.
 
     1. Insert at phi = 0.25 and inflate in stages, removing overlaps after each
@@ -198,9 +199,10 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=40):
         sweep(scale, 500, max(tolerance, STAGE_TOLERANCE))
     worst = sweep(1.0, 2000, tolerance)
     if worst >= tolerance:
-        sweep(1.05, 2000, 1e-3)
+        # near jamming over-relaxation beyond JAMMED_RELAX diverges (an over-inflated bed is jammed)
+        sweep(1.05, 2000, 1e-3, relax=JAMMED_RELAX)
         for scale in np.linspace(1.05, 1.0, 400):
-            sweep(scale, 50, 0.0)
+            sweep(scale, 50, 0.0, relax=JAMMED_RELAX)
             worst = sweep(1.0, 1, tolerance, relax=0.0)   # measure only
             if worst < tolerance:
                 break
