@@ -559,34 +559,48 @@ def _read_hdf5(path):
 
 
 def _read_lammps_data(path):
-    """LAMMPS data file, atom style sphere: id type diameter density x y z [ix iy iz]."""
-    with open(path) as fh:
-        lines = [line.split("#")[0].rstrip() for line in fh]
+    """LAMMPS data file, atom style sphere: id type diameter density x y z [ix iy iz].
+    Read line by line, the Atoms and Velocities sections converted to floats in blocks
+    of CSV_BLOCK lines (the file is never held as text)."""
     box = [None, None, None]
-    sections, current = {}, None
-    for line in lines[1:]:
-        words = line.split()
-        if not words:
-            continue
-        if len(words) >= 4 and words[2:4] in (["xlo", "xhi"], ["ylo", "yhi"], ["zlo", "zhi"]):
-            box["xyz".index(words[2][0])] = (float(words[0]), float(words[1]))
-        elif len(words) == 6 and words[3:] == ["xy", "xz", "yz"]:
-            if any(float(w) != 0.0 for w in words[:3]):
-                raise InputFileError("triclinic boxes are not supported; write the data file after `change_box all ortho`")
-        elif words[0] in ("Atoms", "Velocities", "Masses"):
-            current = words[0]
-            sections[current] = []
-        elif current and words[0][0].isdigit() or (current and words[0][0] == "-"):
-            sections[current].append(words)
-        elif current and words[0][0].isalpha():
-            current = None
-    if "Atoms" not in sections or any(b is None for b in box):
-        raise InputFileError("not a LAMMPS data file with box bounds and an Atoms section")
-    for name in ("Atoms", "Velocities"):
-        if any(len(row) < 7 for row in sections.get(name, ())):
+    seen, current = set(), None
+    blocks = {"Atoms": [], "Velocities": []}        # float arrays, 7 values per line
+    pending = {"Atoms": [], "Velocities": []}       # split lines not yet converted
+
+    def convert(name):
+        rows = pending[name]
+        if any(len(row) < 7 for row in rows):
             raise InputFileError(f"every {name} line needs 7 values ("
                                  + ("id type diameter density x y z: atom style sphere)" if name == "Atoms" else "id vx vy vz wx wy wz)"))
-    atoms = np.array([[float(w) for w in row[:7]] for row in sections["Atoms"]]).reshape(-1, 7)
+        if rows:
+            blocks[name].append(np.array([row[:7] for row in rows], dtype=np.float64))
+        rows.clear()
+    with open(path) as fh:
+        next(fh, None)                              # the title line
+        for line in fh:
+            words = line.split("#")[0].split()
+            if not words:
+                continue
+            if len(words) >= 4 and words[2:4] in (["xlo", "xhi"], ["ylo", "yhi"], ["zlo", "zhi"]):
+                box["xyz".index(words[2][0])] = (float(words[0]), float(words[1]))
+            elif len(words) == 6 and words[3:] == ["xy", "xz", "yz"]:
+                if any(float(w) != 0.0 for w in words[:3]):
+                    raise InputFileError("triclinic boxes are not supported; write the data file after `change_box all ortho`")
+            elif words[0] in ("Atoms", "Velocities", "Masses"):
+                current = words[0]
+                seen.add(current)
+            elif current and (words[0][0].isdigit() or words[0][0] == "-"):
+                if current in pending:
+                    pending[current].append(words)
+                    if len(pending[current]) >= CSV_BLOCK:
+                        convert(current)
+            elif current and words[0][0].isalpha():
+                current = None
+    for name in pending:
+        convert(name)
+    if "Atoms" not in seen or any(b is None for b in box):
+        raise InputFileError("not a LAMMPS data file with box bounds and an Atoms section")
+    atoms = np.concatenate(blocks["Atoms"]) if blocks["Atoms"] else np.empty((0, 7))
     ids = _integer_ids(atoms[:, 0])
     order = np.argsort(ids)
     atoms, ids = atoms[order], ids[order]
@@ -594,8 +608,8 @@ def _read_lammps_data(path):
     x = atoms[:, 4:7] - lo      # pdem boxes start at the origin
     v = np.zeros_like(x)
     omega = np.zeros_like(x)
-    if "Velocities" in sections:
-        vel = np.array([[float(w) for w in row[:7]] for row in sections["Velocities"]]).reshape(-1, 7)
+    if "Velocities" in seen:
+        vel = np.concatenate(blocks["Velocities"]) if blocks["Velocities"] else np.empty((0, 7))
         vel_ids = _integer_ids(vel[:, 0])
         where = np.minimum(np.searchsorted(ids, vel_ids), len(ids) - 1) if len(ids) else vel_ids
         if len(ids) == 0 or np.any(ids[where] != vel_ids):
@@ -603,4 +617,4 @@ def _read_lammps_data(path):
         v[where] = vel[:, 1:4]
         omega[where] = vel[:, 4:7]
     size = np.array([b[1] - b[0] for b in box])
-    return FileState(x, v, 0.5 * atoms[:, 2], omega, ids, density=atoms[:, 3], box=size)
+    return FileState(x, v, 0.5 * atoms[:, 2], omega, ids, density=atoms[:, 3].copy(), box=size)
