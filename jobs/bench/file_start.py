@@ -3,7 +3,7 @@ load a scene with `particles.file` (the root's scan) and take its slab of the fi
 (an HDF5 file in hyperslabs on every rank, a text file parsed by the root and
 scattered), against reading the whole file on one process. Prints one JSON object.
 
-    python jobs/bench/file_start.py --write DIR [--n 1000000]       # DIR/start.h5 and .csv
+    python jobs/bench/file_start.py --write DIR [--n 1000000]       # DIR/start.h5, .csv and .data
     mpiexec -n 2 python -m mpi4py jobs/bench/file_start.py DIR/start.h5
     python jobs/bench/file_start.py DIR/start.h5 --whole            # the whole file, one process
 
@@ -37,7 +37,7 @@ def write(folder, n):
     order = rng.permutation(n)
     box = [side * spacing] * 3
     os.makedirs(folder, exist_ok=True)
-    for ext in ("h5", "csv"):
+    for ext in ("h5", "csv", "data"):
         write_state_file(os.path.join(folder, f"start.{ext}"), state, box, 300.0 + rng.uniform(0, 10, n), order)
     with open(os.path.join(folder, "box.json"), "w") as fh:
         json.dump(box, fh)
@@ -89,7 +89,7 @@ def main():
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests"))
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("path", nargs="?", help="the start-state file to read")
-    parser.add_argument("--write", help="write DIR/start.h5 and DIR/start.csv")
+    parser.add_argument("--write", help="write DIR/start.h5, DIR/start.csv and DIR/start.data (LAMMPS)")
     parser.add_argument("--n", type=int, default=1000000)
     parser.add_argument("--whole", action="store_true", help="read the whole file on this process")
     args = parser.parse_args()
