@@ -265,7 +265,7 @@ def load_scene(path=None, overrides=(), text=None, source_dir=None, comm=None):
         if not isinstance(raw[section], dict):
             raise SceneError(_name(section), raw[section], "must be a table [section]")
         raw[section][key] = value
-    raw, advice = _resolve_auto(raw, source_dir)
+    raw, advice = _resolve_auto(raw, source_dir, comm)
     scene = Scene(raw=raw, source_dir=source_dir, advice=advice)
     scene.sections = validate(raw)
     from .derive import derive   # late import: derive needs the particle readers
@@ -292,7 +292,7 @@ def load_scene(path=None, overrides=(), text=None, source_dir=None, comm=None):
     return scene
 
 
-def _resolve_auto(raw, source_dir):
+def _resolve_auto(raw, source_dir, comm=None):
     """model = "auto": the scene with the models (and the knobs it leaves open) that
     pdem.advise recommends for a provisional radial / view_factor scene, and that advice."""
     import copy
@@ -307,7 +307,7 @@ def _resolve_auto(raw, source_dir):
         provisional["thermal"]["model"] = "radial"
     if radiation.get("model") == "auto":
         provisional["radiation"]["model"] = "view_factor"
-    draft = load_scene(text=tomli_w.dumps(provisional), source_dir=source_dir)
+    draft = load_scene(text=tomli_w.dumps(provisional), source_dir=source_dir, comm=comm)
     tolerance = thermal.get("tolerance", radiation.get("tolerance", 0.01))
     advice = advise(draft, tolerance=float(tolerance))
     resolved = copy.deepcopy(raw)
