@@ -377,7 +377,7 @@ def test_shared_shell_factors_give_the_per_particle_step():
         for factors, which in ((own, np.empty(0, dtype=np.int32)), (shared, index.reshape(-1).astype(np.int32))):
             T, surface, transfer, response = np.ascontiguousarray(T0.T), np.empty(n), np.empty(n), np.empty(n)
             total = advance_shells(T, n, radii, rho_c, alpha, 290.0, q, dt, *factors, which, surface, transfer,
-                                   response)
+                                   response, np.zeros(n), np.empty(0), np.empty(0), np.empty(0))
             results.append((T.T, surface, transfer, response, total))
         for a, b in zip(*results):
             assert np.allclose(a, b, rtol=1e-13, atol=0.0)

@@ -76,7 +76,7 @@ SHELL_BLOCK = 256      # particles per block of advance_shells: a block's shells
 
 @kernel
 def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, surface_factors, factor_class,
-                   T_surface, transfer, response):
+                   T_surface, transfer, response, conductance, inverse_surface_conductance, inverse_capacity, limits):
     """One implicit (backward Euler) step of every owned particle's shells, in place.
     T is shells-major (shells x n: one shell's temperatures of consecutive particles
     are contiguous), so the recurrences over the shells run across particles in SIMD
@@ -86,9 +86,14 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
     particles of one size, density and alpha share them, so a monodisperse bed reads
     one table instead of 400 bytes per particle and step. Fills T_surface and transfer
     (heat to the fluid [W], at the new time), and, if `response` has n_owned entries,
-    dT_surface/dq_ext [K/W] (the step is linear in q_ext). Returns the sum of transfer
+    dT_surface/dq_ext [K/W] (the step is linear in q_ext). If `limits` has two entries,
+    they receive coupling_ratios(conductance, inverse_surface_conductance,
+    inverse_capacity) of the same particles, in the same pass. Returns the sum of transfer
     [W] (finiteness is checked outside: fastmath may assume it here)."""
     want_response = response.shape[0] == n_owned
+    if limits.shape[0] == 2:
+        limits[0], limits[1] = coupling_ratios(conductance[:n_owned], inverse_surface_conductance,
+                                               inverse_capacity)
     shells = T.shape[0]
     total = 0.0
     if shells == 1:       # lumped: uniform temperature

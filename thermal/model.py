@@ -10,9 +10,12 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (advance_shells, contact_heat, coupling_ratios, hold_regions, rows_near_regions, shell_energy,
+from .kernels import (advance_shells, contact_heat, hold_regions, rows_near_regions, shell_energy,
                       shell_factors, volume_mean, wall_heat)
 from .setup import nusselt
+
+_NONE = np.empty(0)     # an optional array of the kernels, not given
+_NO_FACTORS = (np.empty((0, 1, 4)), np.empty((0, 7)), np.empty(0, dtype=np.int32))     # the lumped model's
 
 
 class ThermalModel(Model):
@@ -50,6 +53,7 @@ class ThermalModel(Model):
         self.q_trans_local = 0.0
         self.energy0 = None
         self.bins = scene.output.profile_bins
+        self._limits = np.zeros(2)     # the coupling limits of the step (advance_shells fills them)
 
     def attach(self, source):
         self.radiation = source
@@ -169,7 +173,7 @@ class ThermalModel(Model):
         thermal step they were made for; made afresh each step under Gunn's correlation,
         whose alpha follows the bed."""
         if self.shells == 1:
-            return np.empty((0, 1, 4)), np.empty((0, 3)), np.empty(0, dtype=np.int32)
+            return _NO_FACTORS
         if self._cache.get("factors_dt") == self.dt:
             return self._cache["factors"]
         # one elimination per class of equal (radius, rho c, alpha): the kernel then reads a
@@ -225,28 +229,33 @@ class ThermalModel(Model):
         if self.radiation is not None:
             with sim.timers.phase("radiation"):
                 self.radiation.heat(sim, self, self.T_surface, q, b_lo, b_hi)
-        self._check_coupling(st, n, conductance, domain)
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
         factors = self.factors(st, n, rho_c, alpha)
         if self.transfer.shape[0] != n:
             self.transfer = np.empty(n)
-        surface = np.empty(n)
+        # the coupling limits come out of the first shell pass of the step (the check then
+        # refuses the run on every rank before anything of this step is kept)
+        coupling = (conductance, *self.coupling_inverses(st, n), self._limits)
+        surface = self.T_surface[:n]                     # the new surface temperatures go straight in
         if self.radiation is not None:
             # radiation is stiff (T^3, Pi2 up to 1e6): a trial step gives the surface
             # temperatures and their response to heat, the exchange is then taken implicitly
-            response = np.empty(n)
-            advance_shells(self.T_shells.copy(), n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors, surface,
-                           self.transfer, response)
+            trial, response = np.empty(n), np.empty(n)
+            advance_shells(self.T_shells.copy(), n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors, trial,
+                           self.transfer, response, *coupling)
+            self._check_coupling(domain)
             with sim.timers.phase("radiation"):
-                q += self.radiation.implicit_heat(sim, self, surface, response, b_lo, b_hi)
+                q += self.radiation.implicit_heat(sim, self, trial, response, b_lo, b_hi)
+            coupling = (conductance, _NONE, _NONE, _NONE)
         transferred = advance_shells(self.T_shells, n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors,
-                                     surface, self.transfer, np.empty(0))
+                                     surface, self.transfer, _NONE, *coupling)
+        if self.radiation is None:
+            self._check_coupling(domain)
         added = 0.0
         if self.th.region:     # a pass of its own: fused into the shell loop it cost that loop its speed
             added = hold_regions(self.T_shells, self.region_rows, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
                                  self.th.bottom, self.th.top, surface)
-        self.T_surface[:n] = surface
         domain.update_ghost_values(self.T_surface)       # for the next force pass (and radiation)
         self.q_trans_local = transferred                 # heat rate to the fluid [W]
         self.transferred += self.dt * self.q_trans_local
@@ -259,20 +268,24 @@ class ThermalModel(Model):
         if n and not math.isfinite(transferred):
             sim.health.flag_temperature()       # reduced with the next step's check: no extra message
 
-    def _check_coupling(self, st, n, conductance, domain):
-        """Explicit contact exchange stays monotone (no overshoot) while
-        dt * sum(G) <= heat capacity of the surface shell; beyond that, refuse, on every
-        rank alike (the limits are reduced, so no rank waits for one that stopped)."""
-        # the surface node has no capacity: T_s = T_last + Q / (A g), g = 2 lambda n / R; an
-        # exchange conductance above A g would make it overshoot whatever the step
+    def coupling_inverses(self, st, n):
+        """1 / (A g) of the surface node (empty without shells) and 1 / C of the surface
+        shell per particle, kept per layout (the check multiplies, every step)."""
         if "inverse_surface_conductance" not in self._cache:
+            # the surface node has no capacity: T_s = T_last + Q / (A g), g = 2 lambda n / R; an
+            # exchange conductance above A g would make it overshoot whatever the step
             self._cache["inverse_surface_conductance"] = (
                 1.0 / (4.0 * math.pi * st.radius[:n] ** 2 * 2.0 * self.lam * self.shells / st.radius[:n])
                 if self.shells > 1 else np.empty(0))
             self._cache["inverse_capacity"] = 1.0 / self.surface_capacity(st, n)
-        thin, worst = coupling_ratios(conductance, self._cache["inverse_surface_conductance"],
-                                      self._cache["inverse_capacity"])
-        thin, worst = domain.max([thin, worst * self.dt])
+        return self._cache["inverse_surface_conductance"], self._cache["inverse_capacity"]
+
+    def _check_coupling(self, domain):
+        """Explicit contact exchange stays monotone (no overshoot) while
+        dt * sum(G) <= heat capacity of the surface shell, and the surface node holds
+        while sum(G) <= A g; beyond either, refuse, on every rank alike (the limits the
+        shell pass found are reduced, so no rank waits for one that stopped)."""
+        thin, worst = domain.max([self._limits[0], self._limits[1] * self.dt])
         if thin > 1.0:
             raise RunError(f"the surface shell is too thin for the heat exchanged through it ({thin:.2f}x "
                            f"its conductance): lower thermal.shells (now {self.shells}) or use thermal.model = 'lumped'",
