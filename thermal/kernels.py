@@ -110,19 +110,41 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
             if want_response:
                 response[i] = 1.0 / (cap + h * area)
         return total
-    # a block whose particles share one class (equal size, density, alpha) reads each
-    # shell's factors as scalars; other blocks read them per particle (a gather)
     last = shells - 1
+    if factor_class.shape[0] != n_owned:
+        # no classes (every particle its own factor rows): particle by particle, each
+        # reading its 40 contiguous factors (gathering them per lane was 5-10 % slower)
+        line = np.empty(shells)
+        for i in range(n_owned):
+            d = 0.0
+            for k in range(last):                       # forward elimination
+                d = factors[i, k, 0] * T[k, i] + factors[i, k, 1] * d
+                line[k] = d
+            t = (factors[i, last, 0] * T[last, i] + surface_factors[i, 1] * T_f + surface_factors[i, 3] * q_ext[i]
+                 + factors[i, last, 1] * d) * factors[i, last, 2]
+            T[last, i] = t
+            for k in range(last - 1, -1, -1):           # back substitution
+                t = line[k] * factors[i, k, 2] + factors[i, k, 3] * t
+                T[k, i] = t
+            g, inverse, area, h = surface_factors[i, 0], surface_factors[i, 4], surface_factors[i, 5], surface_factors[i, 6]
+            t_s = (g * T[last, i] + h * T_f + q_ext[i] / area) * inverse
+            T_surface[i] = t_s
+            transfer[i] = h * area * (t_s - T_f)
+            total += transfer[i]
+            if want_response:
+                response[i] = surface_factors[i, 2]
+        return total
+    # a block whose particles share one class (equal size, density, alpha) reads each
+    # shell's factors as scalars; other blocks read their classes' per lane (a gather)
     scratch = np.empty((shells, SHELL_BLOCK))
     lanes = np.empty(SHELL_BLOCK, dtype=np.int64)
-    own = factor_class.shape[0] != n_owned         # no classes: particle i has row i
     for first in range(0, n_owned, SHELL_BLOCK):
         count = min(SHELL_BLOCK, n_owned - first)
         stop = first + count
-        c = first if own else factor_class[first]
-        shared = not own
+        c = factor_class[first]
+        shared = True
         for p in range(count):
-            lanes[p] = first + p if own else factor_class[first + p]
+            lanes[p] = factor_class[first + p]
             shared = shared and lanes[p] == c
         q = q_ext[first:stop]
         if shared:
