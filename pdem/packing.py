@@ -113,7 +113,8 @@ def wrap_into_box(x, box, periodic):
 
 NOT_FIXED = np.zeros(0, dtype=np.bool_)
 NO_LIMITS = (-np.inf, np.inf)
-PACKING_SKIN = 0.5          # list skin of the packing sweeps, in largest diameters (over-relaxed moves are long: rebuilds, not sweeps, were the cost)
+PACKING_SKIN = 0.5          # list skin of the packing sweeps, in largest diameters (wide: over-relaxed
+                            # moves are long, and rebuilds, not sweeps, were the cost)
 RELAX = 1.8                 # of each overlap per Gauss-Seidel visit (over-relaxed: half the sweeps of 1.3)
 JAMMED_RELAX = 1.3          # the same near random close packing, where 1.8 diverges
 STAGE_TOLERANCE = 0.1       # overlaps left at the inflation stages (only the last one is held to the tolerance)

@@ -191,9 +191,9 @@ class StartFile:
                 bad[kind].extend(ids[:5 - len(bad[kind])].tolist())      # the first five named
         return _misplaced_message(bad, counts, box, tolerance)
 
-    def slab(self, box, owns):
-        """The rows of the particles this rank owns (`owns` of the wrapped positions),
-        positions wrapped into the box, read chunk by chunk. From an HDF5 file the rows
+    def slab(self, box, owns=None):
+        """The rows of the particles this rank owns (`owns` of the wrapped positions;
+        None: all of them), positions wrapped into the box, read chunk by chunk. From an HDF5 file the rows
         are counted first from the positions alone, so the slab is filled in place: a
         rank holds its slab once, plus a chunk."""
         from .box import wrap_all
@@ -202,13 +202,14 @@ class StartFile:
             x, v = x.copy(), v.copy()
             wrap_all(x, v, box.lengths, box.periodic_y, 0.0, 0.0)
             return x, v
+        if owns is None:
+            owns = _all_rows
         if self.whole is not None:
             chunk = self.whole
             x, v = wrapped(chunk.x, chunk.v)
-            keep = owns(x)
             chunk = FileState(x, v, chunk.radius, chunk.omega, _ids(chunk), chunk.density, chunk.box,
                               chunk.temperature)
-            return chunk.rows(keep)
+            return chunk.rows(owns(x))
         count = 0
         for x in self._positions():
             count += int(np.count_nonzero(owns(wrapped(x, np.zeros_like(x))[0])))
@@ -231,6 +232,10 @@ class StartFile:
             n, rows = _hdf5_rows(f)
             for first in range(0, n, CHUNK_ROWS):
                 yield np.asarray(rows.positions(first, min(n, first + CHUNK_ROWS)), dtype=np.float64)
+
+
+def _all_rows(x):
+    return np.ones(len(x), dtype=bool)
 
 
 def _ids(state):
@@ -389,7 +394,7 @@ def _misplaced(state, box, walls, tolerance):
     the position), centres outside the walls or deeper in one than `tolerance` d."""
     x, radius = np.asarray(state.x, dtype=np.float64), np.asarray(state.radius, dtype=np.float64)
     periodic = np.array([True, not walls, True])
-    out = {"far": np.any(periodic & ((x < -box) | (x >= 2 * box)), axis=1)}
+    out = {"far": np.any(periodic & ((x < -box) | (x >= 2 * box)), axis=1), "walls": np.zeros(len(radius), dtype=bool)}
     if walls:
         y, gap, height = x[:, 1], tolerance * 2 * radius, box[1]
         out["walls"] = ~out["far"] & ((y < 0) | (y > height) | (y - radius < -gap) | (y + radius > height + gap))
@@ -398,14 +403,14 @@ def _misplaced(state, box, walls, tolerance):
 
 def _misplaced_message(bad, counts, box, tolerance):
     """The line for the first kind of misplaced particle found (bad: up to five ids each)."""
-    def listing(kind):
+    def named(kind):
         shown = ", ".join(str(v) for v in bad[kind])
         return shown + (f" ... ({counts[kind]} in all)" if counts[kind] > len(bad[kind]) else "")
     if counts["far"]:
-        return (f"particles with ids {listing('far')} lie more than one box length outside the periodic box "
+        return (f"particles with ids {named('far')} lie more than one box length outside the periodic box "
                 f"{[float(v) for v in box]} m (pdem boxes start at the origin); shift the positions or fix box.size")
     if counts["walls"]:
-        return (f"particles with ids {listing('walls')} lie outside the walls at y = 0 and y = H = {box[1]:.6g} m "
+        return (f"particles with ids {named('walls')} lie outside the walls at y = 0 and y = H = {box[1]:.6g} m "
                 f"or overlap one by more than particles.overlap_tolerance = {tolerance:g} of their diameter; "
                 "move them between the walls, enlarge box.size, or raise particles.overlap_tolerance")
     return None
@@ -470,8 +475,7 @@ def check_placement(state, box, walls, tolerance, lees_edwards=False):
     masks = _misplaced(state, box, walls, tolerance)
     ids = _ids(state)
     problem = _misplaced_message({k: ids[m][:5].tolist() for k, m in masks.items()},
-                                 {k: int(m.sum()) for k, m in masks.items()} | ({} if walls else {"walls": 0}),
-                                 box, tolerance)
+                                 {k: int(m.sum()) for k, m in masks.items()}, box, tolerance)
     if problem:
         return problem
     periodic = np.array([True, not walls, True])

@@ -41,7 +41,7 @@ def initial_state(scene, box, z_range=None):
     rng = np.random.default_rng([p.seed, 1])    # positions and velocities (sizes: stream 0)
     walls = scene.box.boundary == "walls"
     if p.arrangement == "file":
-        state = file_particles(scene, scene.initial_state.slab(box, lambda x: np.ones(len(x), dtype=bool)))
+        state = file_particles(scene, scene.initial_state.slab(box))
         return state if z_range is None else _within(state, z_range)
     diameters = scene.diameters
     faces = block_faces(d.box[2], float(diameters.max()))
@@ -87,7 +87,7 @@ def file_slab(scene, box, domain):
     start = scene.initial_state
     if start.hdf5:
         return start.slab(box, domain.owns)
-    whole = start.slab(box, lambda x: np.ones(len(x), dtype=bool)) if start.whole is not None else None
+    whole = start.slab(box) if start.whole is not None else None
     return domain.scatter_owned(whole)
 
 

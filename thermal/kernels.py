@@ -88,7 +88,7 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
     (heat to the fluid [W], at the new time), and, if `response` has n_owned entries,
     dT_surface/dq_ext [K/W] (the step is linear in q_ext). If `limits` has two entries,
     they receive coupling_ratios(conductance, inverse_surface_conductance,
-    inverse_capacity) of the same particles, in the same pass. Returns the sum of transfer
+    inverse_capacity) of the same particles (one call instead of two). Returns the sum of transfer
     [W] (finiteness is checked outside: fastmath may assume it here)."""
     want_response = response.shape[0] == n_owned
     if limits.shape[0] == 2:

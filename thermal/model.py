@@ -10,12 +10,12 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (advance_shells, contact_heat, hold_regions, rows_near_regions, shell_energy,
+from .kernels import (SURFACE_COLUMNS, advance_shells, contact_heat, hold_regions, rows_near_regions, shell_energy,
                       shell_factors, volume_mean, wall_heat)
 from .setup import nusselt
 
 _NONE = np.empty(0)     # an optional array of the kernels, not given
-_NO_FACTORS = (np.empty((0, 1, 4)), np.empty((0, 7)), np.empty(0, dtype=np.int32))     # the lumped model's
+_NO_FACTORS = (np.empty((0, 1, 4)), np.empty((0, SURFACE_COLUMNS)), np.empty(0, dtype=np.int32))   # lumped: none
 
 
 class ThermalModel(Model):
@@ -234,8 +234,8 @@ class ThermalModel(Model):
         factors = self.factors(st, n, rho_c, alpha)
         if self.transfer.shape[0] != n:
             self.transfer = np.empty(n)
-        # the coupling limits come out of the first shell pass of the step (the check then
-        # refuses the run on every rank before anything of this step is kept)
+        # the coupling limits come out of the step's first advance_shells call; a refusal
+        # (on every rank alike) ends the run, so a step it stops is never written
         coupling = (conductance, *self.coupling_inverses(st, n), self._limits)
         surface = self.T_surface[:n]                     # the new surface temperatures go straight in
         if self.radiation is not None:
