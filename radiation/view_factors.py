@@ -493,12 +493,15 @@ def half_pair_rows(start):
     return np.repeat(np.arange(len(start) - 1, dtype=np.int32), np.diff(start))
 
 
-def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="exact", timings=None):
+def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="exact",
+                 shadowing="beams", beam_rays=64, timings=None):
     """View factors F[i, j] (scipy.sparse.csr_matrix) from particle i to particle j,
     summed over all periodic images of j that i sees within `cutoff` (largest
     centre-to-centre distance; None: three times the largest diameter). box: the
     periodic box lengths, or None for no periodic images. solid_angle: "fit" (the
     dissertation's corrected solid angle, 5.21-5.24) or "exact" (the two-sphere integral).
+    shadowing: "beams" (radiation/beams.py: beam_rays lines per pair, with the
+    emitter's parallax) or "points" (surface_points judged from i's centre, 5.10-5.20).
     timings: a dict that receives the seconds of the rows kernel ("rows"), the update a run makes.
 
     The same kernels as a run: the images within the cutoff of the box are added as
@@ -532,14 +535,21 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
     start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
     rows = half_pair_rows(start)
     bstart, bpair = transpose_pairs(n, start, cols)
-    if surface_points not in _POINTS:
-        points = equal_area_points(surface_points)
-        _POINTS[surface_points] = (points, *point_layout(points))
     F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-    started = time.perf_counter()
-    row_view_factors(x, radius, n, start, rows, cols, codes, bstart, bpair, np.ones(len(radius)), F_ij, F_ji,
-                     np.zeros((27, 3)), *_POINTS[surface_points], cutoff, np.zeros(2, dtype=np.int64), 0.0,
-                     solid_angle == "exact", exact_table())
+    common = (x, radius, n, start, rows, cols, codes, bstart, bpair, np.ones(len(radius)), F_ij, F_ji, np.zeros((27, 3)))
+    if shadowing == "beams":
+        from .beams import beam_pattern, beam_view_factors
+        pattern = beam_pattern(beam_rays)
+        started = time.perf_counter()
+        beam_view_factors(*common, pattern, cutoff, np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact",
+                          exact_table())
+    else:
+        if surface_points not in _POINTS:
+            points = equal_area_points(surface_points)
+            _POINTS[surface_points] = (points, *point_layout(points))
+        started = time.perf_counter()
+        row_view_factors(*common, *_POINTS[surface_points], cutoff, np.zeros(2, dtype=np.int64), 0.0,
+                         solid_angle == "exact", exact_table())
     if timings is not None:
         timings["rows"] = time.perf_counter() - started
     owned = cols < n                                   # pairs to the image copies: only i's side is a row

@@ -1,0 +1,267 @@
+"""Shadowing by beams: view factors with the parallax of the emitter's own size
+(`radiation.shadowing = "beams"`, the default).
+
+Judging shadows from i's centre (the surface-point model, 5.3.3) errs where the
+blocker is close to i: from the part of i's surface beside the blocker the far
+sphere is seen past it, and from the centre it is not (three spheres, Fig. 5.11:
++20 % and -11 % of the unshadowed factor at alpha = 25-30 deg). Here the exchange
+between i and a neighbour k is a beam of lines, and the shadowed factor is the
+exact unshadowed pair factor times the beam's transmittance:
+
+- A line from i to k meets the plane through i's centre normal to the axis at a
+  point r_i a of i's projected disc and the plane through k's centre at r_k b. The
+  lines between two spheres have the measure d(omega) dA_perp; in a and b it is
+  cos^4(theta) dA_a dA_b / D^2 (theta the line's tilt against the axis), uniform
+  near the axis because a Lambertian sphere is equally bright over its projected
+  disc. The beam is RAYS fixed lines (a_m, b_m), a rank-1 lattice in the unit
+  disc x disc (BEAM_LATTICES), weighted by cos^4 theta.
+- A nearer neighbour j at axial position t = s D and lateral centre c blocks line m
+  where it passes within r_j of c in j's plane: |(1 - s) r_i a_m + s r_k b_m - c|
+  < r_j. Every line is a tube with the spacing of the lattice there, so the edge is
+  soft: a line is blocked by the fraction of its tube inside the blocker's disc,
+  and lines blocked by several keep the product of what each leaves (the union of
+  shadows, so side-by-side blockers that together cover the beam hide it).
+- Neighbours go nearest surface first; each gets at most what the nearer ones left
+  of i's emission, so a row sums to at most 1 by construction. A plane (walls) is a
+  neighbour at its gap that takes what the particles nearer than it do not of the
+  half of i's emission facing it (F = 1/2 unshadowed).
+
+Against 2e6 traced rays (jobs/bench/README.md): three spheres within 2.5 % of the
+unshadowed factor for alpha >= 25 deg (the centre view: 22 %); an interior particle
+of a phi 0.55 bed per neighbour 0.4-0.5 % on average and 4-5 % at most of the
+touching pair's factor (centre view: 1.3 % and 7-9 %).
+"""
+import math
+
+import numpy as np
+
+from pdem.jit import inline, kernel
+
+from .exact import tabulated_view_factor_u
+from .view_factors import cap_fraction, order_by_gap
+
+# rays: (Korobov generator g, shift, disc map). Chosen by jobs/bench/beam_lattices.py
+# (the lowest RMS error of the soft blocked fraction over 3,000 random blocker
+# configurations against 20,000 Halton lines): RMS 1.3 / 0.9 / 0.6 % and at most
+# 5.7 / 4.8 / 2.7 % of the beam for 32 / 64 / 128 rays.
+BEAM_LATTICES = {
+    32: (7, (0.8407413350880705, 0.994370010402126, 0.6478985081966315, 0.707183466262956), "concentric"),
+    64: (41, (0.08952539354696509, 0.5942461863469838, 0.5675786973783352, 0.7758480059006158), "polar"),
+    128: (89, (0.9118063376547989, 0.005652655455254174, 0.0661088477122993, 0.952359712319041), "concentric"),
+}
+BEAM_RAYS = tuple(BEAM_LATTICES)
+HIDDEN = 0.002     # a beam with less than this share of its lines open is hidden
+
+
+def _disc(u, v, mapping):
+    """A point of the unit disc from the unit square (area-preserving)."""
+    if mapping == "polar":
+        radius, angle = np.sqrt(u), 2.0 * np.pi * v
+    else:                                    # Shirley-Chiu concentric map: keeps strata compact
+        a, b = 2.0 * u - 1.0, 2.0 * v - 1.0
+        first = np.abs(a) > np.abs(b)
+        radius = np.where(first, a, b)
+        safe_a, safe_b = np.where(a == 0.0, 1.0, a), np.where(b == 0.0, 1.0, b)
+        angle = np.where(first, 0.25 * np.pi * b / safe_a, 0.5 * np.pi - 0.25 * np.pi * a / safe_b)
+    return radius * np.cos(angle), radius * np.sin(angle)
+
+
+def lattice_lines(rays, generator, shift, mapping):
+    """The (a, b) of a rank-1 lattice of `rays` points in [0, 1)^4 mapped to disc x disc."""
+    z = np.array([1, generator, generator ** 2 % rays, generator ** 3 % rays])
+    u = (np.arange(rays)[:, None] * z[None, :] / rays + np.asarray(shift)[None, :]) % 1.0
+    ax, ay = _disc(u[:, 0], u[:, 1], mapping)
+    bx, by = _disc(u[:, 2], u[:, 3], mapping)
+    return ax, ay, bx, by
+
+
+def beam_pattern(rays):
+    """(7, rays): a_x, a_y, b_x, b_y, |a|^2, |b|^2, a.b of the beam's lines."""
+    if rays not in BEAM_LATTICES:
+        raise ValueError(f"beam rays must be one of {BEAM_RAYS}, got {rays}")
+    ax, ay, bx, by = lattice_lines(rays, *BEAM_LATTICES[rays])
+    return np.ascontiguousarray(np.stack([ax, ay, bx, by, ax * ax + ay * ay, bx * bx + by * by, ax * bx + ay * by]))
+
+
+@inline
+def _lanes_sum(values):
+    """Sum of a multiple of 8 values in 8 running sums (vectorised, in a fixed order)."""
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    for m in range(0, values.shape[0], 8):
+        s0 += values[m]
+        s1 += values[m + 1]
+        s2 += values[m + 2]
+        s3 += values[m + 3]
+        s4 += values[m + 4]
+        s5 += values[m + 5]
+        s6 += values[m + 6]
+        s7 += values[m + 7]
+    return ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+
+
+@kernel
+def beam_transmittance(pattern, trans, weight, near, ux, uy, uz, distance, r_i, r_k, rel, dist2, rad, n_nearer):
+    """Transmittance of the beam from i (at the origin) to k (direction u, centre
+    distance `distance`, radius r_k) past the first n_nearer neighbours (relative
+    positions rel, squared centre distances dist2, radii rad, nearest surface first).
+    trans and weight are scratch of the beam's length, near of the neighbours'."""
+    rays = pattern.shape[1]
+    blocked_any = False
+    e1x, e1y, e1z = 0.0, 0.0, 0.0
+    e2x, e2y, e2z = 0.0, 0.0, 0.0
+    inv_d = 1.0 / distance
+    # which nearer neighbours come within reach of the beam: one branch-free pass
+    for q in range(n_nearer):
+        r_j = rad[q]
+        t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
+        s = min(1.0, max(0.0, t * inv_d))
+        reach = r_j + r_i + s * (r_k - r_i)
+        near[q] = (t > -r_j) & (t < distance) & (dist2[q] - t * t < reach * reach)
+    for q in range(n_nearer):
+        if not near[q]:
+            continue
+        r_j = rad[q]
+        t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
+        s = min(1.0, max(0.0, t * inv_d))
+        wa, wb = (1.0 - s) * r_i, s * r_k
+        if not blocked_any:          # the beam's frame and lines, once a blocker is near
+            blocked_any = True
+            if abs(ux) < 0.9:
+                e1x, e1y, e1z = 0.0, -uz, uy
+            else:
+                e1x, e1y, e1z = uz, 0.0, -ux
+            norm = 1.0 / math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+            e1x, e1y, e1z = e1x * norm, e1y * norm, e1z * norm
+            e2x, e2y, e2z = uy * e1z - uz * e1y, uz * e1x - ux * e1z, ux * e1y - uy * e1x
+            d2 = distance * distance
+            for m in range(rays):
+                trans[m] = 1.0
+                tilt2 = (r_k * r_k * pattern[5, m] + r_i * r_i * pattern[4, m]
+                         - 2.0 * r_i * r_k * pattern[6, m])
+                c = d2 / (d2 + tilt2)
+                weight[m] = c * c
+        c1 = rel[0, q] * e1x + rel[1, q] * e1y + rel[2, q] * e1z
+        c2 = rel[0, q] * e2x + rel[1, q] * e2y + rel[2, q] * e2z
+        # a line's tube at j's plane: the beam's cross-section shared among the lines
+        # (|p|^2 - r_j^2) / 2 r_j: the distance outside j's disc near its edge, no root
+        inv_tube = 1.0 / (4.0 * r_j * math.sqrt((wa * wa + wb * wb) / rays) + 1e-300)
+        r_j2 = r_j * r_j
+        for m in range(rays):
+            px = wa * pattern[0, m] + wb * pattern[2, m] - c1
+            py = wa * pattern[1, m] + wb * pattern[3, m] - c2
+            cover = min(1.0, max(0.0, 0.5 - (px * px + py * py - r_j2) * inv_tube))
+            trans[m] *= 1.0 - cover
+        if _lanes_sum(trans) <= HIDDEN * rays:
+            return 0.0
+    if not blocked_any:
+        return 1.0
+    seen, total = 0.0, 0.0
+    for m in range(rays):
+        seen += weight[m] * trans[m]
+        total += weight[m]
+    return seen / total
+
+
+@kernel
+def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
+                      pattern, cutoff, walls, height, exact, table):
+    """row_view_factors (radiation/view_factors.py: the same pairs, arguments and
+    outputs) with the shadows of beams (pattern: beam_pattern) instead of surface
+    points. Returns the view factors to the two planes (n_owned, 2)."""
+    rays = pattern.shape[1]
+    F_wall = np.zeros((n_owned, 2))
+    log_r = np.log(radius)
+    longest = 0
+    for i in range(n_owned):
+        longest = max(longest, start[i + 1] - start[i] + bstart[i + 1] - bstart[i])
+    gaps = np.empty(longest)
+    dists = np.empty(longest)
+    near_j = np.empty(longest, dtype=np.int64)
+    near_code = np.empty(longest, dtype=np.int64)
+    near_pair = np.empty(longest, dtype=np.int64)     # the pair, negative (-1 - p) where i is its partner
+    order = np.empty(longest, dtype=np.int64)
+    bucket_fill = np.empty(longest + 1, dtype=np.int64)
+    rel = np.empty((3, longest))                       # in gap order: relative position, distance, radius
+    rel_dist = np.empty(longest)
+    rel_dist2 = np.empty(longest)
+    rel_rad = np.empty(longest)
+    near = np.empty(longest, dtype=np.bool_)
+    trans = np.empty(rays)
+    ray_weight = np.empty(rays)
+    for i in range(n_owned):
+        m = 0
+        for p in range(start[i], start[i + 1]):
+            near_j[m], near_code[m], near_pair[m] = cols[p], codes[p], p
+            m += 1
+        for q in range(bstart[i], bstart[i + 1]):
+            p = bpair[q]
+            near_j[m], near_code[m], near_pair[m] = rows[p], 26 - codes[p], -1 - p    # the opposite image
+            m += 1
+        for e in range(m):
+            j, c = near_j[e], near_code[e]
+            dx = x[j, 0] + shift[c, 0] - x[i, 0]
+            dy = x[j, 1] + shift[c, 1] - x[i, 1]
+            dz = x[j, 2] + shift[c, 2] - x[i, 2]
+            dists[e] = math.sqrt(dx * dx + dy * dy + dz * dz)
+            gaps[e] = dists[e] - radius[i] - radius[j]
+        order_by_gap(gaps, m, order, bucket_fill)
+        for q in range(m):
+            e = order[q]
+            j, c = near_j[e], near_code[e]
+            for k in range(3):
+                rel[k, q] = x[j, k] + shift[c, k] - x[i, k]
+            rel_dist[q] = dists[e]
+            rel_dist2[q] = dists[e] * dists[e]
+            rel_rad[q] = radius[j]
+        # the planes as neighbours, pending until the particles pass their gap; what
+        # the particles nearer than a plane send into its half-space, it does not get
+        wall_gap = (x[i, 1] - radius[i], height - x[i, 1] - radius[i])
+        pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
+        pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
+        towards = np.zeros(2)                     # the particles' factors into each plane's half
+        left = 1.0                                # of i's emission, what no nearer neighbour took
+        q = 0
+        while left > 0.0:
+            w = 0 if pending_lo and (not pending_hi or wall_gap[0] <= wall_gap[1]) else 1
+            pending = pending_lo if w == 0 else pending_hi
+            if pending and (q >= m or wall_gap[w] <= gaps[order[q]]):
+                f = min(max(0.0, 0.5 - towards[w]), left)
+                F_wall[i, w] = f
+                left -= f
+                if w == 0:
+                    pending_lo = False
+                else:
+                    pending_hi = False
+                continue
+            if q >= m:
+                break
+            dist = rel_dist[q]
+            q += 1
+            if dist > cutoff or dist == 0.0:
+                continue
+            e = order[q - 1]
+            r_j = rel_rad[q - 1]
+            if exact:
+                f = tabulated_view_factor_u(dist, radius[i], r_j, log_r[near_j[e]] - log_r[i], table)
+            else:
+                f = cap_fraction(dist, radius[i], r_j)[0]
+            inv = 1.0 / dist
+            ux, uy, uz = rel[0, q - 1] * inv, rel[1, q - 1] * inv, rel[2, q - 1] * inv
+            f = min(f * beam_transmittance(pattern, trans, ray_weight, near, ux, uy, uz, dist, radius[i], r_j,
+                                           rel, rel_dist2, rel_rad, q - 1), left)
+            left -= f
+            if pending_lo or pending_hi:
+                # the part of k's cap (seen from i's centre, of the area of f) beyond
+                # each plane's horizon: a disc's segment beyond a chord
+                sin_half = math.sqrt(max(1e-300, 1.0 - (1.0 - 2.0 * f) ** 2))
+                for w2 in range(2):
+                    side = (-uy if w2 == 0 else uy) / sin_half
+                    if side >= 1.0:
+                        towards[w2] += f
+                    elif side > -1.0:
+                        towards[w2] += f * (math.acos(-side) + side * math.sqrt(1.0 - side * side)) / math.pi
+            if near_pair[e] >= 0:
+                out_ij[near_pair[e]] += weight[i] * f
+            else:
+                out_ji[-1 - near_pair[e]] += weight[i] * f
+    return F_wall
