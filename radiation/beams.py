@@ -40,17 +40,25 @@ from pdem.jit import inline, kernel
 from .exact import tabulated_view_factor_u
 from .view_factors import cap_fraction, order_by_gap
 
-# rays: (Korobov generator g, shift, disc map). Chosen by jobs/bench/beam_lattices.py
+# lines: (Korobov generator g, shift, disc map), the best of jobs/bench/beam_lattices.py
 # (the lowest RMS error of the soft blocked fraction over 3,000 random blocker
-# configurations against 20,000 Halton lines): RMS 1.3 / 0.9 / 0.6 % and at most
-# 5.7 / 4.8 / 2.7 % of the beam for 32 / 64 / 128 rays.
+# configurations against 20,000 Halton lines): RMS 1.9 / 1.2 / 0.9 / 0.6 % and at most
+# 8.2 / 5.6 / 4.0 / 3.2 % of the beam for 16 / 32 / 64 / 128 lines.
 BEAM_LATTICES = {
-    32: (7, (0.8407413350880705, 0.994370010402126, 0.6478985081966315, 0.707183466262956), "concentric"),
-    64: (41, (0.08952539354696509, 0.5942461863469838, 0.5675786973783352, 0.7758480059006158), "polar"),
-    128: (89, (0.9118063376547989, 0.005652655455254174, 0.0661088477122993, 0.952359712319041), "concentric"),
+    16: (3, (0.6647110456347584, 0.8759041621624336, 0.08111273182984957, 0.7492057337414374), "polar"),
+    32: (7, (0.6030128233485431, 0.49089789063526446, 0.2815221485316234, 0.8616384539929107), "polar"),
+    64: (41, (0.035345970699447005, 0.13227372832989281, 0.07121678530001618, 0.2265456309685695), "concentric"),
+    128: (89, (0.61267425204625, 0.21489047852309362, 0.24324187727434732, 0.053505864221797705), "concentric"),
 }
-BEAM_RAYS = tuple(BEAM_LATTICES)
-HIDDEN = 0.002     # a beam with less than this share of its lines open is hidden
+BEAM_RAYS = (32, 64, 128)      # radiation.beam_rays: the lines of the strongest beams
+MIN_RAYS = 16
+# A beam's lines by its unshadowed factor: the pattern's error is a share of the factor,
+# so weaker beams need fewer lines for the same error in units of the touching pair's
+# factor (F_TOUCH, equal spheres): below STRONG half the lines, below WEAK a quarter
+# (at 16 lines, RMS 2 % of a factor below F_TOUCH / 16: 0.12 % of F_TOUCH).
+F_TOUCH = 0.0762
+STRONG, WEAK = F_TOUCH / 4.0, F_TOUCH / 16.0
+HIDDEN = 0.01     # a beam with less than this share of its lines open is hidden
 
 
 def _disc(u, v, mapping):
@@ -75,19 +83,31 @@ def lattice_lines(rays, generator, shift, mapping):
     return ax, ay, bx, by
 
 
+@inline
+def beam_levels(rays):
+    """The lines of a beam by its strength: `rays` for the strong ones, half and a
+    quarter (at least MIN_RAYS) for those below STRONG and WEAK."""
+    return rays, max(MIN_RAYS, rays // 2), max(MIN_RAYS, rays // 4)
+
+
 def beam_pattern(rays):
-    """(7, rays): a_x, a_y, b_x, b_y, |a|^2, |b|^2, a.b of the beam's lines."""
-    if rays not in BEAM_LATTICES:
+    """(7, lines of the three levels): a_x, a_y, b_x, b_y, |a|^2, |b|^2, a.b of the
+    beams' lines, the levels of beam_levels one after the other."""
+    if rays not in BEAM_RAYS:
         raise ValueError(f"beam rays must be one of {BEAM_RAYS}, got {rays}")
-    ax, ay, bx, by = lattice_lines(rays, *BEAM_LATTICES[rays])
-    return np.ascontiguousarray(np.stack([ax, ay, bx, by, ax * ax + ay * ay, bx * bx + by * by, ax * bx + ay * by]))
+    columns = []
+    for count in beam_levels(rays):
+        ax, ay, bx, by = lattice_lines(count, *BEAM_LATTICES[count])
+        columns.append(np.stack([ax, ay, bx, by, ax * ax + ay * ay, bx * bx + by * by, ax * bx + ay * by]))
+    return np.ascontiguousarray(np.concatenate(columns, axis=1))
 
 
 @inline
-def _lanes_sum(values):
-    """Sum of a multiple of 8 values in 8 running sums (vectorised, in a fixed order)."""
+def _lanes_sum(values, count):
+    """Sum of the first `count` values (a multiple of 8) in 8 running sums (vectorised,
+    in a fixed order)."""
     s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
-    for m in range(0, values.shape[0], 8):
+    for m in range(0, count, 8):
         s0 += values[m]
         s1 += values[m + 1]
         s2 += values[m + 2]
@@ -100,76 +120,81 @@ def _lanes_sum(values):
 
 
 @kernel
-def beam_transmittance(pattern, trans, weight, near, ux, uy, uz, distance, r_i, r_k, rel, dist2, rad, n_nearer):
+def beam_transmittance(pattern, lo, rays, trans, near, blockers, ux, uy, uz, distance, r_i, r_k, rel, dist2, rad,
+                       n_nearer):
     """Transmittance of the beam from i (at the origin) to k (direction u, centre
     distance `distance`, radius r_k) past the first n_nearer neighbours (relative
-    positions rel, squared centre distances dist2, radii rad, nearest surface first).
-    trans and weight are scratch of the beam's length, near of the neighbours'."""
-    rays = pattern.shape[1]
-    blocked_any = False
-    e1x, e1y, e1z = 0.0, 0.0, 0.0
-    e2x, e2y, e2z = 0.0, 0.0, 0.0
+    positions rel (3, n), squared centre distances dist2, radii rad, nearest surface
+    first). The beam's lines are pattern[:, lo:lo + rays]; trans is scratch of at least
+    that length, near and blockers of the neighbours'."""
     inv_d = 1.0 / distance
-    # which nearer neighbours come within reach of the beam: one branch-free pass
+    # which nearer neighbours come within reach of the beam: a branch-free pass, then
+    # their indices gathered without a branch
     for q in range(n_nearer):
         r_j = rad[q]
         t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
         s = min(1.0, max(0.0, t * inv_d))
         reach = r_j + r_i + s * (r_k - r_i)
         near[q] = (t > -r_j) & (t < distance) & (dist2[q] - t * t < reach * reach)
+    count = 0
     for q in range(n_nearer):
-        if not near[q]:
-            continue
+        blockers[count] = q
+        count += near[q]
+    if count == 0:
+        return 1.0
+    # the beam's frame
+    if abs(ux) < 0.9:
+        e1x, e1y, e1z = 0.0, -uz, uy
+    else:
+        e1x, e1y, e1z = uz, 0.0, -ux
+    norm = 1.0 / math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+    e1x, e1y, e1z = e1x * norm, e1y * norm, e1z * norm
+    e2x, e2y, e2z = uy * e1z - uz * e1y, uz * e1x - ux * e1z, ux * e1y - uy * e1x
+    ax, ay, bx, by = pattern[0, lo:lo + rays], pattern[1, lo:lo + rays], pattern[2, lo:lo + rays], pattern[3, lo:lo + rays]
+    for b in range(count):
+        q = blockers[b]
         r_j = rad[q]
         t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
         s = min(1.0, max(0.0, t * inv_d))
         wa, wb = (1.0 - s) * r_i, s * r_k
-        if not blocked_any:          # the beam's frame and lines, once a blocker is near
-            blocked_any = True
-            if abs(ux) < 0.9:
-                e1x, e1y, e1z = 0.0, -uz, uy
-            else:
-                e1x, e1y, e1z = uz, 0.0, -ux
-            norm = 1.0 / math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
-            e1x, e1y, e1z = e1x * norm, e1y * norm, e1z * norm
-            e2x, e2y, e2z = uy * e1z - uz * e1y, uz * e1x - ux * e1z, ux * e1y - uy * e1x
-            d2 = distance * distance
-            for m in range(rays):
-                trans[m] = 1.0
-                tilt2 = (r_k * r_k * pattern[5, m] + r_i * r_i * pattern[4, m]
-                         - 2.0 * r_i * r_k * pattern[6, m])
-                c = d2 / (d2 + tilt2)
-                weight[m] = c * c
         c1 = rel[0, q] * e1x + rel[1, q] * e1y + rel[2, q] * e1z
         c2 = rel[0, q] * e2x + rel[1, q] * e2y + rel[2, q] * e2z
-        # a line's tube at j's plane: the beam's cross-section shared among the lines
+        # a line's tube at j's plane: the beam's cross-section shared among the lines;
         # (|p|^2 - r_j^2) / 2 r_j: the distance outside j's disc near its edge, no root
         inv_tube = 1.0 / (4.0 * r_j * math.sqrt((wa * wa + wb * wb) / rays) + 1e-300)
         r_j2 = r_j * r_j
-        for m in range(rays):
-            px = wa * pattern[0, m] + wb * pattern[2, m] - c1
-            py = wa * pattern[1, m] + wb * pattern[3, m] - c2
-            cover = min(1.0, max(0.0, 0.5 - (px * px + py * py - r_j2) * inv_tube))
-            trans[m] *= 1.0 - cover
-        if _lanes_sum(trans) <= HIDDEN * rays:
+        if b == 0:
+            for m in range(rays):
+                px = wa * ax[m] + wb * bx[m] - c1
+                py = wa * ay[m] + wb * by[m] - c2
+                trans[m] = 1.0 - min(1.0, max(0.0, 0.5 - (px * px + py * py - r_j2) * inv_tube))
+        else:
+            for m in range(rays):
+                px = wa * ax[m] + wb * bx[m] - c1
+                py = wa * ay[m] + wb * by[m] - c2
+                trans[m] *= 1.0 - min(1.0, max(0.0, 0.5 - (px * px + py * py - r_j2) * inv_tube))
+        if _lanes_sum(trans, rays) <= HIDDEN * rays:
             return 0.0
-    if not blocked_any:
-        return 1.0
+    # lines weighted by cos^4 of their tilt
     seen, total = 0.0, 0.0
+    d2 = distance * distance
     for m in range(rays):
-        seen += weight[m] * trans[m]
-        total += weight[m]
+        tilt2 = r_k * r_k * pattern[5, lo + m] + r_i * r_i * pattern[4, lo + m] - 2.0 * r_i * r_k * pattern[6, lo + m]
+        c = d2 / (d2 + tilt2)
+        seen += c * c * trans[m]
+        total += c * c
     return seen / total
 
 
 @kernel
 def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
-                      pattern, cutoff, walls, height, exact, table):
+                      pattern, rays, cutoff, walls, height, exact, table):
     """row_view_factors (radiation/view_factors.py: the same pairs, arguments and
     outputs) with the shadows of beams (pattern: beam_pattern) instead of surface
-    points. Returns the view factors to the two planes (n_owned, 2)."""
-    rays = pattern.shape[1]
+    points; rays: the radiation.beam_rays it was made for. Returns the view factors to
+    the two planes (n_owned, 2)."""
     F_wall = np.zeros((n_owned, 2))
+    level_size = beam_levels(rays)
     log_r = np.log(radius)
     longest = 0
     for i in range(n_owned):
@@ -187,7 +212,7 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
     rel_rad = np.empty(longest)
     near = np.empty(longest, dtype=np.bool_)
     trans = np.empty(rays)
-    ray_weight = np.empty(rays)
+    blockers = np.empty(longest, dtype=np.int64)
     for i in range(n_owned):
         m = 0
         for p in range(start[i], start[i + 1]):
@@ -247,7 +272,13 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
                 f = cap_fraction(dist, radius[i], r_j)[0]
             inv = 1.0 / dist
             ux, uy, uz = rel[0, q - 1] * inv, rel[1, q - 1] * inv, rel[2, q - 1] * inv
-            f = min(f * beam_transmittance(pattern, trans, ray_weight, near, ux, uy, uz, dist, radius[i], r_j,
+            if f >= STRONG:
+                lo, lines = 0, level_size[0]
+            elif f >= WEAK:
+                lo, lines = level_size[0], level_size[1]
+            else:
+                lo, lines = level_size[0] + level_size[1], level_size[2]
+            f = min(f * beam_transmittance(pattern, lo, lines, trans, near, blockers, ux, uy, uz, dist, radius[i], r_j,
                                            rel, rel_dist2, rel_rad, q - 1), left)
             left -= f
             if pending_lo or pending_hi:

@@ -26,6 +26,7 @@ from thermal.kernels import branch_share_in_region
 
 from .exact import table as exact_table
 
+from .beams import beam_pattern, beam_view_factors
 from .pair_system import gather_pairs, pair_weight_sums, solve_pair_system
 from .view_factors import equal_area_points, half_pair_rows, point_layout, row_view_factors, transpose_pairs
 
@@ -113,8 +114,12 @@ class RadiationModel(Model):
         thermal.attach(self)
         r, d = scene.radiation, scene.derived
         self.eps = r.emissivity
-        points = equal_area_points(r.surface_points)
-        self.points = (points, *point_layout(points))
+        self.shadowing, self.beam_rays = r.shadowing, r.beam_rays
+        if self.shadowing == "beams":
+            self.beam_lines = beam_pattern(self.beam_rays)
+        else:
+            points = equal_area_points(r.surface_points)
+            self.points = (points, *point_layout(points))
         self.cutoff = r.cutoff * d.max_diameter
         # the half list reaches r_i + r_j + skin: that is the cutoff for the smallest pair
         self.list_args = (d.max_diameter, self.cutoff - d.min_diameter)
@@ -180,9 +185,13 @@ class RadiationModel(Model):
         image_shifts(box.lengths, sim.pair_offset, shift)
         area = 4.0 * math.pi * st.radius ** 2
         af = np.zeros(len(cols))
-        F_wall = row_view_factors(st.x, st.radius, n, start, rows, cols, codes, bstart, bpair, 0.5 * area, af, af,
-                                  shift, *self.points, self.cutoff, self.wall_flags, self.height, self.exact,
-                                  self.table)
+        common = (st.x, st.radius, n, start, rows, cols, codes, bstart, bpair, 0.5 * area, af, af, shift)
+        if self.shadowing == "beams":
+            F_wall = beam_view_factors(*common, self.beam_lines, self.beam_rays, self.cutoff, self.wall_flags,
+                                       self.height, self.exact, self.table)
+        else:
+            F_wall = row_view_factors(*common, *self.points, self.cutoff, self.wall_flags, self.height, self.exact,
+                                      self.table)
         del bstart, bpair
         self.wall_af = area[:n, None] * F_wall
         ghost = np.nonzero(cols >= n)[0]
