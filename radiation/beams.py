@@ -13,23 +13,25 @@ exact unshadowed pair factor times the beam's transmittance:
   lines between two spheres have the measure d(omega) dA_perp; in a and b it is
   cos^4(theta) dA_a dA_b / D^2 (theta the line's tilt against the axis), uniform
   near the axis because a Lambertian sphere is equally bright over its projected
-  disc. The beam is RAYS fixed lines (a_m, b_m), a rank-1 lattice in the unit
-  disc x disc (BEAM_LATTICES), weighted by cos^4 theta.
-- A nearer neighbour j at axial position t = s D and lateral centre c blocks line m
-  where it passes within r_j of c in j's plane: |(1 - s) r_i a_m + s r_k b_m - c|
-  < r_j. Every line is a tube with the spacing of the lattice there, so the edge is
-  soft: a line is blocked by the fraction of its tube inside the blocker's disc,
-  and lines blocked by several keep the product of what each leaves (the union of
-  shadows, so side-by-side blockers that together cover the beam hide it).
+  disc. The beam is a fixed set of lines (a_m, b_m), a rank-1 lattice in the unit
+  disc x disc (BEAM_LATTICES), weighted by cos^4 theta; its frame is turned towards
+  the nearest blocker, so the result turns with the scene (no preferred axes).
+- A nearer neighbour j blocks line m where the line's stretch between the two
+  centres' planes passes within r_j of j's centre. Every line is a tube with the
+  spacing of the lattice at j, so the edge is soft: a line is blocked by the share
+  of its tube inside j, and a line that several block keeps the product of what each
+  leaves (side-by-side blockers that together cover the beam hide it).
 - Neighbours go nearest surface first; each gets at most what the nearer ones left
   of i's emission, so a row sums to at most 1 by construction. A plane (walls) is a
   neighbour at its gap that takes what the particles nearer than it do not of the
   half of i's emission facing it (F = 1/2 unshadowed).
+- Weak beams (longer cutoffs) need fewer lines for the same error in units of the
+  touching pair's factor: below STRONG half the lines, below WEAK a quarter.
 
-Against 2e6 traced rays (jobs/bench/README.md): three spheres within 2.5 % of the
-unshadowed factor for alpha >= 25 deg (the centre view: 22 %); an interior particle
-of a phi 0.55 bed per neighbour 0.4-0.5 % on average and 4-5 % at most of the
-touching pair's factor (centre view: 1.3 % and 7-9 %).
+Against ray tracing (tests/test_beams.py, jobs/bench/README.md): three spheres within
+2.5 % of the unshadowed factor for alpha >= 25 deg (the centre view: 22 %); an
+interior particle of a dense bed per neighbour 0.25-0.32 % on average and 1.6-3 % at
+most of the touching pair's factor (centre view: 1.3 % and 7-9 %).
 """
 import math
 
@@ -54,11 +56,11 @@ BEAM_RAYS = (32, 64, 128)      # radiation.beam_rays: the lines of the strongest
 MIN_RAYS = 16
 # A beam's lines by its unshadowed factor: the pattern's error is a share of the factor,
 # so weaker beams need fewer lines for the same error in units of the touching pair's
-# factor (F_TOUCH, equal spheres): below STRONG half the lines, below WEAK a quarter
-# (at 16 lines, RMS 2 % of a factor below F_TOUCH / 16: 0.12 % of F_TOUCH).
+# factor (F_TOUCH, equal spheres): below STRONG (equal spheres beyond ~3.5 d) half the
+# lines, below WEAK (~7 d) a quarter. Within the default 3 d cutoff every beam has them
+# all: at half, a partly hidden beam at 3 d erred by up to 3.5 % of its factor.
 F_TOUCH = 0.0762
-STRONG, WEAK = F_TOUCH / 4.0, F_TOUCH / 16.0
-HIDDEN = 0.01     # a beam with less than this share of its lines open is hidden
+STRONG, WEAK = F_TOUCH / 16.0, F_TOUCH / 64.0
 
 
 def _disc(u, v, mapping):
@@ -91,42 +93,25 @@ def beam_levels(rays):
 
 
 def beam_pattern(rays):
-    """(7, lines of the three levels): a_x, a_y, b_x, b_y, |a|^2, |b|^2, a.b of the
-    beams' lines, the levels of beam_levels one after the other."""
+    """(4, lines of the three levels): a_x, a_y, b_x, b_y of the beams' lines, the
+    levels of beam_levels one after the other."""
     if rays not in BEAM_RAYS:
         raise ValueError(f"beam rays must be one of {BEAM_RAYS}, got {rays}")
     columns = []
     for count in beam_levels(rays):
         ax, ay, bx, by = lattice_lines(count, *BEAM_LATTICES[count])
-        columns.append(np.stack([ax, ay, bx, by, ax * ax + ay * ay, bx * bx + by * by, ax * bx + ay * by]))
+        columns.append(np.stack([ax, ay, bx, by]))
     return np.ascontiguousarray(np.concatenate(columns, axis=1))
 
 
-@inline
-def _lanes_sum(values, count):
-    """Sum of the first `count` values (a multiple of 8) in 8 running sums (vectorised,
-    in a fixed order)."""
-    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
-    for m in range(0, count, 8):
-        s0 += values[m]
-        s1 += values[m + 1]
-        s2 += values[m + 2]
-        s3 += values[m + 3]
-        s4 += values[m + 4]
-        s5 += values[m + 5]
-        s6 += values[m + 6]
-        s7 += values[m + 7]
-    return ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
-
-
 @kernel
-def beam_transmittance(pattern, lo, rays, trans, near, blockers, ux, uy, uz, distance, r_i, r_k, rel, dist2, rad,
-                       n_nearer):
+def beam_transmittance(pattern, lo, rays, trans, wx, wy, w2, inv_w2, near, blockers, place, ux, uy, uz, distance,
+                       r_i, r_k, rel, dist2, rad, n_nearer):
     """Transmittance of the beam from i (at the origin) to k (direction u, centre
     distance `distance`, radius r_k) past the first n_nearer neighbours (relative
     positions rel (3, n), squared centre distances dist2, radii rad, nearest surface
-    first). The beam's lines are pattern[:, lo:lo + rays]; trans is scratch of at least
-    that length, near and blockers of the neighbours'."""
+    first). The beam's lines are pattern[:, lo:lo + rays]; trans, wx, wy, w2, inv_w2 are
+    scratch of at least that length, near and blockers of the neighbours', place (5, n)."""
     inv_d = 1.0 / distance
     # which nearer neighbours come within reach of the beam: a branch-free pass, then
     # their indices gathered without a branch
@@ -142,45 +127,65 @@ def beam_transmittance(pattern, lo, rays, trans, near, blockers, ux, uy, uz, dis
         count += near[q]
     if count == 0:
         return 1.0
-    # the beam's frame
-    if abs(ux) < 0.9:
-        e1x, e1y, e1z = 0.0, -uz, uy
-    else:
-        e1x, e1y, e1z = uz, 0.0, -ux
+    # the beam's frame: e1 towards the blockers (their lateral offsets weighted by the
+    # solid angle they fill), so the lines sit alike against them whatever the
+    # orientation of the whole (rotating the scene rotates the result with it), and
+    # alike in any order of the neighbours (ties in a lattice)
+    e1x, e1y, e1z, size = 0.0, 0.0, 0.0, 0.0
+    for b in range(count):
+        q = blockers[b]
+        t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
+        w = rad[q] * rad[q] / dist2[q]
+        lx, ly, lz = rel[0, q] - t * ux, rel[1, q] - t * uy, rel[2, q] - t * uz
+        e1x, e1y, e1z = e1x + w * lx, e1y + w * ly, e1z + w * lz
+        size += w * math.sqrt(lx * lx + ly * ly + lz * lz)
+    if e1x * e1x + e1y * e1y + e1z * e1z <= 1e-12 * size * size:      # balanced about the axis
+        if abs(ux) < 0.9:
+            e1x, e1y, e1z = 0.0, -uz, uy
+        else:
+            e1x, e1y, e1z = uz, 0.0, -ux
     norm = 1.0 / math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
     e1x, e1y, e1z = e1x * norm, e1y * norm, e1z * norm
     e2x, e2y, e2z = uy * e1z - uz * e1y, uz * e1x - ux * e1z, ux * e1y - uy * e1x
     ax, ay, bx, by = pattern[0, lo:lo + rays], pattern[1, lo:lo + rays], pattern[2, lo:lo + rays], pattern[3, lo:lo + rays]
+    # each line from r_i a (in i's plane) along w = (r_k b - r_i a, D); 1/|w|^2 per line
+    d2 = distance * distance
+    for m in range(rays):
+        wx[m] = r_k * bx[m] - r_i * ax[m]
+        wy[m] = r_k * by[m] - r_i * ay[m]
+        w2[m] = d2 + wx[m] * wx[m] + wy[m] * wy[m]
+        inv_w2[m] = 1.0 / w2[m]
+        trans[m] = 1.0
+    # every blocker's place in the beam's frame, in one pass over them
     for b in range(count):
         q = blockers[b]
         r_j = rad[q]
         t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
         s = min(1.0, max(0.0, t * inv_d))
         wa, wb = (1.0 - s) * r_i, s * r_k
-        c1 = rel[0, q] * e1x + rel[1, q] * e1y + rel[2, q] * e1z
-        c2 = rel[0, q] * e2x + rel[1, q] * e2y + rel[2, q] * e2z
-        # a line's tube at j's plane: the beam's cross-section shared among the lines;
-        # (|p|^2 - r_j^2) / 2 r_j: the distance outside j's disc near its edge, no root
-        inv_tube = 1.0 / (4.0 * r_j * math.sqrt((wa * wa + wb * wb) / rays) + 1e-300)
-        r_j2 = r_j * r_j
-        if b == 0:
-            for m in range(rays):
-                px = wa * ax[m] + wb * bx[m] - c1
-                py = wa * ay[m] + wb * by[m] - c2
-                trans[m] = 1.0 - min(1.0, max(0.0, 0.5 - (px * px + py * py - r_j2) * inv_tube))
-        else:
-            for m in range(rays):
-                px = wa * ax[m] + wb * bx[m] - c1
-                py = wa * ay[m] + wb * by[m] - c2
-                trans[m] *= 1.0 - min(1.0, max(0.0, 0.5 - (px * px + py * py - r_j2) * inv_tube))
-        if _lanes_sum(trans, rays) <= HIDDEN * rays:
-            return 0.0
+        place[0, b] = rel[0, q] * e1x + rel[1, q] * e1y + rel[2, q] * e1z
+        place[1, b] = rel[0, q] * e2x + rel[1, q] * e2y + rel[2, q] * e2z
+        place[2, b] = t
+        place[3, b] = r_j * r_j
+        # a line's tube at j: the beam's cross-section there shared among the lines;
+        # (|p|^2 - r_j^2) / 2 r_j: the distance outside j near its edge, no root
+        place[4, b] = 1.0 / (4.0 * r_j * math.sqrt((wa * wa + wb * wb) / rays) + 1e-300)
+    for b in range(count):
+        c1, c2, t, r_j2, inv_tube = place[0, b], place[1, b], place[2, b], place[3, b], place[4, b]
+        tD = t * distance
+        t2 = t * t
+        for m in range(rays):
+            # squared distance from j's centre to line m, between the centres' planes
+            px = c1 - r_i * ax[m]
+            py = c2 - r_i * ay[m]
+            along = px * wx[m] + py * wy[m] + tD
+            lam = min(1.0, max(0.0, along * inv_w2[m]))
+            dd = px * px + py * py + t2 - lam * (2.0 * along - lam * w2[m])
+            trans[m] *= 1.0 - min(1.0, max(0.0, 0.5 - (dd - r_j2) * inv_tube))
     # lines weighted by cos^4 of their tilt
     seen, total = 0.0, 0.0
-    d2 = distance * distance
     for m in range(rays):
-        tilt2 = r_k * r_k * pattern[5, lo + m] + r_i * r_i * pattern[4, lo + m] - 2.0 * r_i * r_k * pattern[6, lo + m]
-        c = d2 / (d2 + tilt2)
+        c = d2 * inv_w2[m]                # cos^2 of the tilt: D^2 / |w|^2
         seen += c * c * trans[m]
         total += c * c
     return seen / total
@@ -212,7 +217,9 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
     rel_rad = np.empty(longest)
     near = np.empty(longest, dtype=np.bool_)
     trans = np.empty(rays)
+    line_wx, line_wy, line_w2, line_inv_w2 = np.empty(rays), np.empty(rays), np.empty(rays), np.empty(rays)
     blockers = np.empty(longest, dtype=np.int64)
+    place = np.empty((5, longest))
     for i in range(n_owned):
         m = 0
         for p in range(start[i], start[i + 1]):
@@ -278,8 +285,9 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
                 lo, lines = level_size[0], level_size[1]
             else:
                 lo, lines = level_size[0] + level_size[1], level_size[2]
-            f = min(f * beam_transmittance(pattern, lo, lines, trans, near, blockers, ux, uy, uz, dist, radius[i], r_j,
-                                           rel, rel_dist2, rel_rad, q - 1), left)
+            f = min(f * beam_transmittance(pattern, lo, lines, trans, line_wx, line_wy, line_w2, line_inv_w2, near,
+                                           blockers, place, ux, uy, uz, dist, radius[i], r_j, rel, rel_dist2,
+                                           rel_rad, q - 1), left)
             left -= f
             if pending_lo or pending_hi:
                 # the part of k's cap (seen from i's centre, of the area of f) beyond

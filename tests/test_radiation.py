@@ -30,7 +30,8 @@ def test_two_spheres_match_ray_tracing_in_any_orientation(gap):
     reference = ray_trace(centres, [0.5, 0.5], 0, RAYS)[1]
     sigma = np.sqrt(reference / RAYS)                                 # Monte-Carlo error
     for points, tolerance in ((400, 0.07), (10000, 0.02)):
-        values = [view_factors(_rotated(centres, seed), [0.5, 0.5], surface_points=points, cutoff=10.0)[0, 1]
+        values = [view_factors(_rotated(centres, seed), [0.5, 0.5], surface_points=points, cutoff=10.0,
+                               shadowing="points")[0, 1]
                   for seed in range(4)]
         assert np.ptp(values) < 1e-12                                  # no dependence on orientation
         assert abs(values[0] - reference) < tolerance * reference + 3 * sigma
@@ -46,16 +47,17 @@ def test_reciprocity_of_unequal_spheres_far_apart():
 
 
 def test_shadowing_against_ray_tracing():
-    """Three spheres: in line the far one is hidden (ray tracing agrees: 0); offset,
-    the model's blind angle (5.3.3: caps are judged from the centre of i) loses part
-    of the partly hidden sphere: at most 0.003 of i's radiation here."""
+    """Three spheres and the surface points (shadowing = points): in line the far one is
+    hidden (ray tracing agrees: 0); offset, the model's blind angle (5.3.3: caps are
+    judged from the centre of i) loses part of the partly hidden sphere: at most 0.003
+    of i's radiation here (the beams, tests/test_beams.py, see past the blocker)."""
     in_line = [[0, 0, 0], [1.5, 0, 0], [3.0, 0, 0]]
     assert ray_trace(in_line, [0.5] * 3, 0, RAYS)[2] == 0.0
-    assert view_factors(in_line, [0.5] * 3, cutoff=5.0)[0, 2] == 0.0
+    assert view_factors(in_line, [0.5] * 3, cutoff=5.0, shadowing="points")[0, 2] == 0.0
     for offset in (0.6, 1.2):
         centres = [[0, 0, 0], [1.5, 0, 0], [3.0, offset, 0]]
         reference = ray_trace(centres, [0.5] * 3, 0, RAYS)
-        F = view_factors(centres, [0.5] * 3, surface_points=10000, cutoff=5.0).toarray()[0]
+        F = view_factors(centres, [0.5] * 3, surface_points=10000, cutoff=5.0, shadowing="points").toarray()[0]
         assert abs(F[1] - reference[1]) < 0.02 * reference[1]
         assert -0.003 < F[2] - reference[2] < 0.001
         assert F[2] <= reference[2] + 0.001                            # the blind angle only hides
@@ -94,14 +96,16 @@ def test_dense_bed_view_factors_sum_to_what_the_cutoff_sees(phi, expected):
     assert np.abs(model - reference).sum() < 0.15
 
 
+@pytest.mark.parametrize("shadowing", ["points", "beams"])
 @pytest.mark.parametrize("solid_angle", ["exact", "fit"])
-def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_walls(solid_angle):
+def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_walls(solid_angle, shadowing):
     """Row sums of F (particles and the two planes) never exceed 1, whatever the sizes:
     each neighbour gets at most what the nearer ones left. Without that budget a
     dense polydisperse bed reached 1.03 (the ratio of a cap's free points to its
     points overshoots where few points fall inside)."""
     from radiation.view_factors import (half_pair_rows, row_view_factors, equal_area_points, point_layout,
                                         transpose_pairs)
+    from radiation.beams import beam_pattern, beam_view_factors
     from radiation.exact import table
     from pdem.neighbours import Frame, NeighbourList
     scene = scene_from({"particles": {"volume_fraction": 0.6, "density": 1.0, "seed": 3, "size_distribution": "uniform",
@@ -119,11 +123,16 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     nlist.build(x, r, n, np.ones(3), 0.0)
     start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
     rows = half_pair_rows(start)
-    points = equal_area_points(400)
     F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-    F_wall = row_view_factors(x, r, n, start, rows, cols, codes, *transpose_pairs(n, start, cols), np.ones(n),
-                              F_ij, F_ji, np.zeros((27, 3)), points, *point_layout(points),
-                              cutoff, np.ones(2, dtype=np.int64), L[1], solid_angle == "exact", table())
+    common = (x, r, n, start, rows, cols, codes, *transpose_pairs(n, start, cols), np.ones(n), F_ij, F_ji,
+              np.zeros((27, 3)))
+    if shadowing == "points":
+        points = equal_area_points(400)
+        F_wall = row_view_factors(*common, points, *point_layout(points), cutoff, np.ones(2, dtype=np.int64), L[1],
+                                  solid_angle == "exact", table())
+    else:
+        F_wall = beam_view_factors(*common, beam_pattern(64), 64, cutoff, np.ones(2, dtype=np.int64), L[1],
+                                   solid_angle == "exact", table())
     sums = np.bincount(rows, F_ij, n) + np.bincount(cols, F_ji, n) + F_wall.sum(axis=1)
     assert F_ij.min() >= 0.0 and F_ji.min() >= 0.0 and F_wall.min() >= 0.0
     assert sums.max() <= 1.0 + 1e-12
