@@ -85,9 +85,11 @@ def advise(scene, tolerance=0.01, table=None):
     warnings = []
     thermal = _advise_thermal(scene, tolerance, table, warnings)
     radiation = _advise_radiation(scene, tolerance, table, thermal, warnings)
-    if d.max_diameter / d.min_diameter > 2.0 and radiation["model"] != "none":
+    if (d.max_diameter / d.min_diameter > 2.0 and radiation["model"] != "none"
+            and scene.radiation.solid_angle == "fit"):
         warnings.append(f"size ratio {d.max_diameter / d.min_diameter:.3g}: the view-factor fit (5.21-5.24) was "
-                        "calibrated for equal spheres; unequal pairs may err by several % (issue 12)")
+                        "calibrated for equal spheres; unequal pairs may err by several %: use "
+                        "radiation.solid_angle = 'exact'")
     return {"tolerance": tolerance, "thermal": thermal, "radiation": radiation, "warnings": warnings}
 
 

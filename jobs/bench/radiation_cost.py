@@ -3,11 +3,13 @@
 
 Cost: jobs/scenes/radiation_shear.toml (3,738 particles, Lees-Edwards, radial
 thermal model with 10 shells, 300-1000 K, eps = 1) with radiation off (the
-baseline: a sheared-box step with thermal on) and on, for N_p = 100, 400, 1,600,
-10,000 surface points at the default intervals, for several update and
-view-factor intervals at N_p = 400, and for grey particles (eps = 0.7) with the
-exact and the iterative reflection. Variants run interleaved `--reps` times;
-overhead = median wall time / median baseline wall time - 1.
+baseline: a sheared-box step with thermal on) and on: the beams (the default
+shadowing) with 32, 64, 128 lines, the surface points with N_p = 100, 400, 1,600,
+10,000 at the default intervals, several update and view-factor intervals at
+N_p = 400, and grey particles (eps = 0.7) with the exact and the iterative
+reflection. Variants run interleaved `--reps` times; overhead = median wall time /
+median baseline wall time - 1. `--only NAME ...` runs the baseline and the named
+variants.
 
 Accuracy, for every variant:
 - view factors against Monte-Carlo ray tracing (tests/raytrace.py, independent of
@@ -21,7 +23,7 @@ Accuracy, for every variant:
 - reflection: the iterative heat rates against the exact ones (largest error over
   the largest rate).
 
-    python jobs/bench/radiation_cost.py [--steps 4060] [--reps 3]
+    python jobs/bench/radiation_cost.py [--steps 4060] [--reps 3] [--only "beams=64" "N_p=400"]
 """
 import argparse
 import json
@@ -101,11 +103,11 @@ def staleness_over_run(sets, warmup, steps):
             "stale_heat_rate_error_mean": float(np.mean(rate_errors)), "stale_heat_rate_error_max": max(rate_errors)}
 
 
-def two_sphere_error(points, references):
+def two_sphere_error(shading, references):
     from radiation import view_factors
     worst = 0.0
     for gap, reference in references.items():
-        F = view_factors([[0, 0, 0], [1.0 + 0.5 * gap, 0, 0]], [0.5, 0.5], surface_points=points, cutoff=10.0)[0, 1]
+        F = view_factors([[0, 0, 0], [1.0 + 0.5 * gap, 0, 0]], [0.5, 0.5], cutoff=10.0, **shading)[0, 1]
         worst = max(worst, abs(F / reference - 1.0))
     return worst
 
@@ -123,10 +125,10 @@ def bed_reference():
     return x, r, L, i, ray_trace_in_periodic_bed(x, r, L, i, RAYS)
 
 
-def bed_error(points, bed):
+def bed_error(shading, bed):
     from radiation import view_factors
     x, r, L, i, reference = bed
-    row = view_factors(x, r, box=L, surface_points=points)[i].toarray().ravel()
+    row = view_factors(x, r, box=L, **shading)[i].toarray().ravel()
     return float(np.abs(row - reference).sum()), float(row.sum() - reference.sum())
 
 
@@ -153,14 +155,20 @@ def main():
     parser.add_argument("--warmup", type=int, default=500)
     parser.add_argument("--steps", type=int, default=4060, help="DEM steps timed (406 per thermal step here)")
     parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--only", nargs="+", default=None, help="variants to run beside the baseline")
     args = parser.parse_args()
+    points = "radiation.shadowing='points'"
     variants = [("baseline", ["radiation.model='none'"])]
-    variants += [(f"N_p={p}", [f"radiation.surface_points={p}"]) for p in (100, 400, 1600, 10000)]
-    variants += [(f"N_p=400 update={u} view_factors={v}", ["radiation.surface_points=400", f"radiation.update_interval={u}",
+    variants += [(f"beams={k}", [f"radiation.beam_rays={k}"]) for k in (32, 64, 128)]
+    variants += [(f"N_p={p}", [points, f"radiation.surface_points={p}"]) for p in (100, 400, 1600, 10000)]
+    variants += [(f"N_p=400 update={u} view_factors={v}", [points, "radiation.surface_points=400",
+                                                          f"radiation.update_interval={u}",
                                                           f"radiation.view_factor_interval={v}"])
                  for u, v in ((1, 1), (1, 3), (1, 5), (1, 30), (5, 1))]
     variants += [(f"eps=0.7 {how}", ["radiation.emissivity=0.7", f"radiation.reflection='{how}'"])
                  for how in ("exact", "iterative")]
+    if args.only:
+        variants = [(name, sets) for name, sets in variants if name == "baseline" or name in args.only]
     walls = {name: [] for name, _ in variants}
     last = {}
     for _ in range(args.reps):            # interleaved: drifts of the machine hit all alike
@@ -180,13 +188,16 @@ def main():
                "coupling_interval": sim.thermal.interval, "thermal_steps": sim.thermal.steps}
         if name != "baseline":
             rad = sim.thermal.radiation
-            points = len(rad.points[0])
-            row.update({"surface_points": points, "update_interval": rad.update_interval,
+            if rad.shadowing == "points":
+                shading = {"shadowing": "points", "surface_points": len(rad.points[0])}
+            else:
+                shading = {"shadowing": "beams", "beam_rays": rad.beam_rays}
+            row.update({**shading, "update_interval": rad.update_interval,
                         "view_factor_interval": rad.view_factor_interval, "emissivity": rad.eps,
                         "reflection": rad.reflection, "radiation_escaping": rad.escaping,
-                        "two_sphere_max_relative_error": two_sphere_error(points, references)})
+                        "two_sphere_max_relative_error": two_sphere_error(shading, references)})
             row.update(staleness_over_run(sets, args.warmup, args.steps))
-            row["bed_row_abs_error"], row["bed_row_sum_error"] = bed_error(points, bed)
+            row["bed_row_abs_error"], row["bed_row_sum_error"] = bed_error(shading, bed)
             if rad.eps < 1.0 and rad.reflection == "iterative":
                 row["iterative_vs_exact_max_error"], row["bounces"], row["exact_cg_iterations"] = reflection_error(sets)
         rows.append(row)

@@ -132,6 +132,8 @@ def knob_sets(knob, value):
     if knob == "integration.steps_per_contact":       # the same simulated time: steps follow dt
         steps = int(round(BED_STEPS[0] * value / 64))
         base = [f"integration.steps={steps}", f"output.series_interval={max(1, steps // 200)}"]
+    if knob == "radiation.surface_points":             # the points' knob: their shadowing
+        base = ["radiation.shadowing='points'"]
     if knob == "radiation.reflection_tolerance":
         if value is None:
             return base + ["radiation.radiosity_tolerance=1e-12"]
@@ -234,11 +236,12 @@ def view_factor_rows(points=(50, 100, 200, 400, 1600)):
     bed = bed_reference()
     rows = []
     timing = {}
-    two_sphere_error(points[0], references)        # compile first: the timings are of the marking
+    two_sphere_error({"shadowing": "points", "surface_points": points[0]}, references)   # compile first
     for n in points:
         t0 = time.perf_counter()
-        two = two_sphere_error(n, references)
-        abs_err, sum_err = bed_error(n, bed)
+        shading = {"shadowing": "points", "surface_points": n}
+        two = two_sphere_error(shading, references)
+        abs_err, sum_err = bed_error(shading, bed)
         timing[n] = time.perf_counter() - t0
         rows.append({"knob": "radiation.surface_points", "value": n, "quantity": "view_factor_two_spheres",
                      "error": two, "error_stat": 0.0, "relative_cost": timing[n]})

@@ -7,9 +7,11 @@ a periodic box of 12,800; the update is radiation.view_factors' kernel
 (row_view_factors: every owned particle's neighbours within the cutoff, nearest
 first, with shadowing), the pair listing cKDTree(boxsize).query_pairs(cutoff).
 Also the row sums (at most 1 by construction) and, with --trace, the central
-particle's row against ray tracing (tests/raytrace.py).
+particle's row against ray tracing (tests/raytrace.py). Both shadowings (beams with
+--rays lines, surface points with --points) are timed interleaved in one invocation.
 
-    python jobs/bench/view_factor_speed.py [--points 400] [--reps 5] [--solid-angle exact|fit]
+    python jobs/bench/view_factor_speed.py [--points 400] [--rays 64] [--reps 5] [--solid-angle exact|fit]
+        [--shadowing both|beams|points] [--trace RAYS]
 """
 import argparse
 import json
@@ -41,9 +43,11 @@ def bed(phi=0.55, count=1600, tiles=2, seed=4):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--points", type=int, default=400)
+    parser.add_argument("--rays", type=int, default=64, help="radiation.beam_rays")
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--cutoff", type=float, default=3.0, help="centre distance in diameters")
     parser.add_argument("--solid-angle", default="exact", choices=("exact", "fit"))
+    parser.add_argument("--shadowing", default="both", choices=("both", "beams", "points"))
     parser.add_argument("--trace", type=int, default=0, help="rays for the central particle's traced row")
     args = parser.parse_args()
     from radiation import view_factors
@@ -51,35 +55,43 @@ def main():
     x, r, L = bed()
     n = len(r)
     cutoff = args.cutoff * 2.0 * r.max()
-    F = view_factors(x, r, box=L, surface_points=args.points, cutoff=cutoff, solid_angle=args.solid_angle)  # compiles
-    update, listing = [], []
+    kinds = ("beams", "points") if args.shadowing == "both" else (args.shadowing,)
+
+    def update(kind, timing=None):
+        return view_factors(x, r, box=L, surface_points=args.points, beam_rays=args.rays, cutoff=cutoff,
+                            solid_angle=args.solid_angle, shadowing=kind, timings=timing)
+
+    F = {kind: update(kind) for kind in kinds}       # compiles
+    times = {kind: [] for kind in kinds}
+    listing = []
     for _ in range(args.reps):                      # interleaved
-        t0 = time.perf_counter()
-        F = view_factors(x, r, box=L, surface_points=args.points, cutoff=cutoff, solid_angle=args.solid_angle,
-                         timings=(timing := {}))
-        update.append(timing["rows"])
+        for kind in kinds:
+            timing = {}
+            F[kind] = update(kind, timing)
+            times[kind].append(timing["rows"])
         t1 = time.perf_counter()
         tree = scipy.spatial.cKDTree(x, boxsize=L)
         pairs = tree.query_pairs(cutoff, output_type="ndarray")
         listing.append(time.perf_counter() - t1)
-        del t0
-    sums = np.asarray(F.sum(axis=1)).ravel()
-    out = {"particles": n, "surface_points": args.points, "cutoff_d": args.cutoff, "solid_angle": args.solid_angle,
-           "pairs_within_cutoff_per_particle": 2 * len(pairs) / n,
-           "update_us_per_particle": 1e6 * float(np.median(update)) / n,
-           "ckdtree_pairs_us_per_particle": 1e6 * float(np.median(listing)) / n,
-           "ratio_update_to_ckdtree": float(np.median(np.array(update) / np.array(listing))),
-           "row_sum_max": float(sums.max()), "row_sum_mean": float(sums.mean())}
+    out = {"particles": n, "surface_points": args.points, "beam_rays": args.rays, "cutoff_d": args.cutoff,
+           "solid_angle": args.solid_angle, "pairs_within_cutoff_per_particle": 2 * len(pairs) / n,
+           "ckdtree_pairs_us_per_particle": 1e6 * float(np.median(listing)) / n}
     if args.trace:
         from raytrace import ray_trace_in_periodic_bed
         i = int(np.argmin(np.linalg.norm(x - L / 2, axis=1)))
         reference = ray_trace_in_periodic_bed(x, r, L, i, args.trace, cutoff=cutoff)
-        row = F[i].toarray().ravel()
-        seen = (row > 0) | (reference > 0)
-        touching = exact_view_factor(1.0, 0.5, 0.5)
-        error = np.abs(row - reference)[seen] / touching
-        out.update(trace_rays=args.trace, error_mean_of_touching=float(error.mean()),
-                   error_max_of_touching=float(error.max()))
+        out["trace_rays"] = args.trace
+    for kind in kinds:
+        sums = np.asarray(F[kind].sum(axis=1)).ravel()
+        row = {"update_us_per_particle": 1e6 * float(np.median(times[kind])) / n,
+               "ratio_update_to_ckdtree": float(np.median(np.array(times[kind]) / np.array(listing))),
+               "row_sum_max": float(sums.max()), "row_sum_mean": float(sums.mean())}
+        if args.trace:
+            model = F[kind][i].toarray().ravel()
+            seen = (model > 0) | (reference > 0)
+            error = np.abs(model - reference)[seen] / exact_view_factor(1.0, 0.5, 0.5)
+            row.update(error_mean_of_touching=float(error.mean()), error_max_of_touching=float(error.max()))
+        out[kind] = row
     print(json.dumps(out, indent=1))
 
 
