@@ -1,5 +1,5 @@
 """Shadowing by beams: view factors with the parallax of the emitter's own size
-(`radiation.shadowing = "beams"`, the default).
+(`radiation.shadowing = "beams"`; the default is the dissertation's surface points).
 
 Judging shadows from i's centre (the surface-point model, 5.3.3) errs where the
 blocker is close to i: from the part of i's surface beside the blocker the far

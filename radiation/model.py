@@ -192,7 +192,7 @@ class RadiationModel(Model):
         else:
             F_wall = row_view_factors(*common, *self.points, self.cutoff, self.wall_flags, self.height, self.exact,
                                       self.table)
-        del bstart, bpair
+        del bstart, bpair, common        # the transpose is freed here, before the pairs are kept
         self.wall_af = area[:n, None] * F_wall
         ghost = np.nonzero(cols >= n)[0]
         if len(ghost):       # the ghost's half, A_j F_ji / 2, was computed on j's own rank

@@ -494,14 +494,14 @@ def half_pair_rows(start):
 
 
 def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="exact",
-                 shadowing="beams", beam_rays=64, timings=None):
+                 shadowing="points", beam_rays=64, timings=None):
     """View factors F[i, j] (scipy.sparse.csr_matrix) from particle i to particle j,
     summed over all periodic images of j that i sees within `cutoff` (largest
     centre-to-centre distance; None: three times the largest diameter). box: the
     periodic box lengths, or None for no periodic images. solid_angle: "fit" (the
     dissertation's corrected solid angle, 5.21-5.24) or "exact" (the two-sphere integral).
-    shadowing: "beams" (radiation/beams.py: beam_rays lines per pair, with the
-    emitter's parallax) or "points" (surface_points judged from i's centre, 5.10-5.20).
+    shadowing: "points" (surface_points judged from i's centre, 5.10-5.20) or "beams"
+    (radiation/beams.py: beam_rays lines per pair, with the emitter's parallax).
     timings: a dict that receives the seconds of the rows kernel ("rows"), the update a run makes.
 
     The same kernels as a run: the images within the cutoff of the box are added as

@@ -49,7 +49,7 @@ def test_three_spheres_are_within_3_percent_of_the_unshadowed_factor_beyond_25_d
         f_max = exact_view_factor(d_k, 0.5, 0.5)
         for seed in (0, 1):
             centres = _three(d_j, d_k, alpha) @ _rotation(seed).T
-            F = view_factors(centres, [0.5] * 3, cutoff=5.0, beam_rays=rays)[0, 2]
+            F = view_factors(centres, [0.5] * 3, cutoff=5.0, beam_rays=rays, shadowing="beams")[0, 2]
             noise = math.sqrt(reference / RAYS_THREE)
             assert abs(F - reference) < 0.03 * f_max + 2 * noise, (d_j, d_k, alpha, seed, (F - reference) / f_max)
         if rays == BEAM_RAYS[0]:
@@ -107,7 +107,7 @@ def test_unshadowed_pairs_keep_the_exact_factor_and_reciprocity(ratio):
         distance = r.sum() + gap * r.min()
         for seed in range(3):
             centres = np.array([[0.0, 0.0, 0.0], [distance, 0.0, 0.0]]) @ _rotation(seed).T
-            F = view_factors(centres, r, cutoff=50.0).toarray()
+            F = view_factors(centres, r, cutoff=50.0, shadowing="beams").toarray()
             assert abs(F[0, 1] / exact_view_factor(distance, r[0], r[1]) - 1) < 1e-6
             assert abs(r[0] ** 2 * F[0, 1] / (r[1] ** 2 * F[1, 0]) - 1) < 1e-6
 
@@ -116,11 +116,12 @@ def test_a_sphere_in_line_behind_an_equal_one_is_hidden_and_a_bed_row_never_exce
     in_line = [[0, 0, 0], [1.5, 0, 0], [3.0, 0, 0]]
     assert ray_trace(in_line, [0.5] * 3, 0, 1_000_000)[2] == 0.0
     # the soft edges of the lines at the blocker's rim let through 0.22 % of the factor
-    assert view_factors(in_line, [0.5] * 3, cutoff=5.0)[0, 2] < 0.005 * exact_view_factor(3.0, 0.5, 0.5)
+    hidden = view_factors(in_line, [0.5] * 3, cutoff=5.0, shadowing="beams")[0, 2]
+    assert hidden < 0.005 * exact_view_factor(3.0, 0.5, 0.5)
     rng = np.random.default_rng(5)                     # polydisperse and jammed: row sums by the budget
     x = rng.random((400, 3)) * 6.0
     r = rng.uniform(0.2, 0.8, 400)
-    sums = np.asarray(view_factors(x, r, box=[6.0, 6.0, 6.0], cutoff=4.0).sum(axis=1)).ravel()
+    sums = np.asarray(view_factors(x, r, box=[6.0, 6.0, 6.0], cutoff=4.0, shadowing="beams").sum(axis=1)).ravel()
     assert sums.max() <= 1.0 + 1e-12
 
 

@@ -167,14 +167,16 @@ def test_per_rank_snapshot_files_join_into_the_gathered_layout(tmp_path):
             assert a["snapshots"][step].attrs["time"] == b["snapshots"][step].attrs["time"]
 
 
-def test_radiation_on_one_and_two_ranks_agree(tmp_path):
+@pytest.mark.parametrize("shadowing", ["points", "beams"])
+def test_radiation_on_one_and_two_ranks_agree(tmp_path, shadowing):
     """The view factors of pairs split by a slab face use F_ji from the other rank, and
     between view-factor updates the pair factors migrate with their particles;
-    temperatures per id must not depend on the split."""
+    temperatures per id must not depend on the split (the beams: nor on the order in
+    which a row meets its neighbours)."""
     scene = os.path.join(SCENES, "radiation_shear.toml")
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"
     extra = ["--set", "thermal.coupling_interval=10", "--set", "radiation.emissivity=0.7",
-             "--set", "radiation.view_factor_interval=20"]
+             "--set", "radiation.view_factor_interval=20", "--set", f"radiation.shadowing='{shadowing}'"]
     for ranks, out in ((1, one), (2, two)):
         result = pdem_run(ranks, scene, out, "--steps", "400", *SMALL, *extra)
         assert result.returncode == 0, result.stderr
@@ -189,12 +191,14 @@ def test_radiation_on_one_and_two_ranks_agree(tmp_path):
         assert np.all(np.abs(x - y) <= 1e-3 * np.abs(x).max())
 
 
-def test_radiating_walls_on_one_and_two_ranks_agree(tmp_path):
+@pytest.mark.parametrize("shadowing", ["points", "beams"])
+def test_radiating_walls_on_one_and_two_ranks_agree(tmp_path, shadowing):
     """Wall-bounded shear with hot walls radiating: the wall factors migrate with their
     particles; temperatures, energies and series agree per id."""
     scene = os.path.join(SCENES, "wall_shear.toml")
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"
     extra = ["--set", "radiation.model='view_factor'", "--set", "thermal.top_temperature=1000.0",
+             "--set", f"radiation.shadowing='{shadowing}'",
              "--set", "thermal.coupling_interval=10", "--set", "radiation.view_factor_interval=5",
              "--set", "particles.velocity_fluctuation=0.02",
              "--set", "output.series_interval=20", "--set", "output.snapshot_interval=100"]

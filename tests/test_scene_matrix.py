@@ -164,12 +164,12 @@ def test_choice_runs_on_one_rank(tmp_path, key, choice):
 @pytest.mark.parametrize("rays", [32, 64, 128])
 def test_every_beam_rays_value_runs(tmp_path, rays):
     """radiation.beam_rays takes a fixed set of values (its tuned lattices): each runs."""
-    scene = write_scene(tmp_path, merged(THERMAL, RADIATION, {"radiation": {"beam_rays": rays}}))
+    scene = write_scene(tmp_path, merged(THERMAL, RADIATION, {"radiation": {"shadowing": "beams", "beam_rays": rays}}))
     out = tmp_path / "results.h5"
     code, stdout, stderr = cli(["run", str(scene), "--out", str(out)])
     assert code == 0, stderr
     assert_results(out, 1)
-    scene = write_scene(tmp_path / "bad", merged(THERMAL, RADIATION, {"radiation": {"beam_rays": 48}}))
+    scene = write_scene(tmp_path / "bad", merged(THERMAL, RADIATION, {"radiation": {"shadowing": "beams", "beam_rays": 48}}))
     code, stdout, stderr = cli(["run", str(scene), "--out", str(tmp_path / "bad.h5")])
     assert code != 0 and "radiation.beam_rays" in stderr and "one of 32, 64, 128" in stderr
     assert not (tmp_path / "bad.h5").exists()

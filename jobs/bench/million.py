@@ -9,7 +9,7 @@ step of each phase (DEM, thermal, radiation) over the steps run.
 --coupling K: a thermal step (with radiation) every K DEM steps, so a short run sees
 every model; the first K steps (to the first thermal step, which computes the view
 factors) are timed on their own, then --steps more by phase. --no-radiation /
---no-thermal drop models.
+--no-thermal drop models; --shadowing beams the radiation's beams.
 """
 import argparse
 import json
@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 
-def scene_text(n, phi, thermal, radiation, coupling):
+def scene_text(n, phi, thermal, radiation, coupling, shadowing="points"):
     edge = (n * math.pi / 6.0 / phi) ** (1.0 / 3.0)
     text = (f'[particles]\ncount = {n}\ndiameter = 1e-3\ndensity = 2500.0\nseed = 5\n'
             f'[box]\nboundary = "lees_edwards"\nsize = [{edge * 1e-3!r}, {edge * 1e-3!r}, {edge * 1e-3!r}]\n'
@@ -30,7 +30,7 @@ def scene_text(n, phi, thermal, radiation, coupling):
                  f'top_temperature = 1200.0\nbottom_temperature = 1000.0\nfixed_region_thickness = 2e-3\n'
                  f'coupling_interval = {coupling}\n')
     if radiation:
-        text += '[radiation]\nmodel = "view_factor"\nemissivity = 0.8\n'
+        text += f'[radiation]\nmodel = "view_factor"\nemissivity = 0.8\nshadowing = "{shadowing}"\n'
     return text
 
 
@@ -59,6 +59,7 @@ def main():
     parser.add_argument("--coupling", type=int, default=10)
     parser.add_argument("--no-thermal", action="store_true")
     parser.add_argument("--no-radiation", action="store_true")
+    parser.add_argument("--shadowing", default="points", choices=("points", "beams"))
     args = parser.parse_args()
     from mpi4py import MPI
     from decomposition import make_domain
@@ -70,7 +71,7 @@ def main():
     import radiation.model, thermal.model  # noqa: F401  the libraries a run imports, before its arrays
     rss_libraries = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     t0 = time.perf_counter()
-    scene = load_scene(text=scene_text(args.n, args.phi, thermal, radiation, args.coupling))
+    scene = load_scene(text=scene_text(args.n, args.phi, thermal, radiation, args.coupling, args.shadowing))
     sim = Simulation(scene, make_domain(scene, comm))
     setup = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     rss_setup = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024

@@ -159,7 +159,7 @@ def main():
     args = parser.parse_args()
     points = "radiation.shadowing='points'"
     variants = [("baseline", ["radiation.model='none'"])]
-    variants += [(f"beams={k}", [f"radiation.beam_rays={k}"]) for k in (32, 64, 128)]
+    variants += [(f"beams={k}", ["radiation.shadowing='beams'", f"radiation.beam_rays={k}"]) for k in (32, 64, 128)]
     variants += [(f"N_p={p}", [points, f"radiation.surface_points={p}"]) for p in (100, 400, 1600, 10000)]
     variants += [(f"N_p=400 update={u} view_factors={v}", [points, "radiation.surface_points=400",
                                                           f"radiation.update_interval={u}",
