@@ -40,7 +40,7 @@ import numpy as np
 from pdem.jit import inline, kernel
 
 from .exact import tabulated_view_factor_u
-from .view_factors import cap_fraction, order_by_gap
+from .view_factors import cap_fraction, order_by_gap, row_neighbours, row_scratch
 
 # lines: (Korobov generator g, shift, disc map), the best of jobs/bench/beam_lattices.py
 # (the lowest RMS error of the soft blocked fraction over 3,000 random blocker
@@ -201,16 +201,7 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
     F_wall = np.zeros((n_owned, 2))
     level_size = beam_levels(rays)
     log_r = np.log(radius)
-    longest = 0
-    for i in range(n_owned):
-        longest = max(longest, start[i + 1] - start[i] + bstart[i + 1] - bstart[i])
-    gaps = np.empty(longest)
-    dists = np.empty(longest)
-    near_j = np.empty(longest, dtype=np.int64)
-    near_code = np.empty(longest, dtype=np.int64)
-    near_pair = np.empty(longest, dtype=np.int64)     # the pair, negative (-1 - p) where i is its partner
-    order = np.empty(longest, dtype=np.int64)
-    bucket_fill = np.empty(longest + 1, dtype=np.int64)
+    longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
     rel = np.empty((3, longest))                       # in gap order: relative position, distance, radius
     rel_dist = np.empty(longest)
     rel_dist2 = np.empty(longest)
@@ -221,21 +212,8 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
     blockers = np.empty(longest, dtype=np.int64)
     place = np.empty((5, longest))
     for i in range(n_owned):
-        m = 0
-        for p in range(start[i], start[i + 1]):
-            near_j[m], near_code[m], near_pair[m] = cols[p], codes[p], p
-            m += 1
-        for q in range(bstart[i], bstart[i + 1]):
-            p = bpair[q]
-            near_j[m], near_code[m], near_pair[m] = rows[p], 26 - codes[p], -1 - p    # the opposite image
-            m += 1
-        for e in range(m):
-            j, c = near_j[e], near_code[e]
-            dx = x[j, 0] + shift[c, 0] - x[i, 0]
-            dy = x[j, 1] + shift[c, 1] - x[i, 1]
-            dz = x[j, 2] + shift[c, 2] - x[i, 2]
-            dists[e] = math.sqrt(dx * dx + dy * dy + dz * dz)
-            gaps[e] = dists[e] - radius[i] - radius[j]
+        m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
+                           dists, gaps)
         order_by_gap(gaps, m, order, bucket_fill)
         for q in range(m):
             e = order[q]

@@ -346,6 +346,47 @@ def order_by_gap(gaps, m, order, fill):
         order[b + 1] = e
 
 
+@inline
+def row_scratch(n_owned, start, bstart):
+    """The longest row (half-list row and transposed pairs) and the per-neighbour scratch
+    of row_neighbours and order_by_gap for it."""
+    longest = 0
+    for i in range(n_owned):
+        longest = max(longest, start[i + 1] - start[i] + bstart[i + 1] - bstart[i])
+    gaps = np.empty(longest)
+    dists = np.empty(longest)
+    near_j = np.empty(longest, dtype=np.int64)
+    near_code = np.empty(longest, dtype=np.int64)
+    near_pair = np.empty(longest, dtype=np.int64)     # the pair, negative (-1 - p) where i is its partner
+    order = np.empty(longest, dtype=np.int64)
+    bucket_fill = np.empty(longest + 1, dtype=np.int64)
+    return longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill
+
+
+@inline
+def row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair, dists,
+                   gaps):
+    """The neighbours of owned i from its half-list row and the transposed pairs that
+    name it: partner, image code, pair (negative, -1 - p, where i is the partner),
+    centre distance and surface gap; returns their count."""
+    m = 0
+    for p in range(start[i], start[i + 1]):
+        near_j[m], near_code[m], near_pair[m] = cols[p], codes[p], p
+        m += 1
+    for q in range(bstart[i], bstart[i + 1]):
+        p = bpair[q]
+        near_j[m], near_code[m], near_pair[m] = rows[p], 26 - codes[p], -1 - p    # the opposite image
+        m += 1
+    for e in range(m):
+        j, c = near_j[e], near_code[e]
+        dx = x[j, 0] + shift[c, 0] - x[i, 0]
+        dy = x[j, 1] + shift[c, 1] - x[i, 1]
+        dz = x[j, 2] + shift[c, 2] - x[i, 2]
+        dists[e] = math.sqrt(dx * dx + dy * dy + dz * dz)
+        gaps[e] = dists[e] - radius[i] - radius[j]
+    return m
+
+
 @kernel
 def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
                      points, ring_start, ring_theta, masks, counts, nearest, cutoff, walls, height, exact, table):
@@ -374,37 +415,15 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     free = np.empty(1 + 2 * points.shape[0], dtype=np.int64)
     margin = 1.5 * math.sqrt(4.0 * math.pi / points.shape[0])      # beyond any direction's nearest point
     log_r = np.log(radius)
-    longest = 0
-    for i in range(n_owned):
-        longest = max(longest, start[i + 1] - start[i] + bstart[i + 1] - bstart[i])
-    gaps = np.empty(longest)
-    dists = np.empty(longest)
-    near_j = np.empty(longest, dtype=np.int64)
-    near_code = np.empty(longest, dtype=np.int64)
-    near_pair = np.empty(longest, dtype=np.int64)     # the pair, negative (-1 - p) where i is its partner
-    order = np.empty(longest, dtype=np.int64)
-    bucket_fill = np.empty(longest + 1, dtype=np.int64)
+    longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
     pair_f = np.empty(longest)                         # in gap order: the pair factor, -1 beyond the cutoff
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
     key_cell = np.zeros(longest, dtype=np.int64)
     key_level = np.zeros(longest, dtype=np.int64)
     sink = np.uint64(0)                                # the reads ahead, kept from being optimised away
     for i in range(n_owned):
-        m = 0
-        for p in range(start[i], start[i + 1]):
-            near_j[m], near_code[m], near_pair[m] = cols[p], codes[p], p
-            m += 1
-        for q in range(bstart[i], bstart[i + 1]):
-            p = bpair[q]
-            near_j[m], near_code[m], near_pair[m] = rows[p], 26 - codes[p], -1 - p    # the opposite image
-            m += 1
-        for e in range(m):
-            j, c = near_j[e], near_code[e]
-            dx = x[j, 0] + shift[c, 0] - x[i, 0]
-            dy = x[j, 1] + shift[c, 1] - x[i, 1]
-            dz = x[j, 2] + shift[c, 2] - x[i, 2]
-            dists[e] = math.sqrt(dx * dx + dy * dy + dz * dz)
-            gaps[e] = dists[e] - radius[i] - radius[j]
+        m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
+                           dists, gaps)
         # the planes as neighbours, pending until the sorted particles pass their gap
         # (flags, not infinite gaps: the kernels assume finite numbers)
         wall_gap_lo, wall_gap_hi = x[i, 1] - radius[i], height - x[i, 1] - radius[i]
