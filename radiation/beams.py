@@ -211,6 +211,7 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
     line_wx, line_wy, line_w2, line_inv_w2 = np.empty(rays), np.empty(rays), np.empty(rays), np.empty(rays)
     blockers = np.empty(longest, dtype=np.int64)
     place = np.empty((5, longest))
+    towards = np.zeros(2)
     for i in range(n_owned):
         m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
                            dists, gaps)
@@ -228,7 +229,7 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
         wall_gap = (x[i, 1] - radius[i], height - x[i, 1] - radius[i])
         pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
         pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
-        towards = np.zeros(2)                     # the particles' factors into each plane's half
+        towards[0] = towards[1] = 0.0             # the particles' factors into each plane's half
         left = 1.0                                # of i's emission, what no nearer neighbour took
         q = 0
         while left > 0.0:
