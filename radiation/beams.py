@@ -16,8 +16,9 @@ exact unshadowed pair factor times the beam's transmittance:
   disc. The beam is a fixed set of lines (a_m, b_m), a rank-1 lattice in the unit
   disc x disc (BEAM_LATTICES), weighted by cos^4 theta; its frame is turned towards
   the nearest blocker, so the result turns with the scene (no preferred axes).
-- A nearer neighbour j blocks line m where the line's stretch between the two
-  centres' planes passes within r_j of j's centre. Every line is a tube with the
+- A neighbour j (within the cutoff of both ends, its centre between the two centres'
+  planes) blocks line m where the line's stretch between those planes passes within
+  r_j of j's centre. Every line is a tube with the
   spacing of the lattice at j, so the edge is soft: a line is blocked by the share
   of its tube inside j, and a line that several block keeps the product of what each
   leaves (side-by-side blockers that together cover the beam hide it).
@@ -26,11 +27,14 @@ exact unshadowed pair factor times the beam's transmittance:
   neighbour at its gap that takes what the particles nearer than it do not of the
   half of i's emission facing it (F = 1/2 unshadowed).
 - Weak beams (longer cutoffs) need fewer lines for the same error in units of the
-  touching pair's factor: below STRONG half the lines, below WEAK a quarter.
+  touching pair's factor: far pairs get half or a quarter of the lines.
+- A pair's beam is the same from either end (its blockers are the particles within
+  the cutoff of both, its lines start on the disc of the end with the smaller id), so
+  it is traced once, and a pair split between two ranks gets the same beam on both.
 
 Against ray tracing (tests/test_beams.py, jobs/bench/README.md): three spheres within
 2.5 % of the unshadowed factor for alpha >= 25 deg (the centre view: 22 %); an
-interior particle of a dense bed per neighbour 0.25-0.32 % on average and 1.6-3 % at
+interior particle of a dense bed per neighbour 0.23-0.30 % on average and 1.7-3.3 % at
 most of the touching pair's factor (centre view: 1.3 % and 7-9 %).
 """
 import math
@@ -54,13 +58,12 @@ BEAM_LATTICES = {
 }
 BEAM_RAYS = (32, 64, 128)      # radiation.beam_rays: the lines of the strongest beams
 MIN_RAYS = 16
-# A beam's lines by its unshadowed factor: the pattern's error is a share of the factor,
-# so weaker beams need fewer lines for the same error in units of the touching pair's
-# factor (F_TOUCH, equal spheres): below STRONG (equal spheres beyond ~3.5 d) half the
-# lines, below WEAK (~7 d) a quarter. Within the default 3 d cutoff every beam has them
-# all: at half, a partly hidden beam at 3 d erred by up to 3.5 % of its factor.
-F_TOUCH = 0.0762
-STRONG, WEAK = F_TOUCH / 16.0, F_TOUCH / 64.0
+# A beam's lines by its pair's separation: the pattern's error is a share of the pair's
+# factor, so the weaker beams of far pairs need fewer lines for the same error in units
+# of the touching pair's factor: beyond STRONG_APART (equal spheres 3.5 d apart) half
+# the lines, beyond WEAK_APART a quarter. Within the default 3 d cutoff every beam has
+# them all: at half, a partly hidden beam at 3 d erred by up to 3.5 % of its factor.
+STRONG_APART, WEAK_APART = 3.5, 7.0     # centre distance over r_i + r_j
 
 
 def _disc(u, v, mapping):
@@ -88,7 +91,7 @@ def lattice_lines(rays, generator, shift, mapping):
 @inline
 def beam_levels(rays):
     """The lines of a beam by its strength: `rays` for the strong ones, half and a
-    quarter (at least MIN_RAYS) for those below STRONG and WEAK."""
+    quarter (at least MIN_RAYS) for pairs beyond STRONG_APART and WEAK_APART."""
     return rays, max(MIN_RAYS, rays // 2), max(MIN_RAYS, rays // 4)
 
 
@@ -106,65 +109,81 @@ def beam_pattern(rays):
 
 @kernel
 def beam_transmittance(pattern, lo, rays, trans, wx, wy, w2, inv_w2, near, blockers, place, ux, uy, uz, distance,
-                       r_i, r_k, rel, dist2, rad, n_nearer):
-    """Transmittance of the beam from i (at the origin) to k (direction u, centre
-    distance `distance`, radius r_k) past the first n_nearer neighbours (relative
-    positions rel (3, n), squared centre distances dist2, radii rad, nearest surface
-    first). The beam's lines are pattern[:, lo:lo + rays]; trans, wx, wy, w2, inv_w2 are
+                       r_i, r_k, k, flip, rel, dist2, rad, n, cutoff):
+    """Transmittance of the beam between i (at the origin) and its neighbour k (index k
+    of the n neighbours: relative positions rel (3, n), squared centre distances dist2,
+    radii rad; direction u, centre distance `distance`, radius r_k) past the other
+    neighbours within the cutoff of both. The same from either end: the blockers, the
+    frame and the lines are those of the pair, not of the end that computes it (flip:
+    the lines start on k's disc, the end with the smaller id, and the frame is k's).
+    The beam's lines are pattern[:, lo:lo + rays]; trans, wx, wy, w2, inv_w2 are
     scratch of at least that length, near and blockers of the neighbours', place (5, n)."""
     inv_d = 1.0 / distance
-    # which nearer neighbours come within reach of the beam: a branch-free pass, then
-    # their indices gathered without a branch
-    for q in range(n_nearer):
+    cut2 = cutoff * cutoff
+    # which neighbours come within reach of the beam between the two centres' planes
+    # (widened by their radius) and within the cutoff of both ends: a branch-free pass,
+    # then their indices gathered without a branch
+    for q in range(n):
         r_j = rad[q]
         t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
         s = min(1.0, max(0.0, t * inv_d))
         reach = r_j + r_i + s * (r_k - r_i)
-        near[q] = (t > -r_j) & (t < distance) & (dist2[q] - t * t < reach * reach)
+        from_k = dist2[q] - 2.0 * t * distance + distance * distance      # |x_j - x_k|^2
+        near[q] = ((t > 0.0) & (t < distance) & (dist2[q] - t * t < reach * reach) & (from_k <= cut2)
+                   & (from_k > 0.0))
+    near[k] = False
     count = 0
-    for q in range(n_nearer):
+    for q in range(n):
         blockers[count] = q
         count += near[q]
     if count == 0:
         return 1.0
     # the beam's frame: e1 towards the blockers (their lateral offsets weighted by the
-    # solid angle they fill), so the lines sit alike against them whatever the
-    # orientation of the whole (rotating the scene rotates the result with it), and
-    # alike in any order of the neighbours (ties in a lattice)
+    # solid angle they fill from both ends), so the lines sit alike against them
+    # whatever the orientation of the whole (rotating the scene rotates the result with
+    # it), in any order of the neighbours (ties in a lattice) and from either end
     e1x, e1y, e1z, size = 0.0, 0.0, 0.0, 0.0
     for b in range(count):
         q = blockers[b]
         t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
-        w = rad[q] * rad[q] / dist2[q]
+        w = rad[q] * rad[q] / (dist2[q] * (dist2[q] - 2.0 * t * distance + distance * distance))
         lx, ly, lz = rel[0, q] - t * ux, rel[1, q] - t * uy, rel[2, q] - t * uz
         e1x, e1y, e1z = e1x + w * lx, e1y + w * ly, e1z + w * lz
         size += w * math.sqrt(lx * lx + ly * ly + lz * lz)
     if e1x * e1x + e1y * e1y + e1z * e1z <= 1e-12 * size * size:      # balanced about the axis
-        if abs(ux) < 0.9:
-            e1x, e1y, e1z = 0.0, -uz, uy
+        # any normal, the same from both ends: from the axis' absolute direction
+        vx, vy, vz = (-ux, -uy, -uz) if flip else (ux, uy, uz)
+        if abs(vx) < 0.9:
+            e1x, e1y, e1z = 0.0, -vz, vy
         else:
-            e1x, e1y, e1z = uz, 0.0, -ux
+            e1x, e1y, e1z = vz, 0.0, -vx
     norm = 1.0 / math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
     e1x, e1y, e1z = e1x * norm, e1y * norm, e1z * norm
     e2x, e2y, e2z = uy * e1z - uz * e1y, uz * e1x - ux * e1z, ux * e1y - uy * e1x
+    # the pair's own ends: the lines start on the disc of `start` and end on `end`'s
+    r_start, r_end = (r_k, r_i) if flip else (r_i, r_k)
     ax, ay, bx, by = pattern[0, lo:lo + rays], pattern[1, lo:lo + rays], pattern[2, lo:lo + rays], pattern[3, lo:lo + rays]
-    # each line from r_i a (in i's plane) along w = (r_k b - r_i a, D); 1/|w|^2 per line
+    # each line from r_start a (in the start's plane) along w = (r_end b - r_start a, D)
     d2 = distance * distance
     for m in range(rays):
-        wx[m] = r_k * bx[m] - r_i * ax[m]
-        wy[m] = r_k * by[m] - r_i * ay[m]
+        wx[m] = r_end * bx[m] - r_start * ax[m]
+        wy[m] = r_end * by[m] - r_start * ay[m]
         w2[m] = d2 + wx[m] * wx[m] + wy[m] * wy[m]
         inv_w2[m] = 1.0 / w2[m]
         trans[m] = 1.0
-    # every blocker's place in the beam's frame, in one pass over them
+    # every blocker's place in the pair's frame (from k: axial D - t, e2 reversed)
     for b in range(count):
         q = blockers[b]
         r_j = rad[q]
         t = rel[0, q] * ux + rel[1, q] * uy + rel[2, q] * uz
+        c1 = rel[0, q] * e1x + rel[1, q] * e1y + rel[2, q] * e1z
+        c2 = rel[0, q] * e2x + rel[1, q] * e2y + rel[2, q] * e2z
+        if flip:
+            t, c2 = distance - t, -c2
         s = min(1.0, max(0.0, t * inv_d))
-        wa, wb = (1.0 - s) * r_i, s * r_k
-        place[0, b] = rel[0, q] * e1x + rel[1, q] * e1y + rel[2, q] * e1z
-        place[1, b] = rel[0, q] * e2x + rel[1, q] * e2y + rel[2, q] * e2z
+        wa, wb = (1.0 - s) * r_start, s * r_end
+        place[0, b] = c1
+        place[1, b] = c2
         place[2, b] = t
         place[3, b] = r_j * r_j
         # a line's tube at j: the beam's cross-section there shared among the lines;
@@ -176,8 +195,8 @@ def beam_transmittance(pattern, lo, rays, trans, wx, wy, w2, inv_w2, near, block
         t2 = t * t
         for m in range(rays):
             # squared distance from j's centre to line m, between the centres' planes
-            px = c1 - r_i * ax[m]
-            py = c2 - r_i * ay[m]
+            px = c1 - r_start * ax[m]
+            py = c2 - r_start * ay[m]
             along = px * wx[m] + py * wy[m] + tD
             lam = min(1.0, max(0.0, along * inv_w2[m]))
             dd = px * px + py * py + t2 - lam * (2.0 * along - lam * w2[m])
@@ -192,18 +211,19 @@ def beam_transmittance(pattern, lo, rays, trans, wx, wy, w2, inv_w2, near, block
 
 
 @kernel
-def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
+def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
                       pattern, rays, cutoff, walls, height, exact, table):
     """row_view_factors (radiation/view_factors.py: the same pairs, arguments and
-    outputs) with the shadows of beams (pattern: beam_pattern) instead of surface
-    points; rays: the radiation.beam_rays it was made for. Returns the view factors to
-    the two planes (n_owned, 2)."""
+    outputs; ids: the particles' ids, which end of a pair its beam starts from) with
+    the shadows of beams (pattern: beam_pattern) instead of surface points; rays: the
+    radiation.beam_rays it was made for. A pair's beam is the same from both ends, so
+    it is traced once, in the row of its half pair. Returns the view factors to the
+    two planes (n_owned, 2)."""
     F_wall = np.zeros((n_owned, 2))
     level_size = beam_levels(rays)
     log_r = np.log(radius)
     longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
-    rel = np.empty((3, longest))                       # in gap order: relative position, distance, radius
-    rel_dist = np.empty(longest)
+    rel = np.empty((3, longest))                       # relative position, squared distance, radius
     rel_dist2 = np.empty(longest)
     rel_rad = np.empty(longest)
     near = np.empty(longest, dtype=np.bool_)
@@ -212,18 +232,42 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
     blockers = np.empty(longest, dtype=np.int64)
     place = np.empty((5, longest))
     towards = np.zeros(2)
+    transmitted = np.ones(start[n_owned])              # per half pair within the cutoff
+    # the beams, once per pair: each half pair in its row
+    for i in range(n_owned):
+        m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
+                           dists, gaps)
+        for e in range(m):
+            j, c = near_j[e], near_code[e]
+            for k in range(3):
+                rel[k, e] = x[j, k] + shift[c, k] - x[i, k]
+            rel_dist2[e] = dists[e] * dists[e]
+            rel_rad[e] = radius[j]
+        for e in range(m):
+            p = near_pair[e]
+            dist = dists[e]
+            if p < 0 or dist > cutoff or dist == 0.0:
+                continue
+            j = near_j[e]
+            # lines by the pair's separation (the same from both ends): all within 3.5
+            # diameters of equal spheres, half to 7, a quarter beyond
+            apart = dist / (radius[i] + radius[j])
+            if apart <= STRONG_APART:
+                lo, lines = 0, level_size[0]
+            elif apart <= WEAK_APART:
+                lo, lines = level_size[0], level_size[1]
+            else:
+                lo, lines = level_size[0] + level_size[1], level_size[2]
+            inv = 1.0 / dist
+            transmitted[p] = beam_transmittance(pattern, lo, lines, trans, line_wx, line_wy, line_w2, line_inv_w2,
+                                                near, blockers, place, rel[0, e] * inv, rel[1, e] * inv,
+                                                rel[2, e] * inv, dist, radius[i], radius[j], e, ids[j] < ids[i], rel,
+                                                rel_dist2, rel_rad, m, cutoff)
+    # the rows: nearest first, each neighbour at most what the nearer ones left
     for i in range(n_owned):
         m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
                            dists, gaps)
         order_by_gap(gaps, m, order, bucket_fill)
-        for q in range(m):
-            e = order[q]
-            j, c = near_j[e], near_code[e]
-            for k in range(3):
-                rel[k, q] = x[j, k] + shift[c, k] - x[i, k]
-            rel_dist[q] = dists[e]
-            rel_dist2[q] = dists[e] * dists[e]
-            rel_rad[q] = radius[j]
         # the planes as neighbours, pending until the particles pass their gap; what
         # the particles nearer than a plane send into its half-space, it does not get
         wall_gap = (x[i, 1] - radius[i], height - x[i, 1] - radius[i])
@@ -246,31 +290,24 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
                 continue
             if q >= m:
                 break
-            dist = rel_dist[q]
+            e = order[q]
             q += 1
+            dist = dists[e]
             if dist > cutoff or dist == 0.0:
                 continue
-            e = order[q - 1]
-            r_j = rel_rad[q - 1]
+            j = near_j[e]
             if exact:
-                f = tabulated_view_factor_u(dist, radius[i], r_j, log_r[near_j[e]] - log_r[i], table)
+                f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
             else:
-                f = cap_fraction(dist, radius[i], r_j)[0]
-            inv = 1.0 / dist
-            ux, uy, uz = rel[0, q - 1] * inv, rel[1, q - 1] * inv, rel[2, q - 1] * inv
-            if f >= STRONG:
-                lo, lines = 0, level_size[0]
-            elif f >= WEAK:
-                lo, lines = level_size[0], level_size[1]
-            else:
-                lo, lines = level_size[0] + level_size[1], level_size[2]
-            f = min(f * beam_transmittance(pattern, lo, lines, trans, line_wx, line_wy, line_w2, line_inv_w2, near,
-                                           blockers, place, ux, uy, uz, dist, radius[i], r_j, rel, rel_dist2,
-                                           rel_rad, q - 1), left)
+                f = cap_fraction(dist, radius[i], radius[j])[0]
+            p = near_pair[e]
+            f = min(f * transmitted[p if p >= 0 else -1 - p], left)
             left -= f
             if pending_lo or pending_hi:
-                # the part of k's cap (seen from i's centre, of the area of f) beyond
+                # the part of j's cap (seen from i's centre, of the area of f) beyond
                 # each plane's horizon: a disc's segment beyond a chord
+                c = near_code[e]
+                uy = (x[j, 1] + shift[c, 1] - x[i, 1]) / dist
                 sin_half = math.sqrt(max(1e-300, 1.0 - (1.0 - 2.0 * f) ** 2))
                 for w2 in range(2):
                     side = (-uy if w2 == 0 else uy) / sin_half
@@ -278,8 +315,8 @@ def beam_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpai
                         towards[w2] += f
                     elif side > -1.0:
                         towards[w2] += f * (math.acos(-side) + side * math.sqrt(1.0 - side * side)) / math.pi
-            if near_pair[e] >= 0:
-                out_ij[near_pair[e]] += weight[i] * f
+            if p >= 0:
+                out_ij[p] += weight[i] * f
             else:
-                out_ji[-1 - near_pair[e]] += weight[i] * f
+                out_ji[-1 - p] += weight[i] * f
     return F_wall

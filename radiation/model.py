@@ -187,7 +187,7 @@ class RadiationModel(Model):
         af = np.zeros(len(cols))
         common = (st.x, st.radius, n, start, rows, cols, codes, bstart, bpair, 0.5 * area, af, af, shift)
         if self.shadowing == "beams":
-            F_wall = beam_view_factors(*common, self.beam_lines, self.beam_rays, self.cutoff, self.wall_flags,
+            F_wall = beam_view_factors(st.x, st.radius, st.ids, *common[2:], self.beam_lines, self.beam_rays, self.cutoff, self.wall_flags,
                                        self.height, self.exact, self.table)
         else:
             F_wall = row_view_factors(*common, *self.points, self.cutoff, self.wall_flags, self.height, self.exact,

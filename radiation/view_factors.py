@@ -560,7 +560,7 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
         from .beams import beam_pattern, beam_view_factors
         pattern = beam_pattern(beam_rays)
         started = time.perf_counter()
-        beam_view_factors(*common, pattern, beam_rays, cutoff, np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact",
+        beam_view_factors(x, radius, sorted_to_original, *common[2:], pattern, beam_rays, cutoff, np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact",
                           exact_table())
     else:
         if surface_points not in _POINTS:
