@@ -15,7 +15,7 @@ exact unshadowed pair factor times the beam's transmittance:
   near the axis because a Lambertian sphere is equally bright over its projected
   disc. The beam is a fixed set of lines (a_m, b_m), a rank-1 lattice in the unit
   disc x disc (BEAM_LATTICES), weighted by cos^4 theta; its frame is turned towards
-  the nearest blocker, so the result turns with the scene (no preferred axes).
+  the blockers, so the result turns with the scene (no preferred axes).
 - A neighbour j (within the cutoff of both ends, its centre between the two centres'
   planes) blocks line m where the line's stretch between those planes passes within
   r_j of j's centre. Every line is a tube with the
@@ -44,7 +44,7 @@ import numpy as np
 from pdem.jit import inline, kernel
 
 from .exact import tabulated_view_factor_u
-from .view_factors import cap_fraction, order_by_gap, row_neighbours, row_scratch
+from .view_factors import cap_fraction, due_plane, order_by_gap, row_neighbours, row_scratch
 
 # lines: (Korobov generator g, shift, disc map), the best of jobs/bench/beam_lattices.py
 # (the lowest RMS error of the soft blocked fraction over 3,000 random blocker
@@ -263,23 +263,24 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
                                                 near, blockers, place, rel[0, e] * inv, rel[1, e] * inv,
                                                 rel[2, e] * inv, dist, radius[i], radius[j], e, ids[j] < ids[i], rel,
                                                 rel_dist2, rel_rad, m, cutoff)
-    # the rows: nearest first, each neighbour at most what the nearer ones left
+    # the rows: nearest first, each neighbour at most what the nearer ones left (the
+    # neighbours gathered again: a row needs the beams of its transposed pairs, traced
+    # in other rows above)
     for i in range(n_owned):
         m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
                            dists, gaps)
         order_by_gap(gaps, m, order, bucket_fill)
         # the planes as neighbours, pending until the particles pass their gap; what
         # the particles nearer than a plane send into its half-space, it does not get
-        wall_gap = (x[i, 1] - radius[i], height - x[i, 1] - radius[i])
+        wall_gap_lo, wall_gap_hi = x[i, 1] - radius[i], height - x[i, 1] - radius[i]
         pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
         pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
         towards[0] = towards[1] = 0.0             # the particles' factors into each plane's half
         left = 1.0                                # of i's emission, what no nearer neighbour took
         q = 0
         while left > 0.0:
-            w = 0 if pending_lo and (not pending_hi or wall_gap[0] <= wall_gap[1]) else 1
-            pending = pending_lo if w == 0 else pending_hi
-            if pending and (q >= m or wall_gap[w] <= gaps[order[q]]):
+            w = due_plane(pending_lo, pending_hi, wall_gap_lo, wall_gap_hi, gaps[order[q]] if q < m else 0.0, q < m)
+            if w >= 0:
                 f = min(max(0.0, 0.5 - towards[w]), left)
                 F_wall[i, w] = f
                 left -= f

@@ -185,14 +185,14 @@ class RadiationModel(Model):
         image_shifts(box.lengths, sim.pair_offset, shift)
         area = 4.0 * math.pi * st.radius ** 2
         af = np.zeros(len(cols))
-        common = (st.x, st.radius, n, start, rows, cols, codes, bstart, bpair, 0.5 * area, af, af, shift)
+        pairs = (n, start, rows, cols, codes, bstart, bpair, 0.5 * area, af, af, shift)
         if self.shadowing == "beams":
-            F_wall = beam_view_factors(st.x, st.radius, st.ids, *common[2:], self.beam_lines, self.beam_rays, self.cutoff, self.wall_flags,
+            F_wall = beam_view_factors(st.x, st.radius, st.ids, *pairs, self.beam_lines, self.beam_rays, self.cutoff, self.wall_flags,
                                        self.height, self.exact, self.table)
         else:
-            F_wall = row_view_factors(*common, *self.points, self.cutoff, self.wall_flags, self.height, self.exact,
+            F_wall = row_view_factors(st.x, st.radius, *pairs, *self.points, self.cutoff, self.wall_flags, self.height, self.exact,
                                       self.table)
-        del bstart, bpair, common        # the transpose is freed here, before the pairs are kept
+        del bstart, bpair, pairs         # the transpose is freed here, before the pairs are kept
         self.wall_af = area[:n, None] * F_wall
         ghost = np.nonzero(cols >= n)[0]
         if len(ghost):       # the ghost's half, A_j F_ji / 2, was computed on j's own rank

@@ -347,6 +347,18 @@ def order_by_gap(gaps, m, order, fill):
 
 
 @inline
+def due_plane(pending_lo, pending_hi, gap_lo, gap_hi, next_gap, particles_left):
+    """The plane (0: y = 0, 1: y = height) whose turn comes before the next particle in
+    gap order (surface gap next_gap; particles_left false: none is left), or -1."""
+    w = 0 if pending_lo and (not pending_hi or gap_lo <= gap_hi) else 1
+    pending = pending_lo if w == 0 else pending_hi
+    gap = gap_lo if w == 0 else gap_hi
+    if pending and (not particles_left or gap <= next_gap):
+        return w
+    return -1
+
+
+@inline
 def row_scratch(n_owned, start, bstart):
     """The longest row (half-list row and transposed pairs) and the per-neighbour scratch
     of row_neighbours and order_by_gap for it."""
@@ -461,10 +473,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 key_level[q] = mask_level(1.0 - 2.0 * f)
         o = 0                                     # the next particle in gap order
         while untaken > 0 and left > 0.0:         # all points marked: the rest is hidden
-            w = 0 if pending_lo and (not pending_hi or wall_gap_lo <= wall_gap_hi) else 1
-            pending = pending_lo if w == 0 else pending_hi
-            gap_w = wall_gap_lo if w == 0 else wall_gap_hi
-            if pending and (o >= m or gap_w <= gaps[order[o]]):
+            w = due_plane(pending_lo, pending_hi, wall_gap_lo, wall_gap_hi, gaps[order[o]] if o < m else 0.0, o < m)
+            if w >= 0:
                 if use_masks:
                     visible, marked = masked_share(masks, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
                 else:
@@ -555,19 +565,19 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
     rows = half_pair_rows(start)
     bstart, bpair = transpose_pairs(n, start, cols)
     F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-    common = (x, radius, n, start, rows, cols, codes, bstart, bpair, np.ones(len(radius)), F_ij, F_ji, np.zeros((27, 3)))
+    pairs = (n, start, rows, cols, codes, bstart, bpair, np.ones(len(radius)), F_ij, F_ji, np.zeros((27, 3)))
     if shadowing == "beams":
-        from .beams import beam_pattern, beam_view_factors
+        from .beams import beam_pattern, beam_view_factors     # here: beams.py imports this module
         pattern = beam_pattern(beam_rays)
         started = time.perf_counter()
-        beam_view_factors(x, radius, sorted_to_original, *common[2:], pattern, beam_rays, cutoff, np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact",
-                          exact_table())
+        beam_view_factors(x, radius, sorted_to_original, *pairs, pattern, beam_rays, cutoff,
+                          np.zeros(2, dtype=np.int64), 0.0, solid_angle == "exact", exact_table())
     else:
         if surface_points not in _POINTS:
             points = equal_area_points(surface_points)
             _POINTS[surface_points] = (points, *point_layout(points))
         started = time.perf_counter()
-        row_view_factors(*common, *_POINTS[surface_points], cutoff, np.zeros(2, dtype=np.int64), 0.0,
+        row_view_factors(x, radius, *pairs, *_POINTS[surface_points], cutoff, np.zeros(2, dtype=np.int64), 0.0,
                          solid_angle == "exact", exact_table())
     if timings is not None:
         timings["rows"] = time.perf_counter() - started

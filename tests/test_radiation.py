@@ -124,14 +124,13 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
     rows = half_pair_rows(start)
     F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-    common = (x, r, n, start, rows, cols, codes, *transpose_pairs(n, start, cols), np.ones(n), F_ij, F_ji,
-              np.zeros((27, 3)))
+    pairs = (n, start, rows, cols, codes, *transpose_pairs(n, start, cols), np.ones(n), F_ij, F_ji, np.zeros((27, 3)))
     if shadowing == "points":
         points = equal_area_points(400)
-        F_wall = row_view_factors(*common, points, *point_layout(points), cutoff, np.ones(2, dtype=np.int64), L[1],
+        F_wall = row_view_factors(x, r, *pairs, points, *point_layout(points), cutoff, np.ones(2, dtype=np.int64), L[1],
                                   solid_angle == "exact", table())
     else:
-        F_wall = beam_view_factors(x, r, np.arange(len(r)), *common[2:], beam_pattern(64), 64, cutoff, np.ones(2, dtype=np.int64), L[1],
+        F_wall = beam_view_factors(x, r, np.arange(len(r)), *pairs, beam_pattern(64), 64, cutoff, np.ones(2, dtype=np.int64), L[1],
                                    solid_angle == "exact", table())
     sums = np.bincount(rows, F_ij, n) + np.bincount(cols, F_ji, n) + F_wall.sum(axis=1)
     assert F_ij.min() >= 0.0 and F_ji.min() >= 0.0 and F_wall.min() >= 0.0
