@@ -110,7 +110,8 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
     G (T_s,j - T_s,i) into i (thermal.kernels.contact_conductance_at; heat_params = lambda,
     height, b_lo, b_hi) added to q, G to conductance (for the coupling check), and
     flux += w Q_ij r_ij with w the share of the branch inside region B, halved for a
-    ghost partner: the volume average of the conductive flux over region B.
+    ghost partner (the volume average of the conductive flux over region B), with the
+    stress only: both are the sampled step's.
     walk_rows: only the rows listed in `rows` (the rows without a ghost partner while
     the ghosts' positions travel, then those with one: the two passes add up to one),
     else every row."""
@@ -169,10 +170,11 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
                 if owned:
                     q[j] -= heat
                     conductance[j] += g
-                w = region_weight(yi, dy, height, b_lo, b_hi) * weight * heat
-                hx += w * dx
-                hy += w * dy
-                hz += w * dz
+                if with_stress:          # a diagnostic: only on the steps that are sampled
+                    w = region_weight(yi, dy, height, b_lo, b_hi) * weight * heat
+                    hx += w * dx
+                    hy += w * dy
+                    hz += w * dz
             fxi += fx
             fyi += fy
             fzi += fz
@@ -413,7 +415,7 @@ class ContactHistory(Model):
         if rows != ROWS_WITH_GHOSTS:
             if with_stress:
                 self.stress[:] = 0.0
-            self._heat = sim.thermal.contact_heat_targets(sim) if sim.thermal is not None else None
+            self._heat = sim.thermal.contact_heat_targets(sim, with_stress) if sim.thermal is not None else None
         with_heat = self._heat is not None
         T_surface, heat_params, q, conductance, flux = self._heat if with_heat else _NO_HEAT
         contacts, worst = pair_forces(

@@ -325,7 +325,7 @@ def test_contact_heat_of_the_force_pass_equals_its_own_walk_of_the_list():
     th.T_surface[:] = np.random.default_rng(3).uniform(300.0, 400.0, len(th.T_surface))
     targets = th.contact_heat_targets(sim)
     assert targets is not None                     # coupling_interval 1: every force pass takes heat
-    sim.compute_forces(with_stress=False)
+    sim.compute_forces(with_stress=True)           # the flux is a diagnostic of sampled steps
     q_fused, g_fused = th._contact
     flux_fused = th.flux_cond.copy()
     n = st.n_owned
@@ -342,6 +342,38 @@ def test_contact_heat_of_the_force_pass_equals_its_own_walk_of_the_list():
     assert abs(np.sum(q)) <= 1e-12 * np.sum(np.abs(q))        # pairwise: what one loses the other gains
 
 
+def test_a_sampled_step_between_thermal_steps_gets_the_flux_and_leaves_the_heat():
+    """coupling_interval 4: the force pass of a sampled step that ends no thermal step
+    still computes the conductive flux over region B (the sample's, like the stress; the
+    standalone walk is the reference), and hands no heat to a thermal step; an unsampled
+    one computes neither."""
+    from pdem.box import image_shifts
+    from thermal.kernels import contact_heat
+    tables = {"particles": {"volume_fraction": 0.6, "density": 2500.0, "seed": 4, "diameter": 1e-3},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [6, 8, 6]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05},
+              "thermal": {"model": "radial", "shells": 3, "peclet": 1.0, "conductivity": 1.0, "biot": 1.0,
+                          "coupling_interval": 4, "top_temperature": 400.0, "bottom_temperature": 300.0,
+                          "fixed_region_thickness": 1.5e-3}}
+    sim = simulation(tables)
+    sim.run(41)                                    # the next step, 42, ends no thermal step
+    th, st = sim.thermal, sim.state
+    th.T_surface[:] = np.random.default_rng(5).uniform(300.0, 400.0, len(th.T_surface))
+    th.flux_cond[:] = np.nan
+    sim.compute_forces(with_stress=False)
+    assert th._contact is None and np.all(np.isnan(th.flux_cond))
+    sim.compute_forces(with_stress=True)
+    assert th._contact is None
+    n = st.n_owned
+    q, g, flux = np.zeros(n), np.zeros(n), np.zeros(3)
+    shifts = np.empty((27, 3))
+    image_shifts(sim.box.lengths, sim.pair_offset, shifts)
+    contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts, th.T_surface,
+                 th.lam, q, g, th.height, *th.region_bounds(), flux)
+    assert np.abs(flux).max() > 0.0
+    np.testing.assert_allclose(th.flux_cond, flux, rtol=1e-12, atol=1e-12 * np.abs(flux).max())
+
+
 @pytest.mark.parametrize("r_i, r_j, d", [(1.0, 1.0, 1.9), (1.0, 0.3, 1.2), (0.2, 1.0, 1.1), (1.0, 0.3, 0.5)])
 def test_contact_conductance_is_that_of_the_overlap_circle(r_i, r_j, d):
     """G = 2 lambda sqrt(pi a^2): a from the two circles' intersection (the chord of
@@ -356,29 +388,47 @@ def test_contact_conductance_is_that_of_the_overlap_circle(r_i, r_j, d):
     assert contact_conductance(d * d, r_i, r_j, 2.5) == pytest.approx(2.0 * 2.5 * np.sqrt(np.pi) * a, rel=1e-12)
 
 
-def test_shared_shell_factors_give_the_per_particle_step():
+@pytest.mark.parametrize("shells", [1, 10])
+def test_shared_shell_factors_give_the_per_particle_step(shells):
     """ThermalModel.factors keeps one elimination per class of equal (radius, rho c,
     alpha), and blocks of one class run across particles: a step with the class table
     equals the step with every particle's own factors to round-off (the two paths fuse
-    different multiply-adds), for one class (monodisperse), a few, and none shared."""
-    from thermal.kernels import advance_shells, shell_factors
+    different multiply-adds), for one class (monodisperse), a few, and none shared;
+    lumped (one shell): both equal backward Euler of C dT/dt = q - alpha A (T - T_f)
+    written out, and the returned heat to the fluid its sum."""
+    from thermal.kernels import advance_shells, lumped_factors, shell_factors
     rng = np.random.default_rng(4)
-    n, shells, lam, dt = 600, 10, 1.3, 1e-3
+    n, lam, dt, T_f = 600, 1.3, 1e-3, 290.0
+
+    def make(count, radii, rho_c, alpha):
+        if shells == 1:
+            return np.empty((0, 1, 4)), lumped_factors(count, radii, rho_c, alpha, dt)
+        return shell_factors(count, shells, radii, rho_c, lam, alpha, dt)
+
     for radii in (np.full(n, 5e-4), rng.choice([3e-4, 5e-4, 8e-4], n), rng.uniform(3e-4, 8e-4, n)):
         rho_c = np.full(n, 2.0e6)
         alpha = 300.0 * (5e-4 / radii)              # depends on size, as the correlations do
-        own = shell_factors(n, shells, radii, rho_c, lam, alpha, dt)
+        own = make(n, radii, rho_c, alpha)
         classes, index = np.unique(np.stack([radii, rho_c, alpha], axis=1), axis=0, return_inverse=True)
         c_radius, c_rho_c, c_alpha = (np.ascontiguousarray(classes[:, k]) for k in range(3))
-        shared = shell_factors(len(classes), shells, c_radius, c_rho_c, lam, c_alpha, dt)
+        shared = make(len(classes), c_radius, c_rho_c, c_alpha)
         T0 = 300.0 + 50.0 * rng.random((n, shells))
         q = rng.normal(0.0, 1e-3, n)
         results = []
         for factors, which in ((own, np.empty(0, dtype=np.int32)), (shared, index.reshape(-1).astype(np.int32))):
-            T, surface, transfer, response = np.ascontiguousarray(T0.T), np.empty(n), np.empty(n), np.empty(n)
-            total = advance_shells(T, n, radii, rho_c, alpha, 290.0, q, dt, *factors, which, surface, transfer,
+            T, surface, response = T0.T.copy(), np.empty(n), np.empty(n)
+            total = advance_shells(T, n, T_f, q, *factors, which, surface,
                                    response, np.zeros(n), np.empty(0), np.empty(0), np.empty(0))
-            results.append((T.T, surface, transfer, response, total))
+            results.append((T.T, surface, response, total))
         for a, b in zip(*results):
             assert np.allclose(a, b, rtol=1e-13, atol=0.0)
         assert np.ptp(results[0][0]) > 1.0            # the step did move temperatures apart
+        if shells == 1:
+            capacity_rate = rho_c * 4.0 / 3.0 * np.pi * radii ** 3 / dt
+            h_area = alpha * 4.0 * np.pi * radii ** 2
+            expected = (capacity_rate * T0[:, 0] + q + h_area * T_f) / (capacity_rate + h_area)
+            T, surface, response, total = results[1]
+            np.testing.assert_allclose(T[:, 0], expected, rtol=1e-13)
+            np.testing.assert_array_equal(surface, T[:, 0])
+            np.testing.assert_allclose(response, 1.0 / (capacity_rate + h_area), rtol=1e-13)
+            assert total == pytest.approx(np.sum(h_area * (expected - T_f)), rel=1e-11)

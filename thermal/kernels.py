@@ -71,68 +71,77 @@ def shell_factors(n_owned, shells, radius, rho_c, lam, alpha, dt):
     return factors, surface
 
 
+@kernel
+def lumped_factors(n_owned, radius, rho_c, alpha, dt):
+    """The lumped model's constants per particle (or class), in the columns of
+    shell_factors' surface table: C / dt (C = rho c V), alpha A, and 1 / (C / dt + alpha A),
+    the response dT/dq_ext of a backward Euler step."""
+    surface = np.zeros((n_owned, SURFACE_COLUMNS))
+    for i in range(n_owned):
+        R = radius[i]
+        cap = rho_c[i] * (4.0 / 3.0) * math.pi * R * R * R / dt
+        h_area = alpha[i] * 4.0 * math.pi * R * R
+        surface[i, 0] = cap
+        surface[i, 1] = h_area
+        surface[i, 2] = 1.0 / (cap + h_area)
+    return surface
+
+
 SHELL_BLOCK = 256      # particles per block of advance_shells: a block's shells (20 kB) stay in the first cache level
 
 
 @kernel
-def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, surface_factors, factor_class,
-                   T_surface, transfer, response, conductance, inverse_surface_conductance, inverse_capacity, limits):
+def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_class,
+                   T_surface, response, conductance, inverse_surface_conductance, inverse_capacity, limits):
     """One implicit (backward Euler) step of every owned particle's shells, in place.
     T is shells-major (shells x n: one shell's temperatures of consecutive particles
     are contiguous), so the recurrences over the shells run across particles in SIMD
-    lanes. alpha: transfer coefficient per particle (lumped model); q_ext: heat
-    arriving at each surface [W]; factors, surface_factors: shell_factors of the
-    particles' classes, particle i's being factor_class[i] (empty: row i; radial model):
-    particles of one size, density and alpha share them, so a monodisperse bed reads
-    one table instead of 400 bytes per particle and step. Fills T_surface and transfer
-    (heat to the fluid [W], at the new time), and, if `response` has n_owned entries,
-    dT_surface/dq_ext [K/W] (the step is linear in q_ext). If `limits` has two entries,
-    they receive coupling_ratios(conductance, inverse_surface_conductance,
-    inverse_capacity) of the same particles (one call instead of two). Returns the sum of transfer
-    [W] (finiteness is checked outside: fastmath may assume it here)."""
+    lanes. q_ext: heat arriving at each surface [W]; factors, surface_factors:
+    shell_factors (lumped: lumped_factors) of the particles' classes, particle i's being
+    factor_class[i] (empty: row i): particles of one size, density and alpha share
+    them, so a monodisperse bed reads one table instead of 400 bytes per particle and
+    step. Fills T_surface and, if `response` has n_owned entries, dT_surface/dq_ext
+    [K/W] (the step is linear in q_ext). If `limits` has two entries, they receive
+    coupling_ratios(conductance, inverse_surface_conductance, inverse_capacity) of the
+    same particles (one call instead of two). Returns the heat to the fluid [W], at the
+    new time, summed per block (finiteness is checked outside: fastmath may assume it
+    here)."""
     want_response = response.shape[0] == n_owned
     if limits.shape[0] == 2:
         limits[0], limits[1] = coupling_ratios(conductance[:n_owned], inverse_surface_conductance,
                                                inverse_capacity)
     shells = T.shape[0]
-    total = 0.0
-    if shells == 1:       # lumped: uniform temperature
-        for i in range(n_owned):
-            R = radius[i]
-            area = 4.0 * math.pi * R * R
-            h = alpha[i]
-            cap = rho_c[i] * (4.0 / 3.0) * math.pi * R ** 3 / dt
-            t_new = (cap * T[0, i] + q_ext[i] + h * area * T_f) / (cap + h * area)
-            T[0, i] = t_new
-            T_surface[i] = t_new
-            transfer[i] = h * area * (t_new - T_f)
-            total += transfer[i]
-            if want_response:
-                response[i] = 1.0 / (cap + h * area)
-        return total
+    if shells == 1:       # lumped: uniform temperature, lumped_factors per class
+        return advance_lumped(T[0], n_owned, T_f, q_ext, surface_factors, factor_class, T_surface, response)
     last = shells - 1
+    transfer = np.empty(SHELL_BLOCK)           # per block: only their sum is wanted
+    total = 0.0
     if factor_class.shape[0] != n_owned:
         # no classes (every particle its own factor rows): particle by particle, each
         # reading its 40 contiguous factors (gathering them per lane was 5-10 % slower)
         line = np.empty(shells)
-        for i in range(n_owned):
-            d = 0.0
-            for k in range(last):                       # forward elimination
-                d = factors[i, k, 0] * T[k, i] + factors[i, k, 1] * d
-                line[k] = d
-            t = (factors[i, last, 0] * T[last, i] + surface_factors[i, 1] * T_f + surface_factors[i, 3] * q_ext[i]
-                 + factors[i, last, 1] * d) * factors[i, last, 2]
-            T[last, i] = t
-            for k in range(last - 1, -1, -1):           # back substitution
-                t = line[k] * factors[i, k, 2] + factors[i, k, 3] * t
-                T[k, i] = t
-            g, inverse, area, h = surface_factors[i, 0], surface_factors[i, 4], surface_factors[i, 5], surface_factors[i, 6]
-            t_s = (g * T[last, i] + h * T_f + q_ext[i] / area) * inverse
-            T_surface[i] = t_s
-            transfer[i] = h * area * (t_s - T_f)
-            total += transfer[i]
-            if want_response:
-                response[i] = surface_factors[i, 2]
+        for first in range(0, n_owned, SHELL_BLOCK):
+            count = min(SHELL_BLOCK, n_owned - first)
+            for p in range(count):
+                i = first + p
+                d = 0.0
+                for k in range(last):                       # forward elimination
+                    d = factors[i, k, 0] * T[k, i] + factors[i, k, 1] * d
+                    line[k] = d
+                t = (factors[i, last, 0] * T[last, i] + surface_factors[i, 1] * T_f + surface_factors[i, 3] * q_ext[i]
+                     + factors[i, last, 1] * d) * factors[i, last, 2]
+                T[last, i] = t
+                for k in range(last - 1, -1, -1):           # back substitution
+                    t = line[k] * factors[i, k, 2] + factors[i, k, 3] * t
+                    T[k, i] = t
+                g, inverse = surface_factors[i, 0], surface_factors[i, 4]
+                area, h = surface_factors[i, 5], surface_factors[i, 6]
+                t_s = (g * T[last, i] + h * T_f + q_ext[i] / area) * inverse
+                T_surface[i] = t_s
+                transfer[p] = h * area * (t_s - T_f)
+                if want_response:
+                    response[i] = surface_factors[i, 2]
+            total += lane_sum(transfer, count)
         return total
     # a block whose particles share one class (equal size, density, alpha) reads each
     # shell's factors as scalars; other blocks read their classes' per lane (a gather)
@@ -193,11 +202,47 @@ def advance_shells(T, n_owned, radius, rho_c, alpha, T_f, q_ext, dt, factors, su
                                    surface_factors[cp, 6])
             t_s = (g * row[p] + h * T_f + q[p] / area) * inverse
             T_surface[first + p] = t_s
-            transfer[first + p] = h * area * (t_s - T_f)
+            transfer[p] = h * area * (t_s - T_f)
             if want_response:
                 response[first + p] = surface_factors[cp, 2]
-        for p in range(count):
-            total += transfer[first + p]
+        total += lane_sum(transfer, count)
+    return total
+
+
+@kernel
+def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, response):
+    """advance_shells of the lumped model: T_new = (C/dt T + q_ext + alpha A T_f) /
+    (C/dt + alpha A) per particle, `lumped` from lumped_factors, per class (one class:
+    scalars, the loop reads nothing per particle but T and q_ext) or per particle.
+    Returns the heat to the fluid [W], summed per block."""
+    want_response = response.shape[0] == n_owned
+    one = lumped.shape[0] == 1
+    classes = factor_class.shape[0] == n_owned
+    cap, h_area, inverse = lumped[0, 0], lumped[0, 1], lumped[0, 2]
+    transfer = np.empty(SHELL_BLOCK)
+    total = 0.0
+    for first in range(0, n_owned, SHELL_BLOCK):
+        count = min(SHELL_BLOCK, n_owned - first)
+        if one:
+            for p in range(count):
+                i = first + p
+                t_new = (cap * T[i] + q_ext[i] + h_area * T_f) * inverse
+                T[i] = t_new
+                T_surface[i] = t_new
+                transfer[p] = h_area * (t_new - T_f)
+        else:
+            for p in range(count):
+                i = first + p
+                c = factor_class[i] if classes else i
+                t_new = (lumped[c, 0] * T[i] + q_ext[i] + lumped[c, 1] * T_f) * lumped[c, 2]
+                T[i] = t_new
+                T_surface[i] = t_new
+                transfer[p] = lumped[c, 1] * (t_new - T_f)
+        if want_response:
+            for p in range(count):
+                i = first + p
+                response[i] = inverse if one else lumped[factor_class[i] if classes else i, 2]
+        total += lane_sum(transfer, count)
     return total
 
 
@@ -374,16 +419,56 @@ def wall_heat(x, radius, n_owned, height, lam, T_bottom, T_top, T_surface, q, co
     return total
 
 
+@inline
+def lane_sum(values, n):
+    """Sum of values[:n] as eight interleaved partial sums added in a fixed order: the
+    same result every run (no reassociation), without one add latency per element."""
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    whole = n - n % 8
+    for i in range(0, whole, 8):
+        s0 += values[i]
+        s1 += values[i + 1]
+        s2 += values[i + 2]
+        s3 += values[i + 3]
+        s4 += values[i + 4]
+        s5 += values[i + 5]
+        s6 += values[i + 6]
+        s7 += values[i + 7]
+    for i in range(whole, n):
+        s0 += values[i]
+    return ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+
+
 @kernel
 def coupling_ratios(conductance, inverse_surface_conductance, inverse_capacity):
     """Largest G / (A g) of the surface node (empty inverse_surface_conductance: no
     shells) and largest G / C of the surface shell over the particles, in one pass
-    (the inverses are kept per layout: products, not divisions, every step)."""
-    thin = 0.0
-    worst = 0.0
-    with_shells = inverse_surface_conductance.shape[0] == conductance.shape[0]
-    for i in range(conductance.shape[0]):
-        if with_shells:
-            thin = max(thin, conductance[i] * inverse_surface_conductance[i])
-        worst = max(worst, conductance[i] * inverse_capacity[i])
-    return thin, worst
+    (the inverses are kept per layout: products, not divisions, every step; one value
+    of each for particles of one class: the largest G times it). Eight running maxima:
+    a maximum is exact in any order, and they vectorise."""
+    n = conductance.shape[0]
+    with_shells = inverse_surface_conductance.shape[0] > 0
+    one = inverse_capacity.shape[0] == 1
+    thin = np.zeros(8)
+    worst = np.zeros(8)
+    whole = n - n % 8
+    for first in range(0, whole, 8):
+        for lane in range(8):
+            i = first + lane
+            if one:
+                worst[lane] = max(worst[lane], conductance[i])
+            else:
+                if with_shells:
+                    thin[lane] = max(thin[lane], conductance[i] * inverse_surface_conductance[i])
+                worst[lane] = max(worst[lane], conductance[i] * inverse_capacity[i])
+    for i in range(whole, n):
+        if one:
+            worst[0] = max(worst[0], conductance[i])
+        else:
+            if with_shells:
+                thin[0] = max(thin[0], conductance[i] * inverse_surface_conductance[i])
+            worst[0] = max(worst[0], conductance[i] * inverse_capacity[i])
+    if one:             # the inverses are positive: the largest product is that of the largest G
+        largest = worst.max()
+        return (largest * inverse_surface_conductance[0] if with_shells else 0.0), largest * inverse_capacity[0]
+    return thin.max(), worst.max()

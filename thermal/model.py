@@ -10,12 +10,12 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (SURFACE_COLUMNS, advance_shells, contact_heat, hold_regions, rows_near_regions, shell_energy,
+from .kernels import (advance_shells, contact_heat, hold_regions, lumped_factors, rows_near_regions, shell_energy,
                       shell_factors, volume_mean, wall_heat)
 from .setup import nusselt
 
 _NONE = np.empty(0)     # an optional array of the kernels, not given
-_NO_FACTORS = (np.empty((0, 1, 4)), np.empty((0, SURFACE_COLUMNS)), np.empty(0, dtype=np.int32))   # lumped: none
+_NO_SHELL_TABLE = np.empty((0, 1, 4))     # lumped: no shells to eliminate
 
 
 class ThermalModel(Model):
@@ -43,7 +43,6 @@ class ThermalModel(Model):
         # particle-major view (n x shells) for everything else
         self.T_shells = np.full((self.shells, n_owned), th.initial)
         self.T_surface = np.full(n_owned, th.initial)     # owned, then ghosts after exchanges
-        self.transfer = np.zeros(n_owned)
         self.flux_cond = np.zeros(3)
         self.transferred = 0.0       # energy given to the fluid since the start [J]
         self.boundary = 0.0          # energy from walls and held regions since the start [J]
@@ -113,25 +112,30 @@ class ThermalModel(Model):
         """Region B in y for the flux average (all of the box between walls)."""
         return (self.th.region, self.height - self.th.region) if not self.walls else (-1.0, 2 * self.height)
 
-    def contact_heat_targets(self, sim):
+    def contact_heat_targets(self, sim, sampled=False):
         """Called by the force pass: when the step it belongs to ends with a thermal step,
-        the arrays it adds contact conduction to (T_surface, (lambda, height, b_lo, b_hi),
-        q, conductance, flux), zeroed; otherwise None. Ghost surface temperatures are
-        current: they are sent at the end of every thermal step and at every rebuild."""
-        if (sim.step_count + 1) % self.interval != 0:
-            self._contact = None
+        or is sampled (the conductive flux over region B is the sampled step's, like the
+        stress), the arrays it adds contact conduction to (T_surface, (lambda, height,
+        b_lo, b_hi), q, conductance, flux), zeroed (the flux only when sampled); otherwise
+        None. Ghost surface temperatures are current: they are sent at the end of every
+        thermal step and at every rebuild."""
+        due = (sim.step_count + 1) % self.interval == 0
+        self._contact = None
+        if not (due or sampled):
             return None
         n = sim.state.n_owned
-        self.flux_cond[:] = 0.0
+        if sampled:
+            self.flux_cond[:] = 0.0
         buffers = self._cache.get("contact")          # reused: fresh zeros would fault in new pages every step
         if buffers is None or buffers[0].shape[0] != n:
             buffers = self._cache["contact"] = (np.empty(n), np.empty(n))
         for buffer in buffers:
             buffer.fill(0.0)
-        self._contact = buffers
+        if due:                  # a sampled step without a thermal step only wants the flux
+            self._contact = buffers
         if "heat_params" not in self._cache:
             self._cache["heat_params"] = np.array([self.lam, self.height, *self.region_bounds()])
-        return (self.T_surface, self._cache["heat_params"], *self._contact, self.flux_cond)
+        return (self.T_surface, self._cache["heat_params"], *buffers, self.flux_cond)
 
     # ----- helpers
     def region_b(self, x, n):
@@ -169,11 +173,9 @@ class ThermalModel(Model):
         return nu * self.th.fluid_conductivity / (2.0 * state.radius[:n])
 
     def factors(self, st, n, rho_c, alpha):
-        """shell_factors of the current layout (the cache is cleared with it), for the
-        thermal step they were made for; made afresh each step under Gunn's correlation,
-        whose alpha follows the bed."""
-        if self.shells == 1:
-            return _NO_FACTORS
+        """shell_factors (lumped: lumped_factors) of the current layout (the cache is
+        cleared with it), for the thermal step they were made for; made afresh each step
+        under Gunn's correlation, whose alpha follows the bed."""
         if self._cache.get("factors_dt") == self.dt:
             return self._cache["factors"]
         # one elimination per class of equal (radius, rho c, alpha): the kernel then reads a
@@ -189,7 +191,10 @@ class ThermalModel(Model):
             if len(classes) > n // 4:                  # hardly shared: the particles' own rows read best
                 classes, factor_class = keys, np.empty(0, dtype=np.int32)
         radius, rho_c_class, alpha_class = (np.ascontiguousarray(classes[:, k]) for k in range(3))
-        table, surface = shell_factors(len(classes), self.shells, radius, rho_c_class, self.lam, alpha_class, self.dt)
+        if self.shells == 1:
+            table, surface = _NO_SHELL_TABLE, lumped_factors(len(classes), radius, rho_c_class, alpha_class, self.dt)
+        else:
+            table, surface = shell_factors(len(classes), self.shells, radius, rho_c_class, self.lam, alpha_class, self.dt)
         factors = (table, surface, factor_class)
         if self.th.nusselt != "gunn":
             self._cache["factors"], self._cache["factors_dt"] = factors, self.dt
@@ -232,24 +237,20 @@ class ThermalModel(Model):
         rho_c = self.rho_c(st, n)
         alpha = self.alpha(st, n, self.local_volume_fraction(st, box, domain) if self.th.nusselt == "gunn" else None)
         factors = self.factors(st, n, rho_c, alpha)
-        if self.transfer.shape[0] != n:
-            self.transfer = np.empty(n)
         # the coupling limits come out of the step's first advance_shells call; a refusal
         # (on every rank alike) ends the run, so a step it stops is never written
-        coupling = (conductance, *self.coupling_inverses(st, n), self._limits)
+        coupling = (conductance, *self.coupling_inverses(st, n, factors), self._limits)
         surface = self.T_surface[:n]                     # the new surface temperatures go straight in
         if self.radiation is not None:
             # radiation is stiff (T^3, Pi2 up to 1e6): a trial step gives the surface
             # temperatures and their response to heat, the exchange is then taken implicitly
             trial, response = np.empty(n), np.empty(n)
-            advance_shells(self.T_shells.copy(), n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors, trial,
-                           self.transfer, response, *coupling)
+            advance_shells(self.T_shells.copy(), n, self.th.fluid, q, *factors, trial, response, *coupling)
             self._check_coupling(domain)
             with sim.timers.phase("radiation"):
                 q += self.radiation.implicit_heat(sim, self, trial, response, b_lo, b_hi)
             coupling = (conductance, _NONE, _NONE, _NONE)
-        transferred = advance_shells(self.T_shells, n, st.radius, rho_c, alpha, self.th.fluid, q, self.dt, *factors,
-                                     surface, self.transfer, _NONE, *coupling)
+        transferred = advance_shells(self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, *coupling)
         if self.radiation is None:
             self._check_coupling(domain)
         added = 0.0
@@ -268,16 +269,19 @@ class ThermalModel(Model):
         if n and not math.isfinite(transferred):
             sim.health.flag_temperature()       # reduced with the next step's check: no extra message
 
-    def coupling_inverses(self, st, n):
+    def coupling_inverses(self, st, n, factors):
         """1 / (A g) of the surface node (empty without shells) and 1 / C of the surface
-        shell per particle, kept per layout (the check multiplies, every step)."""
-        if "inverse_surface_conductance" not in self._cache:
+        shell per particle, kept per layout (the check multiplies, every step); one value
+        each when all particles are of one class (`factors` has one row)."""
+        if "inverse_capacity" not in self._cache:
+            m = 1 if factors[1].shape[0] == 1 else n
+            radius = st.radius[:m]
             # the surface node has no capacity: T_s = T_last + Q / (A g), g = 2 lambda n / R; an
             # exchange conductance above A g would make it overshoot whatever the step
             self._cache["inverse_surface_conductance"] = (
-                1.0 / (4.0 * math.pi * st.radius[:n] ** 2 * 2.0 * self.lam * self.shells / st.radius[:n])
+                1.0 / (4.0 * math.pi * radius ** 2 * 2.0 * self.lam * self.shells / radius)
                 if self.shells > 1 else np.empty(0))
-            self._cache["inverse_capacity"] = 1.0 / self.surface_capacity(st, n)
+            self._cache["inverse_capacity"] = 1.0 / self.surface_capacity(st, n)[:m]
         return self._cache["inverse_surface_conductance"], self._cache["inverse_capacity"]
 
     def _check_coupling(self, domain):
