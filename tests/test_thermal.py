@@ -418,7 +418,7 @@ def test_shared_shell_factors_give_the_per_particle_step(shells):
         for factors, which in ((own, np.empty(0, dtype=np.int32)), (shared, index.reshape(-1).astype(np.int32))):
             T, surface, response = T0.T.copy(), np.empty(n), np.empty(n)
             total = advance_shells(T, n, T_f, q, *factors, which, surface,
-                                   response, np.zeros(n), np.empty(0), np.empty(0), np.empty(0))
+                                   response, np.zeros(n), np.empty(0), np.empty(0), np.empty(0), False)
             results.append((T.T, surface, response, total))
         for a, b in zip(*results):
             assert np.allclose(a, b, rtol=1e-13, atol=0.0)

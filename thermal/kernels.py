@@ -92,7 +92,7 @@ SHELL_BLOCK = 256      # particles per block of advance_shells: a block's shells
 
 @kernel
 def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_class,
-                   T_surface, response, conductance, inverse_surface_conductance, inverse_capacity, limits):
+                   T_surface, response, conductance, inverse_surface_conductance, inverse_capacity, limits, consume):
     """One implicit (backward Euler) step of every owned particle's shells, in place.
     T is shells-major (shells x n: one shell's temperatures of consecutive particles
     are contiguous), so the recurrences over the shells run across particles in SIMD
@@ -103,16 +103,19 @@ def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_clas
     step. Fills T_surface and, if `response` has n_owned entries, dT_surface/dq_ext
     [K/W] (the step is linear in q_ext). If `limits` has two entries, they receive
     coupling_ratios(conductance, inverse_surface_conductance, inverse_capacity) of the
-    same particles (one call instead of two). Returns the heat to the fluid [W], at the
-    new time, summed per block (finiteness is checked outside: fastmath may assume it
-    here)."""
+    same particles (one call instead of two). consume: leaves q_ext and conductance zero
+    behind it, block by block while they are in cache (the buffers the next force pass
+    adds to: no pass of their own to clear them). Returns the heat to the fluid [W], at
+    the new time, summed per block (finiteness is checked outside: fastmath may assume
+    it here)."""
     want_response = response.shape[0] == n_owned
     if limits.shape[0] == 2:
         limits[0], limits[1] = coupling_ratios(conductance[:n_owned], inverse_surface_conductance,
                                                inverse_capacity)
     shells = T.shape[0]
     if shells == 1:       # lumped: uniform temperature, lumped_factors per class
-        return advance_lumped(T[0], n_owned, T_f, q_ext, surface_factors, factor_class, T_surface, response)
+        return advance_lumped(T[0], n_owned, T_f, q_ext, surface_factors, factor_class, T_surface, response,
+                              conductance, consume)
     last = shells - 1
     transfer = np.empty(SHELL_BLOCK)           # per block: only their sum is wanted
     total = 0.0
@@ -142,6 +145,8 @@ def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_clas
                 if want_response:
                     response[i] = surface_factors[i, 2]
             total += lane_sum(transfer, count)
+            if consume:
+                clear_block(q_ext, conductance, first, count)
         return total
     # a block whose particles share one class (equal size, density, alpha) reads each
     # shell's factors as scalars; other blocks read their classes' per lane (a gather)
@@ -206,15 +211,25 @@ def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_clas
             if want_response:
                 response[first + p] = surface_factors[cp, 2]
         total += lane_sum(transfer, count)
+        if consume:
+            clear_block(q_ext, conductance, first, count)
     return total
 
 
+@inline
+def clear_block(q_ext, conductance, first, count):
+    """Zeroes the heat and conductances of a block the step has used."""
+    for p in range(count):
+        q_ext[first + p] = 0.0
+        conductance[first + p] = 0.0
+
+
 @kernel
-def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, response):
+def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, response, conductance, consume):
     """advance_shells of the lumped model: T_new = (C/dt T + q_ext + alpha A T_f) /
     (C/dt + alpha A) per particle, `lumped` from lumped_factors, per class (one class:
-    scalars, the loop reads nothing per particle but T and q_ext) or per particle.
-    Returns the heat to the fluid [W], summed per block."""
+    scalars, the loop reads nothing per particle but T and q_ext) or per particle;
+    consume as in advance_shells. Returns the heat to the fluid [W], summed per block."""
     want_response = response.shape[0] == n_owned
     one = lumped.shape[0] == 1
     classes = factor_class.shape[0] == n_owned
@@ -243,6 +258,8 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
                 i = first + p
                 response[i] = inverse if one else lumped[factor_class[i] if classes else i, 2]
         total += lane_sum(transfer, count)
+        if consume:
+            clear_block(q_ext, conductance, first, count)
     return total
 
 

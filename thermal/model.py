@@ -49,6 +49,7 @@ class ThermalModel(Model):
         self.steps = 0
         self._cache = {}
         self._contact = None         # (q, conductance) the force pass filled for this step
+        self._contact_dirty = False  # the buffers hold a pass no thermal step used
         self.q_trans_local = 0.0
         self.energy0 = None
         self.bins = scene.output.profile_bins
@@ -126,11 +127,15 @@ class ThermalModel(Model):
         n = sim.state.n_owned
         if sampled:
             self.flux_cond[:] = 0.0
-        buffers = self._cache.get("contact")          # reused: fresh zeros would fault in new pages every step
+        buffers = self._cache.get("contact")
         if buffers is None or buffers[0].shape[0] != n:
-            buffers = self._cache["contact"] = (np.empty(n), np.empty(n))
-        for buffer in buffers:
-            buffer.fill(0.0)
+            buffers = self._cache["contact"] = (np.zeros(n), np.zeros(n))
+        elif self._contact_dirty:
+            # the thermal step leaves them zero as it uses them (advance_shells' consume):
+            # only a pass that no step used (a sampled step alone, the start's) needs clearing
+            for buffer in buffers:
+                buffer.fill(0.0)
+        self._contact_dirty = True       # until a thermal step consumes them
         if due:                  # a sampled step without a thermal step only wants the flux
             self._contact = buffers
         if "heat_params" not in self._cache:
@@ -217,7 +222,8 @@ class ThermalModel(Model):
             with sim.timers.phase("radiation"):
                 domain.update_ghosts(st, deep=True)      # the radiation halo moves only now
         b_lo, b_hi = self.region_bounds()
-        if self._contact is not None:         # the force pass of this step took the contacts
+        consumed = self._contact is not None
+        if consumed:                          # the force pass of this step took the contacts
             q, conductance = self._contact
             self._contact = None
         else:                                 # a step driven without a force pass
@@ -245,12 +251,15 @@ class ThermalModel(Model):
             # radiation is stiff (T^3, Pi2 up to 1e6): a trial step gives the surface
             # temperatures and their response to heat, the exchange is then taken implicitly
             trial, response = np.empty(n), np.empty(n)
-            advance_shells(self.T_shells.copy(), n, self.th.fluid, q, *factors, trial, response, *coupling)
+            advance_shells(self.T_shells.copy(), n, self.th.fluid, q, *factors, trial, response, *coupling, False)
             self._check_coupling(domain)
             with sim.timers.phase("radiation"):
                 q += self.radiation.implicit_heat(sim, self, trial, response, b_lo, b_hi)
             coupling = (conductance, _NONE, _NONE, _NONE)
-        transferred = advance_shells(self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, *coupling)
+        # consumes q and the conductances: the force pass's buffers are left zero for the next step
+        transferred = advance_shells(self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, *coupling, True)
+        if consumed:
+            self._contact_dirty = False
         if self.radiation is None:
             self._check_coupling(domain)
         added = 0.0
