@@ -80,22 +80,48 @@ ALL_ROWS, ROWS_WITHOUT_GHOSTS, ROWS_WITH_GHOSTS = 0, 1, 2   # the rows a force p
 
 
 @kernel
-def rows_by_ghost_partners(nbr_start, nbr_j, n_owned):
-    """The rows of the list without a ghost partner (j >= n_owned), and those with one."""
+def pair_rows(nbr_start):
+    """The row of every listed pair (the force pass walks the pairs, not the rows)."""
     n = nbr_start.shape[0] - 1
-    found = np.zeros(n, dtype=np.bool_)
+    out = np.empty(nbr_start[n], dtype=np.int32)
     for i in range(n):
         for k in range(nbr_start[i], nbr_start[i + 1]):
-            if nbr_j[k] >= n_owned:
-                found[i] = True
-                break
-    return np.nonzero(~found)[0], np.nonzero(found)[0]
+            out[k] = i
+    return out
 
 
 @kernel
-def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image, hist, touching, force, torque,
-                box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
-                stress, with_stress, with_heat, T_surface, heat_params, q, conductance, flux, walk_rows, rows):
+def pair_segments_by_ghost_partners(nbr_start, nbr_j, n_owned):
+    """The listed pairs of the rows without a ghost partner (j >= n_owned) and of those
+    with one, each as ranges [first, stop) of consecutive pairs ((m, 2) arrays): the
+    two halves of a pass around the arrival of the ghosts' positions."""
+    n = nbr_start.shape[0] - 1
+    ranges = (np.empty((n, 2), dtype=np.int64), np.empty((n, 2), dtype=np.int64))
+    count = np.zeros(2, dtype=np.int64)
+    for i in range(n):
+        side = 0
+        for k in range(nbr_start[i], nbr_start[i + 1]):
+            if nbr_j[k] >= n_owned:
+                side = 1
+                break
+        out, m = ranges[side], count[side]
+        if nbr_start[i + 1] == nbr_start[i]:
+            continue
+        if m and out[m - 1, 1] == nbr_start[i]:       # the row continues the last range
+            out[m - 1, 1] = nbr_start[i + 1]
+        else:
+            out[m, 0], out[m, 1] = nbr_start[i], nbr_start[i + 1]
+            count[side] = m + 1
+    return ranges[0][:count[0]].copy(), ranges[1][:count[1]].copy()
+
+
+CONTACT_CHUNK = 512     # listed pairs tested per chunk: its touching pairs' indices stay in the first cache level
+
+
+@kernel
+def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, segments, hist, touching, force,
+                torque, box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
+                stress, with_stress, with_heat, T_surface, heat_params, q, conductance, flux):
     """Adds pair forces and torques on owned particles (force, torque zeroed by the
     caller); returns the number of touching pairs and the largest overlap as a
     fraction of the smaller diameter of its pair (the health guard reads it). Contacts that opened get their
@@ -112,106 +138,118 @@ def pair_forces(x, v, omega, radius, mass, n_owned, nbr_start, nbr_j, nbr_image,
     flux += w Q_ij r_ij with w the share of the branch inside region B, halved for a
     ghost partner (the volume average of the conductive flux over region B), with the
     stress only: both are the sampled step's.
-    walk_rows: only the rows listed in `rows` (the rows without a ghost partner while
-    the ghosts' positions travel, then those with one: the two passes add up to one),
-    else every row."""
-    n = rows.shape[0] if walk_rows else nbr_start.shape[0] - 1
+    segments: the ranges [first, stop) of listed pairs to walk (all of them, or the rows
+    without a ghost partner while the ghosts' positions travel, then those with one:
+    the two passes add up to one); pair_row[k] is the row (particle i) of pair k.
+    In two phases per chunk of listed pairs: a test of every pair without a branch
+    (which pairs touch, which opened), then the touching pairs alone. A sixth of the
+    listed pairs touch, scattered along the list, and rows hold three or four pairs:
+    a walk row by row, contacts inline, mispredicted the end of nearly every row and
+    nearly every contact."""
+    touched = np.empty(CONTACT_CHUNK, dtype=np.int64)
+    opened = np.empty(CONTACT_CHUNK, dtype=np.int64)
     lam, height, b_lo, b_hi = heat_params[0], heat_params[1], heat_params[2], heat_params[3]
     hx = hy = hz = 0.0
     contacts = 0.0
     worst = 0.0
     shift = np.empty((27, 3))
     image_shifts(box, offset, shift)
-    for row in range(n):
-        i = rows[row] if walk_rows else row
-        xi, yi, zi = x[i, 0], x[i, 1], x[i, 2]
-        ri, mi = radius[i], mass[i]
-        fxi = fyi = fzi = 0.0
-        txi = tyi = tzi = 0.0
-        qi = gi = 0.0
-        for k in range(nbr_start[i], nbr_start[i + 1]):
-            j = nbr_j[k]
-            code = nbr_image[k]
-            dx = xi - x[j, 0] - shift[code, 0]
-            dy = yi - x[j, 1] - shift[code, 1]
-            dz = zi - x[j, 2] - shift[code, 2]
-            r2 = dx * dx + dy * dy + dz * dz
-            rsum = ri + radius[j]
-            if r2 >= rsum * rsum:
-                if touching[k]:
-                    touching[k] = 0
-                    hist[k, 0] = 0.0
-                    hist[k, 1] = 0.0
-                    hist[k, 2] = 0.0
-                continue
-            touching[k] = 1
-            owned = j < n_owned
-            weight = 1.0 if owned else 0.5
-            contacts += weight
-            r = math.sqrt(r2)
-            inv = 1.0 / r
-            nx, ny, nz = dx * inv, dy * inv, dz * inv
-            rj = radius[j]
-            smaller = 2.0 * min(ri, rj)
-            if rsum - r > worst * smaller:
-                worst = (rsum - r) / smaller
-            mj = mass[j]
-            fx, fy, fz, ftx, fty, ftz, _, _ = contact_force(
-                nx, ny, nz, rsum - r,
-                v[i, 0] - v[j, 0] - ((code // 3) % 3 - 1) * vshift, v[i, 1] - v[j, 1], v[i, 2] - v[j, 2],
-                ri * omega[i, 0] + rj * omega[j, 0], ri * omega[i, 1] + rj * omega[j, 1],
-                ri * omega[i, 2] + rj * omega[j, 2],
-                mi * mj / (mi + mj), k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k)
-            if with_heat:
-                g = contact_conductance_at(r2, inv * inv, ri, rj, lam)
-                heat = g * (T_surface[j] - T_surface[i])
-                qi += heat
-                gi += g
+    for segment in range(segments.shape[0]):
+        for first in range(segments[segment, 0], segments[segment, 1], CONTACT_CHUNK):
+            stop = min(first + CONTACT_CHUNK, segments[segment, 1])
+            # phase 1: which pairs touch, which opened (no branch)
+            found = 0
+            n_opened = 0
+            for k in range(first, stop):
+                i = pair_row[k]
+                j = nbr_j[k]
+                code = nbr_image[k]
+                dx = x[i, 0] - x[j, 0] - shift[code, 0]
+                dy = x[i, 1] - x[j, 1] - shift[code, 1]
+                dz = x[i, 2] - x[j, 2] - shift[code, 2]
+                rsum = radius[i] + radius[j]
+                hit = dx * dx + dy * dy + dz * dz < rsum * rsum
+                touched[found] = k
+                found += hit
+                opened[n_opened] = k
+                n_opened += (touching[k] != 0) & (not hit)
+                touching[k] = hit
+            for m in range(n_opened):
+                k = opened[m]
+                hist[k, 0] = 0.0
+                hist[k, 1] = 0.0
+                hist[k, 2] = 0.0
+            # phase 2: the touching pairs
+            for m in range(found):
+                k = touched[m]
+                i = pair_row[k]
+                j = nbr_j[k]
+                code = nbr_image[k]
+                ri, mi = radius[i], mass[i]
+                yi = x[i, 1]
+                dx = x[i, 0] - x[j, 0] - shift[code, 0]
+                dy = yi - x[j, 1] - shift[code, 1]
+                dz = x[i, 2] - x[j, 2] - shift[code, 2]
+                r2 = dx * dx + dy * dy + dz * dz
+                rj = radius[j]
+                rsum = ri + rj
+                owned = j < n_owned
+                weight = 1.0 if owned else 0.5
+                contacts += weight
+                r = math.sqrt(r2)
+                inv = 1.0 / r
+                nx, ny, nz = dx * inv, dy * inv, dz * inv
+                smaller = 2.0 * min(ri, rj)
+                if rsum - r > worst * smaller:
+                    worst = (rsum - r) / smaller
+                mj = mass[j]
+                fx, fy, fz, ftx, fty, ftz, _, _ = contact_force(
+                    nx, ny, nz, rsum - r,
+                    v[i, 0] - v[j, 0] - ((code // 3) % 3 - 1) * vshift, v[i, 1] - v[j, 1], v[i, 2] - v[j, 2],
+                    ri * omega[i, 0] + rj * omega[j, 0], ri * omega[i, 1] + rj * omega[j, 1],
+                    ri * omega[i, 2] + rj * omega[j, 2],
+                    mi * mj / (mi + mj), k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k)
+                if with_heat:
+                    g = contact_conductance_at(r2, inv * inv, ri, rj, lam)
+                    heat = g * (T_surface[j] - T_surface[i])
+                    q[i] += heat
+                    conductance[i] += g
+                    if owned:
+                        q[j] -= heat
+                        conductance[j] += g
+                    if with_stress:          # a diagnostic: only on the steps that are sampled
+                        w = region_weight(yi, dy, height, b_lo, b_hi) * weight * heat
+                        hx += w * dx
+                        hy += w * dy
+                        hz += w * dz
+                force[i, 0] += fx
+                force[i, 1] += fy
+                force[i, 2] += fz
+                # torque = (-r n) x f_t on both spheres
+                cx = ny * ftz - nz * fty
+                cy = nz * ftx - nx * ftz
+                cz = nx * fty - ny * ftx
+                torque[i, 0] -= ri * cx
+                torque[i, 1] -= ri * cy
+                torque[i, 2] -= ri * cz
                 if owned:
-                    q[j] -= heat
-                    conductance[j] += g
-                if with_stress:          # a diagnostic: only on the steps that are sampled
-                    w = region_weight(yi, dy, height, b_lo, b_hi) * weight * heat
-                    hx += w * dx
-                    hy += w * dy
-                    hz += w * dz
-            fxi += fx
-            fyi += fy
-            fzi += fz
-            # torque = (-r n) x f_t on both spheres
-            cx = ny * ftz - nz * fty
-            cy = nz * ftx - nx * ftz
-            cz = nx * fty - ny * ftx
-            txi -= ri * cx
-            tyi -= ri * cy
-            tzi -= ri * cz
-            if owned:
-                force[j, 0] -= fx
-                force[j, 1] -= fy
-                force[j, 2] -= fz
-                torque[j, 0] -= rj * cx
-                torque[j, 1] -= rj * cy
-                torque[j, 2] -= rj * cz
-            if with_stress:
-                wx, wy, wz = weight * dx, weight * dy, weight * dz
-                stress[0, 0] += wx * fx
-                stress[0, 1] += wx * fy
-                stress[0, 2] += wx * fz
-                stress[1, 0] += wy * fx
-                stress[1, 1] += wy * fy
-                stress[1, 2] += wy * fz
-                stress[2, 0] += wz * fx
-                stress[2, 1] += wz * fy
-                stress[2, 2] += wz * fz
-        force[i, 0] += fxi
-        force[i, 1] += fyi
-        force[i, 2] += fzi
-        torque[i, 0] += txi
-        torque[i, 1] += tyi
-        torque[i, 2] += tzi
-        if with_heat:
-            q[i] += qi
-            conductance[i] += gi
+                    force[j, 0] -= fx
+                    force[j, 1] -= fy
+                    force[j, 2] -= fz
+                    torque[j, 0] -= rj * cx
+                    torque[j, 1] -= rj * cy
+                    torque[j, 2] -= rj * cz
+                if with_stress:
+                    wx, wy, wz = weight * dx, weight * dy, weight * dz
+                    stress[0, 0] += wx * fx
+                    stress[0, 1] += wx * fy
+                    stress[0, 2] += wx * fz
+                    stress[1, 0] += wy * fx
+                    stress[1, 1] += wy * fy
+                    stress[1, 2] += wy * fz
+                    stress[2, 0] += wz * fx
+                    stress[2, 1] += wz * fy
+                    stress[2, 2] += wz * fz
     flux[0] += hx
     flux[1] += hy
     flux[2] += hz
@@ -360,7 +398,7 @@ def _canonical_springs(id_a, id_b, u):
 
 
 _NO_HEAT = (np.zeros(0), np.zeros(4), np.zeros(0), np.zeros(0), np.zeros(3))
-_NO_ROWS = np.zeros(0, dtype=np.int64)
+_NO_SEGMENTS = np.zeros((0, 2), dtype=np.int64)
 
 
 class ContactHistory(Model):
@@ -377,7 +415,8 @@ class ContactHistory(Model):
         self.n_contacts = 0.0
         self.worst_overlap = 0.0
         self.lost = 0            # springs whose pair was not found again at a rebuild (diagnostic)
-        self.row_sets = (_NO_ROWS, _NO_ROWS)     # rows without, with a ghost partner (set at adopt)
+        self.pair_row = np.zeros(0, dtype=np.int32)          # the row of each listed pair (set at adopt)
+        self.segments = (_NO_SEGMENTS,) * 3                   # pairs of all rows, without, with a ghost partner
         self._heat = None
 
     def declare(self, sim):
@@ -402,15 +441,17 @@ class ContactHistory(Model):
         self.lost += restore_history(lo, hi, u, sim.state.ids, nlist.start, nlist.partners, self.hist)
         # a pair with no spring needs no clearing when it opens, whether it touched or not
         self.touching = np.any(self.hist != 0.0, axis=1).astype(np.uint8)
-        self.row_sets = rows_by_ghost_partners(nlist.start, nlist.partners, sim.state.n_owned)
+        self.pair_row = pair_rows(nlist.start)
+        every = np.array([[0, nlist.start[-1]]], dtype=np.int64)
+        self.segments = (every, *pair_segments_by_ghost_partners(nlist.start, nlist.partners, sim.state.n_owned))
 
     def forces(self, sim, with_stress, rows=ALL_ROWS):
         """rows=ROWS_WITHOUT_GHOSTS then ROWS_WITH_GHOSTS: the step's pass in two
         halves, around the arrival of the ghosts' positions."""
         st, box, nl = sim.state, sim.box, sim.nlist
         k_n, zeta2, k_t, eta_t_ratio, mu = self.params
-        walk = self.row_sets[rows - 1] if rows != ALL_ROWS else _NO_ROWS
-        if rows == ROWS_WITH_GHOSTS and not len(walk):
+        segments = self.segments[rows]
+        if rows == ROWS_WITH_GHOSTS and not len(segments):
             return
         if rows != ROWS_WITH_GHOSTS:
             if with_stress:
@@ -419,10 +460,10 @@ class ContactHistory(Model):
         with_heat = self._heat is not None
         T_surface, heat_params, q, conductance, flux = self._heat if with_heat else _NO_HEAT
         contacts, worst = pair_forces(
-            st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, nl.start, nl.partners, nl.images,
+            st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, self.pair_row, nl.partners, nl.images, segments,
             self.hist, self.touching, sim.force, sim.torque, box.lengths, sim.pair_offset, box.vshift,
             k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt, self.stress, with_stress,
-            with_heat, T_surface, heat_params, q, conductance, flux, rows != ALL_ROWS, walk)
+            with_heat, T_surface, heat_params, q, conductance, flux)
         if rows == ROWS_WITH_GHOSTS:
             self.n_contacts += contacts
             self.worst_overlap = max(self.worst_overlap, worst)
