@@ -48,7 +48,8 @@ class Model:
         pass
 
     def after_step(self, sim):
-        pass
+        """Once per step, after its force pass (sim.step_count and sim.time already
+        count the step), before the closing half-kick of the velocities."""
 
     def sample(self, sim):
         return {}
