@@ -19,6 +19,7 @@ from .box import image_shifts
 from .ids import split_pair_key, unordered_pair_key
 from .jit import inline, kernel
 from .models import Declared, Model
+from .neighbours import pair_rows
 
 
 @inline
@@ -77,17 +78,6 @@ def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
 
 
 ALL_ROWS, ROWS_WITHOUT_GHOSTS, ROWS_WITH_GHOSTS = 0, 1, 2   # the rows a force pass walks
-
-
-@kernel
-def pair_rows(nbr_start):
-    """The row of every listed pair (the force pass walks the pairs, not the rows)."""
-    n = nbr_start.shape[0] - 1
-    out = np.empty(nbr_start[n], dtype=np.int32)
-    for i in range(n):
-        for k in range(nbr_start[i], nbr_start[i + 1]):
-            out[k] = i
-    return out
 
 
 @kernel

@@ -41,6 +41,17 @@ def cell_index(x, n, origin, extent, ncell):
 
 
 @kernel
+def pair_rows(nbr_start):
+    """The row of every listed pair (the force pass walks the pairs, not the rows)."""
+    n = nbr_start.shape[0] - 1
+    out = np.empty(nbr_start[n], dtype=np.int32)
+    for i in range(n):
+        for k in range(nbr_start[i], nbr_start[i + 1]):
+            out[k] = i
+    return out
+
+
+@kernel
 def cell_members(cells, n_cells):
     """Counting sort: members[start[c]:start[c+1]] are the particles of cell c."""
     start = np.zeros(n_cells + 1, dtype=np.int64)

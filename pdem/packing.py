@@ -8,7 +8,7 @@ import numpy as np
 from .errors import SceneError
 from .jit import kernel
 from .box import image_shifts
-from .neighbours import Frame, NeighbourList
+from .neighbours import Frame, NeighbourList, pair_rows
 
 
 def draw_diameters(p, n, rng):
@@ -31,7 +31,7 @@ def draw_diameters(p, n, rng):
 
 
 @kernel
-def push_apart(x, radius, nbr_start, nbr_j, nbr_image, shift, walls, height, relax, fixed, z_limits):
+def push_apart(x, radius, pair_row, nbr_j, nbr_image, n_pairs, shift, walls, height, relax, fixed, z_limits):
     """One Gauss-Seidel sweep removing a fraction `relax` of every overlap of the list,
     each move seen by the pairs after it (converges in half the sweeps of Jacobi; big
     spheres move less). Partner j sits at its image nbr_image (shift table of
@@ -41,54 +41,55 @@ def push_apart(x, radius, nbr_start, nbr_j, nbr_image, shift, walls, height, rel
     within a radius of y = 0 and y = height. z_limits = (lo, hi): moved centres are kept
     within them (the layer healing a block face stays off the particles beyond the
     held ones around it; (-inf, inf): no limit). Returns the largest overlap met,
-    relative to the smaller diameter of its pair."""
-    n = nbr_start.shape[0] - 1
+    relative to the smaller diameter of its pair. The first n_pairs pairs of the list,
+    in its order (pair_row[k]: the row of pair k: one loop over the pairs, not one per
+    row, whose end was mispredicted at every row)."""
     any_fixed = fixed.shape[0] == x.shape[0]
     worst = 0.0
-    for i in range(n):
-        for k in range(nbr_start[i], nbr_start[i + 1]):
-            j = nbr_j[k]
-            code = nbr_image[k]
-            dx = x[i, 0] - x[j, 0] - shift[code, 0]
-            dy = x[i, 1] - x[j, 1] - shift[code, 1]
-            dz = x[i, 2] - x[j, 2] - shift[code, 2]
-            d2 = dx * dx + dy * dy + dz * dz
-            reach = radius[i] + radius[j]
-            if d2 >= reach * reach:
+    for k in range(n_pairs):
+        i = np.int64(pair_row[k])
+        j = nbr_j[k]
+        code = nbr_image[k]
+        dx = x[i, 0] - x[j, 0] - shift[code, 0]
+        dy = x[i, 1] - x[j, 1] - shift[code, 1]
+        dz = x[i, 2] - x[j, 2] - shift[code, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        reach = radius[i] + radius[j]
+        if d2 >= reach * reach:
+            continue
+        r = math.sqrt(d2)
+        overlap = reach - r
+        rel = overlap / (2.0 * min(radius[i], radius[j]))
+        if rel > worst:
+            worst = rel
+        if r == 0.0:
+            dx, dy, dz, r = 1e-9, 0.0, 0.0, 1e-9
+        vi = radius[i] ** 3
+        vj = radius[j] ** 3
+        wi = vj / (vi + vj)
+        if any_fixed:
+            if fixed[i] and fixed[j]:
                 continue
-            r = math.sqrt(d2)
-            overlap = reach - r
-            rel = overlap / (2.0 * min(radius[i], radius[j]))
-            if rel > worst:
-                worst = rel
-            if r == 0.0:
-                dx, dy, dz, r = 1e-9, 0.0, 0.0, 1e-9
-            vi = radius[i] ** 3
-            vj = radius[j] ** 3
-            wi = vj / (vi + vj)
-            if any_fixed:
-                if fixed[i] and fixed[j]:
-                    continue
-                wi = 0.0 if fixed[i] else (1.0 if fixed[j] else wi)
-            s = relax * overlap / r
-            x[i, 0] += s * wi * dx
-            x[i, 1] += s * wi * dy
-            x[i, 2] += s * wi * dz
-            x[j, 0] -= s * (1.0 - wi) * dx
-            x[j, 1] -= s * (1.0 - wi) * dy
-            x[j, 2] -= s * (1.0 - wi) * dz
-            for m in (i, j):
-                if any_fixed and fixed[m]:
-                    continue
-                if walls:
-                    if x[m, 1] < radius[m]:
-                        x[m, 1] = radius[m]
-                    elif x[m, 1] > height - radius[m]:
-                        x[m, 1] = height - radius[m]
-                if x[m, 2] < z_limits[0]:
-                    x[m, 2] = z_limits[0]
-                elif x[m, 2] > z_limits[1]:
-                    x[m, 2] = z_limits[1]
+            wi = 0.0 if fixed[i] else (1.0 if fixed[j] else wi)
+        s = relax * overlap / r
+        x[i, 0] += s * wi * dx
+        x[i, 1] += s * wi * dy
+        x[i, 2] += s * wi * dz
+        x[j, 0] -= s * (1.0 - wi) * dx
+        x[j, 1] -= s * (1.0 - wi) * dy
+        x[j, 2] -= s * (1.0 - wi) * dz
+        for m in (i, j):
+            if any_fixed and fixed[m]:
+                continue
+            if walls:
+                if x[m, 1] < radius[m]:
+                    x[m, 1] = radius[m]
+                elif x[m, 1] > height - radius[m]:
+                    x[m, 1] = height - radius[m]
+            if x[m, 2] < z_limits[0]:
+                x[m, 2] = z_limits[0]
+            elif x[m, 2] > z_limits[1]:
+                x[m, 2] = z_limits[1]
     return worst
 
 
@@ -140,6 +141,7 @@ class OverlapSweeps:
         image_shifts(box, 0.0, self.shift)
         self.index = np.arange(len(radius))
         self.x_built, self.scale_built, self.scale, self.scaled = None, 0.0, None, None
+        self.pair_row = None          # the row of each listed pair (set with the list)
 
     def _ensure_list(self, scale):
         if self.scale != scale:
@@ -154,11 +156,12 @@ class OverlapSweeps:
             self.fixed = self.fixed[order]
         self.scaled = self.radius * scale
         self.nlist.build(self.x, self.scaled, self.rows, self.box, 0.0)
+        self.pair_row = pair_rows(self.nlist.start)
         self.x_built, self.scale_built = self.x.copy(), scale
 
     def _push(self, relax):
-        return push_apart(self.x, self.scaled, self.nlist.start, self.nlist.partners, self.nlist.images, self.shift,
-                          self.walls, self.height, relax, self.fixed, self.z_limits)
+        return push_apart(self.x, self.scaled, self.pair_row, self.nlist.partners, self.nlist.images,
+                          self.nlist.n_pairs, self.shift, self.walls, self.height, relax, self.fixed, self.z_limits)
 
     def sweep(self, scale, count, tol, relax=RELAX):
         """Up to `count` sweeps with the radii times `scale`, until the largest overlap
