@@ -77,6 +77,74 @@ def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
     return fn * nx + ftx, fn * ny + fty, fn * nz + ftz, ftx, fty, ftz, fn, sliding
 
 
+# the rows of contact_lanes' input (gathered per touching pair) and output
+IN_DX, IN_DY, IN_DZ, IN_RSUM, IN_DVX, IN_DVY, IN_DVZ, IN_WX, IN_WY, IN_WZ, IN_MEFF, IN_UX, IN_UY, IN_UZ = range(14)
+LANE_INPUTS = 14
+OUT_FX, OUT_FY, OUT_FZ, OUT_UX, OUT_UY, OUT_UZ, OUT_R = range(7)
+LANE_OUTPUTS = 7
+
+
+@kernel
+def contact_lanes(lanes, out, count, k_n, zeta2, k_t, eta_t_ratio, mu, dt):
+    """contact_force for `count` touching pairs at once, one per column of `lanes`
+    (rows IN_*: the branch vector d = x_i - x_j, r_i + r_j, dv, w, the reduced mass and
+    the spring u) into `out` (rows OUT_*: the force on i, the new spring and the
+    distance). The same law with its branches as selects, so that the loop runs across
+    pairs in SIMD lanes (4x the scalar law; three more output rows, and LLVM no longer
+    vectorises it: the torque's n x f_t = n x f is left to the caller); a spring whose
+    normal part is zero keeps its length to the last bit or so (before / after of equal
+    sums)."""
+    inverse_k_t = 1.0 / k_t if k_t > 0.0 else 0.0
+    stretch = k_t > 0.0
+    for m in range(count):
+        dx, dy, dz = lanes[IN_DX, m], lanes[IN_DY, m], lanes[IN_DZ, m]
+        r = math.sqrt(dx * dx + dy * dy + dz * dz)
+        inv = 1.0 / r
+        nx, ny, nz = dx * inv, dy * inv, dz * inv
+        dvx, dvy, dvz = lanes[IN_DVX, m], lanes[IN_DVY, m], lanes[IN_DVZ, m]
+        wx, wy, wz = lanes[IN_WX, m], lanes[IN_WY, m], lanes[IN_WZ, m]
+        eta_n = zeta2 * math.sqrt(k_n * lanes[IN_MEFF, m])
+        vn = dvx * nx + dvy * ny + dvz * nz
+        fn = k_n * (lanes[IN_RSUM, m] - r) - eta_n * vn
+        fn = fn if fn > 0.0 else 0.0
+        vtx = dvx - vn * nx - (wy * nz - wz * ny)
+        vty = dvy - vn * ny - (wz * nx - wx * nz)
+        vtz = dvz - vn * nz - (wx * ny - wy * nx)
+        ux, uy, uz = lanes[IN_UX, m], lanes[IN_UY, m], lanes[IN_UZ, m]
+        un = ux * nx + uy * ny + uz * nz
+        before = ux * ux + uy * uy + uz * uz
+        ux -= un * nx
+        uy -= un * ny
+        uz -= un * nz
+        after = ux * ux + uy * uy + uz * uz
+        scale = math.sqrt(before / after) if after > 0.0 else 1.0
+        ux = ux * scale + vtx * dt
+        uy = uy * scale + vty * dt
+        uz = uz * scale + vtz * dt
+        eta_t = eta_t_ratio * eta_n
+        ftx = -k_t * ux - eta_t * vtx
+        fty = -k_t * uy - eta_t * vty
+        ftz = -k_t * uz - eta_t * vtz
+        ft2 = ftx * ftx + fty * fty + ftz * ftz
+        limit = mu * fn
+        sliding = ft2 > limit * limit
+        cap = limit / math.sqrt(ft2) if sliding else 1.0
+        ftx *= cap
+        fty *= cap
+        ftz *= cap
+        held = sliding & stretch       # the spring stretched so that it alone would give the limited force
+        ux = -(ftx + eta_t * vtx) * inverse_k_t if held else ux
+        uy = -(fty + eta_t * vty) * inverse_k_t if held else uy
+        uz = -(ftz + eta_t * vtz) * inverse_k_t if held else uz
+        out[OUT_FX, m] = fn * nx + ftx
+        out[OUT_FY, m] = fn * ny + fty
+        out[OUT_FZ, m] = fn * nz + ftz
+        out[OUT_UX, m] = ux
+        out[OUT_UY, m] = uy
+        out[OUT_UZ, m] = uz
+        out[OUT_R, m] = r
+
+
 ALL_ROWS, ROWS_WITHOUT_GHOSTS, ROWS_WITH_GHOSTS = 0, 1, 2   # the rows a force pass walks
 
 
@@ -105,7 +173,7 @@ def pair_segments_by_ghost_partners(nbr_start, nbr_j, n_owned):
     return ranges[0][:count[0]].copy(), ranges[1][:count[1]].copy()
 
 
-CONTACT_CHUNK = 512     # listed pairs tested per chunk: its touching pairs' indices stay in the first cache level
+CONTACT_CHUNK = 256     # listed pairs tested per chunk: its touching pairs' lanes stay in the first cache level
 
 
 @kernel
@@ -138,6 +206,8 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
     nearly every contact."""
     touched = np.empty(CONTACT_CHUNK, dtype=np.int64)
     opened = np.empty(CONTACT_CHUNK, dtype=np.int64)
+    lanes = np.empty((LANE_INPUTS, CONTACT_CHUNK))
+    out = np.empty((LANE_OUTPUTS, CONTACT_CHUNK))
     lam, height, b_lo, b_hi = heat_params[0], heat_params[1], heat_params[2], heat_params[3]
     hx = hy = hz = 0.0
     contacts = 0.0
@@ -169,38 +239,54 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
                 hist[k, 0] = 0.0
                 hist[k, 1] = 0.0
                 hist[k, 2] = 0.0
-            # phase 2: the touching pairs
+            # phase 2: the touching pairs, gathered into lanes, the law across them, scattered
             for m in range(found):
                 k = touched[m]
                 i = pair_row[k]
                 j = nbr_j[k]
                 code = nbr_image[k]
-                ri, mi = radius[i], mass[i]
-                yi = x[i, 1]
-                dx = x[i, 0] - x[j, 0] - shift[code, 0]
-                dy = yi - x[j, 1] - shift[code, 1]
-                dz = x[i, 2] - x[j, 2] - shift[code, 2]
-                r2 = dx * dx + dy * dy + dz * dz
-                rj = radius[j]
-                rsum = ri + rj
+                ri, rj, mi, mj = radius[i], radius[j], mass[i], mass[j]
+                lanes[IN_DX, m] = x[i, 0] - x[j, 0] - shift[code, 0]
+                lanes[IN_DY, m] = x[i, 1] - x[j, 1] - shift[code, 1]
+                lanes[IN_DZ, m] = x[i, 2] - x[j, 2] - shift[code, 2]
+                lanes[IN_RSUM, m] = ri + rj
+                lanes[IN_DVX, m] = v[i, 0] - v[j, 0] - ((code // 3) % 3 - 1) * vshift
+                lanes[IN_DVY, m] = v[i, 1] - v[j, 1]
+                lanes[IN_DVZ, m] = v[i, 2] - v[j, 2]
+                lanes[IN_WX, m] = ri * omega[i, 0] + rj * omega[j, 0]
+                lanes[IN_WY, m] = ri * omega[i, 1] + rj * omega[j, 1]
+                lanes[IN_WZ, m] = ri * omega[i, 2] + rj * omega[j, 2]
+                lanes[IN_MEFF, m] = mi * mj / (mi + mj)
+                lanes[IN_UX, m] = hist[k, 0]
+                lanes[IN_UY, m] = hist[k, 1]
+                lanes[IN_UZ, m] = hist[k, 2]
+            contact_lanes(lanes, out, found, k_n, zeta2, k_t, eta_t_ratio, mu, dt)
+            for m in range(found):
+                k = touched[m]
+                i = pair_row[k]
+                j = nbr_j[k]
+                ri, rj = radius[i], radius[j]
+                hist[k, 0] = out[OUT_UX, m]
+                hist[k, 1] = out[OUT_UY, m]
+                hist[k, 2] = out[OUT_UZ, m]
+                dx, dy, dz = lanes[IN_DX, m], lanes[IN_DY, m], lanes[IN_DZ, m]
+                r = out[OUT_R, m]
                 owned = j < n_owned
                 weight = 1.0 if owned else 0.5
                 contacts += weight
-                r = math.sqrt(r2)
+                smaller = 2.0 * min(ri, rj)
+                if ri + rj - r > worst * smaller:
+                    worst = (ri + rj - r) / smaller
+                fx, fy, fz = out[OUT_FX, m], out[OUT_FY, m], out[OUT_FZ, m]
                 inv = 1.0 / r
                 nx, ny, nz = dx * inv, dy * inv, dz * inv
-                smaller = 2.0 * min(ri, rj)
-                if rsum - r > worst * smaller:
-                    worst = (rsum - r) / smaller
-                mj = mass[j]
-                fx, fy, fz, ftx, fty, ftz, _, _ = contact_force(
-                    nx, ny, nz, rsum - r,
-                    v[i, 0] - v[j, 0] - ((code // 3) % 3 - 1) * vshift, v[i, 1] - v[j, 1], v[i, 2] - v[j, 2],
-                    ri * omega[i, 0] + rj * omega[j, 0], ri * omega[i, 1] + rj * omega[j, 1],
-                    ri * omega[i, 2] + rj * omega[j, 2],
-                    mi * mj / (mi + mj), k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k)
+                # torque = (-r n) x f_t on both spheres; n x f_t = n x f (f - f_t is along n)
+                cx = ny * fz - nz * fy
+                cy = nz * fx - nx * fz
+                cz = nx * fy - ny * fx
                 if with_heat:
-                    g = contact_conductance_at(r2, inv * inv, ri, rj, lam)
+                    # the squared distance itself: (r_i + r_j)^2 - d^2 cancels, r * r would round it
+                    g = contact_conductance_at(dx * dx + dy * dy + dz * dz, inv * inv, ri, rj, lam)
                     heat = g * (T_surface[j] - T_surface[i])
                     q[i] += heat
                     conductance[i] += g
@@ -208,17 +294,13 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
                         q[j] -= heat
                         conductance[j] += g
                     if with_stress:          # a diagnostic: only on the steps that are sampled
-                        w = region_weight(yi, dy, height, b_lo, b_hi) * weight * heat
+                        w = region_weight(x[i, 1], dy, height, b_lo, b_hi) * weight * heat
                         hx += w * dx
                         hy += w * dy
                         hz += w * dz
                 force[i, 0] += fx
                 force[i, 1] += fy
                 force[i, 2] += fz
-                # torque = (-r n) x f_t on both spheres
-                cx = ny * ftz - nz * fty
-                cy = nz * ftx - nx * ftz
-                cz = nx * fty - ny * ftx
                 torque[i, 0] -= ri * cx
                 torque[i, 1] -= ri * cy
                 torque[i, 2] -= ri * cz

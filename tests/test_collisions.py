@@ -85,3 +85,48 @@ def test_oblique_sticking_matches_rigid_sphere():
     # the same impact with little friction slides instead and ends with less spin
     v2, w2 = _wall_impact(vt, vn, 0.1, e, 2 / 7, 2 / 7)
     assert abs(R * w2[2] - (-2.5 * 0.1 * (1 + e) * vn)) < 2e-3 * vt
+
+
+@pytest.mark.parametrize("k_t", [5.0e4, 0.0])
+def test_the_law_across_lanes_is_the_law_pair_by_pair(k_t):
+    """pdem.contacts.contact_lanes (the force pass's law, its branches as selects so that
+    it runs in SIMD lanes) against contact_force (the law with branches, which the walls
+    use) on 4,000 random touching pairs: sticking and sliding, pulled apart (no normal
+    force), no spring yet, a spring along the normal, springs at any angle; force on i,
+    n x f_t and the new spring to 1e-12 of their scale."""
+    from pdem.contacts import (IN_DVX, IN_DX, IN_MEFF, IN_RSUM, IN_UX, IN_WX, LANE_INPUTS, LANE_OUTPUTS, OUT_FX, OUT_R,
+                               OUT_UX, contact_force, contact_lanes)
+    rng = np.random.default_rng(11)
+    m, k_n, zeta2, eta_t_ratio, mu, dt = 4000, 2.0e5, 0.1, 0.5, 0.5, 1e-4
+    n = rng.normal(size=(m, 3))
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    r = 1.0 - 10.0 ** rng.uniform(-6.0, -2.0, m)          # overlaps 1e-6 .. 1e-2 d
+    lanes = np.empty((LANE_INPUTS, m))
+    lanes[IN_DX:IN_DX + 3] = (n * r[:, None]).T
+    lanes[IN_RSUM] = 1.0
+    lanes[IN_DVX:IN_DVX + 3] = rng.normal(0.0, 10.0, (3, m))
+    lanes[IN_WX:IN_WX + 3] = rng.normal(0.0, 10.0, (3, m))
+    lanes[IN_MEFF] = rng.uniform(0.2, 0.5, m)
+    u = rng.normal(0.0, 1e-3, (m, 3)) * rng.choice([0.0, 1.0, 30.0], (m, 1))     # none, small, sliding
+    tangent = np.cross(n[:200], rng.normal(size=(200, 3)))
+    u[:200] = 1e-3 * tangent + 3e-4 * n[:200]     # a normal part (the normal turned since): rotated back
+    lanes[IN_UX:IN_UX + 3] = u.T
+    out = np.empty((LANE_OUTPUTS, m))
+    contact_lanes(lanes, out, m, k_n, zeta2, k_t, eta_t_ratio, mu, dt)
+    hist = u.copy()
+    expected_f, expected_c = np.empty((m, 3)), np.empty((m, 3))
+    sliding = 0
+    for p in range(m):
+        fx, fy, fz, ftx, fty, ftz, fn, slid = contact_force(
+            *n[p], 1.0 - r[p], *lanes[IN_DVX:IN_DVX + 3, p], *lanes[IN_WX:IN_WX + 3, p], lanes[IN_MEFF, p],
+            k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, p)
+        expected_f[p] = fx, fy, fz
+        expected_c[p] = np.cross(n[p], (ftx, fty, ftz))
+        sliding += slid
+    assert 0.1 * m < sliding < 0.9 * m
+    scale_f = np.abs(expected_f).max()
+    np.testing.assert_allclose(out[OUT_FX:OUT_FX + 3].T, expected_f, rtol=0, atol=1e-12 * scale_f)
+    c = np.cross(n, out[OUT_FX:OUT_FX + 3].T)          # the force pass's n x f
+    np.testing.assert_allclose(c, expected_c, rtol=0, atol=1e-12 * scale_f)
+    np.testing.assert_allclose(out[OUT_UX:OUT_UX + 3].T, hist, rtol=0, atol=1e-12 * np.abs(hist).max())
+    np.testing.assert_allclose(out[OUT_R], r, rtol=1e-15)
