@@ -17,6 +17,12 @@ the JSON gains the thermal overhead. With --lammps it runs the peers' `model gra
 beside `model hooke`, so both heat costs stand side by side in one invocation.
 
     python jobs/bench/throughput.py --data prep.data --thermal radial --shells 10 --coupling-interval 1
+
+--paired ROUNDS (with --thermal): the heat's cost measured within one simulation as well,
+the noisy machine's drifts paired away: blocks of 30 steps alternate with the thermal
+step due every step and never due (the coupling interval set to 1 and to 1e9: the same
+state, lists and caches), in ABBA order; the JSON gains the median and quartiles of the
+ratio of each block pair.
 """
 import argparse
 import json
@@ -117,6 +123,30 @@ def run_pdem(scene, warmup, steps):
     }
 
 
+def run_paired(scene, warmup, rounds, block=30):
+    """The thermal overhead from blocks of steps with and without thermal steps, alternating
+    in one simulation (see --paired): median and quartiles of the per-pair ratio - 1."""
+    from decomposition import SerialDomain
+    from pdem.simulation import Simulation
+    sim = Simulation(scene, SerialDomain())
+    sim.run(warmup)
+    thermal = sim.thermal
+    every = thermal.interval
+    with_heat, without = [], []
+    for rep in range(rounds):
+        for heat in ((False, True) if rep % 2 else (True, False)):
+            thermal.interval = every if heat else 10 ** 9
+            sim.run(2)                           # the switch's first steps are not timed
+            t = time.perf_counter()
+            sim.run(block)
+            (with_heat if heat else without).append(time.perf_counter() - t)
+    thermal.interval = every
+    ratios = sorted(a / b - 1.0 for a, b in zip(with_heat, without))
+    return {"rounds": rounds, "steps_per_block": block, "overhead_median": statistics.median(ratios),
+            "overhead_quartiles": [ratios[len(ratios) // 4], ratios[3 * len(ratios) // 4]],
+            "dem_step_seconds_median": statistics.median(without) / block}
+
+
 def run_lammps(lmp, deck, data, workdir, model="hooke"):
     log = os.path.join(workdir, "log.bench")
     subprocess.run([lmp, "-in", deck, "-var", "model", model, "-var", "data", os.path.abspath(data),
@@ -140,6 +170,8 @@ def main():
                         help="add pdem's thermal model (and run DEM alone beside it)")
     parser.add_argument("--shells", type=int, default=10, help="--thermal radial: shells")
     parser.add_argument("--coupling-interval", type=int, help="DEM steps per thermal step (default: derived)")
+    parser.add_argument("--paired", type=int, default=0, metavar="ROUNDS",
+                        help="--thermal: also the overhead from alternating blocks in one simulation")
     args = parser.parse_args()
     if args.lammps and not (args.deck and args.data):
         parser.error("--lammps needs --deck and --data")
@@ -175,6 +207,8 @@ def main():
                           "overhead_vs_dem": statistics.median(
                               d["particle_steps_per_second"] / r["particle_steps_per_second"] - 1.0
                               for r, d in zip(runs, dem_runs))}
+    if args.paired and args.thermal != "none":
+        out.setdefault("thermal", {})["paired"] = run_paired(scene, args.warmup, args.paired)
     if lammps_heat:
         out["lammps_heat_overhead_vs_hooke"] = statistics.median(v / h - 1.0 for v, h in zip(lammps, lammps_heat))
         out["lammps_granular_heat_particle_steps_per_second"] = statistics.median(lammps_heat)
