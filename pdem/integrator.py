@@ -12,9 +12,11 @@ def _half_kick(v, omega, force, torque, mass, inertia, i, half):
 
 
 @kernel
-def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp, stream_rate, y_mid):
+def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, kick_dt, disp, stream_rate, y_mid):
     """Half kick and full drift. Positions are wrapped into the box only at rebuilds,
-    so the pair images stored in the neighbour list stay valid in between.
+    so the pair images stored in the neighbour list stay valid in between. kick_dt:
+    dt / 2, or dt when the previous step left its closing half-kick to this one (the
+    two half-kicks of unobserved steps in one pass over the arrays: Simulation.step).
 
     disp accumulates each particle's displacement relative to the streaming flow
     vx = stream_rate (y - y_mid) since the last rebuild; returns the largest squared one
@@ -29,7 +31,7 @@ def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, disp, str
     worst = 0.0
     probe = 0.0
     for i in range(n_owned):
-        _half_kick(v, omega, force, torque, mass, inertia, i, 0.5 * dt)
+        _half_kick(v, omega, force, torque, mass, inertia, i, kick_dt)
         for c in range(3):
             step = dt * v[i, c]
             x[i, c] += step

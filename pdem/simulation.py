@@ -117,6 +117,7 @@ class Simulation:
         self.rank_snapshots = None      # output.RankSnapshots for per-rank snapshot files
         self.checkpointer = None        # checkpoint.Checkpointer: interval, wall clock, signals
         self.requested = (False, 0)     # (checkpoint, stop signal) agreed in the last step
+        self.kick_pending = False       # the last step left its closing half-kick to the next (step)
         self.health = Health(scene)
         self.fault = faults.from_environment()
         self.last_balance = 0
@@ -162,7 +163,7 @@ class Simulation:
             self._resume(checkpoint)
         # compile (or load) the integrator now, not inside the timed loop: dt = 0 is a no-op
         st = self.state
-        kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0, self.disp, 0.0, 0.0)
+        kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0, 0.0, self.disp, 0.0, 0.0)
         kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0)
 
     # --- declared state
@@ -321,15 +322,21 @@ class Simulation:
         for model in self.contact_models:
             model.forces(self, with_stress, ROWS_WITH_GHOSTS)
 
-    def step(self, with_stress=False):
+    def step(self, with_stress=False, defer_kick=False):
+        """One velocity Verlet step. defer_kick: leave the closing half-kick to the next
+        step's opening one (one pass over the arrays for both; run() asks it of steps
+        nothing observes); velocities stay half a kick behind until the next step or
+        synchronise_velocities()."""
         box, t = self.box, self.timers
         st = self.state
         if self.fault is not None:
             self.fault.before_step(self)
         t0 = _time.perf_counter()
         box.advance(self.dt)
+        opening = self.dt if self.kick_pending else 0.5 * self.dt
+        self.kick_pending = False
         worst2, probe = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned,
-                                   self.dt, self.disp, self.stream_rate, 0.5 * box.lengths[1])
+                                   self.dt, opening, self.disp, self.stream_rate, 0.5 * box.lengths[1])
         t1 = _time.perf_counter()
         self.time_since_build += self.dt
         measure = self.rebuild_measure(worst2) if math.isfinite(probe) else math.inf
@@ -365,7 +372,10 @@ class Simulation:
             with t.phase(model.phase):
                 model.after_step(self)
         t5 = _time.perf_counter()
-        kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned, self.dt)
+        if defer_kick:
+            self.kick_pending = True
+        else:
+            kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned, self.dt)
         t6 = _time.perf_counter()
         t["integrate"] += (t1 - t0) + (t6 - t5)
         t["communicate"] += t2 - t1                       # the step's one reduction
@@ -408,18 +418,32 @@ class Simulation:
         first, last = self.step_count, self.step_count + steps
         if record and first == 0 and not self.initial_written:
             self.write_initial(writer)
-        for _ in range(steps):
-            upcoming = self.step_count + 1
-            sample_now = upcoming % series_every == 0 or upcoming == last
-            self.step(with_stress=sample_now)
-            if record and sample_now:
-                snap = upcoming == last or (snap_every and upcoming % snap_every == 0)
-                self._write(writer, snapshot=snap)
-            if self.checkpointer is not None and upcoming != last and self.checkpointer.due(self):
-                with self.timers.phase("checkpoint"):
-                    self.checkpointer.write_due(self, writer)
-            if progress is not None:
-                progress(self.step_count - first)
+        try:
+            for _ in range(steps):
+                upcoming = self.step_count + 1
+                sample_now = upcoming % series_every == 0 or upcoming == last
+                # a step whose velocities nothing reads leaves its closing half-kick to the next
+                self.step(with_stress=sample_now, defer_kick=not sample_now)
+                if record and sample_now:
+                    snap = upcoming == last or (snap_every and upcoming % snap_every == 0)
+                    self._write(writer, snapshot=snap)
+                if self.checkpointer is not None and upcoming != last and self.checkpointer.due(self):
+                    self.synchronise_velocities()
+                    with self.timers.phase("checkpoint"):
+                        self.checkpointer.write_due(self, writer)
+                if progress is not None:
+                    progress(self.step_count - first)
+        finally:
+            self.synchronise_velocities()
+
+    def synchronise_velocities(self):
+        """The closing half-kick a deferred step left pending (see step), if any."""
+        if self.kick_pending:
+            st = self.state
+            t0 = _time.perf_counter()
+            kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned, self.dt)
+            self.kick_pending = False
+            self.timers["integrate"] += _time.perf_counter() - t0
 
     def write_initial(self, writer):
         """The step-0 sample and snapshot (compiles the diagnostics); every rank calls it."""

@@ -44,3 +44,45 @@ def test_energy_drift_bounded_and_second_order():
     # halving dt divides the error by about four
     assert 3.0 < drifts[0] / drifts[1] < 5.5
     assert 3.0 < drifts[1] / drifts[2] < 5.5
+
+
+def test_unobserved_steps_leave_their_closing_half_kick_to_the_next():
+    """run() lets a step nothing samples leave its closing half-kick to the next step's
+    opening one (one pass for both); the trajectory is that of separate half-kicks to
+    round-off (two half-kicks against one full one, over 60 frictional steps with
+    rebuilds), velocities are synchronised whenever run() returns, and momentum is
+    kept to round-off along the way."""
+    stepped, ran = _gas(64, friction=0.5, restitution=0.7), _gas(64, friction=0.5, restitution=0.7)
+    ran.scene.output.series_interval = 1000          # nothing observes steps 1 .. 59
+    scale = np.sum(stepped.state.mass * np.linalg.norm(stepped.state.v, axis=1))
+    p0 = stepped.sample()["momentum"]
+    for _ in range(60):
+        stepped.step()
+    ran.run(59)
+    assert not ran.kick_pending                      # synchronised on return (59: the last step is sampled)
+    ran.run(1)
+    assert stepped.nlist.builds > 1 and ran.nlist.builds == stepped.nlist.builds
+    order_s, order_r = np.argsort(stepped.state.ids), np.argsort(ran.state.ids)
+    v_scale = np.abs(stepped.state.v).max()
+    np.testing.assert_allclose(ran.state.v[order_r], stepped.state.v[order_s], rtol=0, atol=1e-9 * v_scale)
+    np.testing.assert_allclose(ran.state.x[order_r], stepped.state.x[order_s], rtol=0, atol=1e-9)
+    assert np.any(ran.state.v[order_r] != stepped.state.v[order_s])     # they did take different roads
+    assert np.all(np.abs(ran.sample()["momentum"] - p0) < 1e-12 * scale)
+
+
+def test_a_deferred_half_kick_never_outlives_run_not_even_on_an_exception():
+    """A pending half-kick never outlives run(): not when run() stops on an exception
+    either (the velocities a caller then reads are synchronised)."""
+    sim = _gas(64)
+    sim.scene.output.series_interval = 1000
+    calls = []
+
+    def progress(done):
+        calls.append(sim.kick_pending)
+        if done == 5:
+            raise KeyboardInterrupt
+    try:
+        sim.run(50, progress=progress)
+    except KeyboardInterrupt:
+        pass
+    assert calls == [True] * 5 and not sim.kick_pending
