@@ -404,6 +404,15 @@ def collect_history(nbr_start, nbr_j, hist, ids):
 
 
 @kernel
+def springs_set(hist, n_pairs):
+    """1 for each of the first n_pairs pairs whose spring is not zero, else 0."""
+    out = np.empty(n_pairs, dtype=np.uint8)
+    for k in range(n_pairs):
+        out[k] = (hist[k, 0] != 0.0) | (hist[k, 1] != 0.0) | (hist[k, 2] != 0.0)
+    return out
+
+
+@kernel
 def _id_lookup(ids):
     """index_of[id - lowest] for compact id ranges (the usual case); empty otherwise."""
     if ids.shape[0] == 0:          # a rank that owns no particles and sees no ghosts
@@ -507,12 +516,12 @@ class ContactHistory(Model):
         if self.hist.shape[0] != len(nlist.partners):
             self.hist = np.zeros((len(nlist.partners), 3))
         else:
-            self.hist[:] = 0.0
+            self.hist[:nlist.n_pairs] = 0.0        # the pairs beyond the list's are never read
         keys, u = pairs["springs"]
         lo, hi = split_pair_key(keys)
         self.lost += restore_history(lo, hi, u, sim.state.ids, nlist.start, nlist.partners, self.hist)
         # a pair with no spring needs no clearing when it opens, whether it touched or not
-        self.touching = np.any(self.hist != 0.0, axis=1).astype(np.uint8)
+        self.touching = springs_set(self.hist, nlist.n_pairs)
         self.pair_row = pair_rows(nlist.start)
         every = np.array([[0, nlist.start[-1]]], dtype=np.int64)
         self.segments = (every, *pair_segments_by_ghost_partners(nlist.start, nlist.partners, sim.state.n_owned))
