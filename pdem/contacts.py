@@ -205,7 +205,6 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
     a walk row by row, contacts inline, mispredicted the end of nearly every row and
     nearly every contact."""
     touched = np.empty(CONTACT_CHUNK, dtype=np.int64)
-    opened = np.empty(CONTACT_CHUNK, dtype=np.int64)
     lanes = np.empty((LANE_INPUTS, CONTACT_CHUNK))
     out = np.empty((LANE_OUTPUTS, CONTACT_CHUNK))
     lam, height, b_lo, b_hi = heat_params[0], heat_params[1], heat_params[2], heat_params[3]
@@ -217,9 +216,8 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
     for segment in range(segments.shape[0]):
         for first in range(segments[segment, 0], segments[segment, 1], CONTACT_CHUNK):
             stop = min(first + CONTACT_CHUNK, segments[segment, 1])
-            # phase 1: which pairs touch, which opened (no branch)
+            # phase 1: which pairs touch (no branch but where a contact is made or opened)
             found = 0
-            n_opened = 0
             for k in range(first, stop):
                 i = pair_row[k]
                 j = nbr_j[k]
@@ -231,14 +229,12 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
                 hit = dx * dx + dy * dy + dz * dz < rsum * rsum
                 touched[found] = k
                 found += hit
-                opened[n_opened] = k
-                n_opened += (touching[k] != 0) & (not hit)
-                touching[k] = hit
-            for m in range(n_opened):
-                k = opened[m]
-                hist[k, 0] = 0.0
-                hist[k, 1] = 0.0
-                hist[k, 2] = 0.0
+                if touching[k] != hit:          # a contact made or opened: a few pairs in a thousand per step
+                    touching[k] = hit
+                    if not hit:
+                        hist[k, 0] = 0.0
+                        hist[k, 1] = 0.0
+                        hist[k, 2] = 0.0
             # phase 2: the touching pairs, gathered into lanes, the law across them, scattered
             for m in range(found):
                 k = touched[m]
