@@ -23,58 +23,63 @@ from .neighbours import pair_rows
 
 
 @inline
-def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
-                  k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k):
+def contact_law(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff, ux, uy, uz,
+                k_n, zeta2, k_t, eta_t_ratio, mu, dt):
     """Force on i for overlap delta along n; dv = v_i - v_j at the centres,
-    w = r_i omega_i + r_j omega_j. Updates the history hist[k]; returns (f, |f_n|, sliding)."""
+    w = r_i omega_i + r_j omega_j, u the tangential spring. Returns (f, f_t, |f_n|,
+    sliding, the new spring). Its branches are selects, so that a loop over pairs of
+    it runs in SIMD lanes (contact_lanes); a spring whose normal part is zero keeps its
+    length to the last bit or so (before / after of equal sums)."""
     eta_n = zeta2 * math.sqrt(k_n * meff)
     vn = dvx * nx + dvy * ny + dvz * nz
     fn = k_n * delta - eta_n * vn
-    if fn < 0.0:
-        fn = 0.0  # no attraction
+    fn = fn if fn > 0.0 else 0.0            # no attraction
     # tangential slip velocity at the contact point: dv - vn n - w x n
     vtx = dvx - vn * nx - (wy * nz - wz * ny)
     vty = dvy - vn * ny - (wz * nx - wx * nz)
     vtz = dvz - vn * nz - (wx * ny - wy * nx)
     # rotate the spring into the current tangent plane, keeping its length
-    ux, uy, uz = hist[k, 0], hist[k, 1], hist[k, 2]
     un = ux * nx + uy * ny + uz * nz
-    if un != 0.0:
-        before = ux * ux + uy * uy + uz * uz
-        ux -= un * nx
-        uy -= un * ny
-        uz -= un * nz
-        after = ux * ux + uy * uy + uz * uz
-        if after > 0.0:
-            scale = math.sqrt(before / after)
-            ux *= scale
-            uy *= scale
-            uz *= scale
-    ux += vtx * dt
-    uy += vty * dt
-    uz += vtz * dt
+    before = ux * ux + uy * uy + uz * uz
+    ux -= un * nx
+    uy -= un * ny
+    uz -= un * nz
+    after = ux * ux + uy * uy + uz * uz
+    scale = math.sqrt(before / after) if after > 0.0 else 1.0
+    ux = ux * scale + vtx * dt
+    uy = uy * scale + vty * dt
+    uz = uz * scale + vtz * dt
     eta_t = eta_t_ratio * eta_n
     ftx = -k_t * ux - eta_t * vtx
     fty = -k_t * uy - eta_t * vty
     ftz = -k_t * uz - eta_t * vtz
     ft2 = ftx * ftx + fty * fty + ftz * ftz
     limit = mu * fn
-    sliding = False
-    if ft2 > limit * limit:
-        sliding = True
-        if ft2 > 0.0:
-            scale = limit / math.sqrt(ft2)
-            ftx *= scale
-            fty *= scale
-            ftz *= scale
-        if k_t > 0.0:  # the spring stretched so that it alone would give the limited force
-            ux = -(ftx + eta_t * vtx) / k_t
-            uy = -(fty + eta_t * vty) / k_t
-            uz = -(ftz + eta_t * vtz) / k_t
+    sliding = ft2 > limit * limit
+    cap = limit / math.sqrt(ft2) if sliding else 1.0
+    ftx *= cap
+    fty *= cap
+    ftz *= cap
+    # sliding: the spring stretched so that it alone would give the limited force
+    held = sliding & (k_t > 0.0)
+    inverse_k_t = 1.0 / k_t if k_t > 0.0 else 0.0
+    ux = -(ftx + eta_t * vtx) * inverse_k_t if held else ux
+    uy = -(fty + eta_t * vty) * inverse_k_t if held else uy
+    uz = -(ftz + eta_t * vtz) * inverse_k_t if held else uz
+    return fn * nx + ftx, fn * ny + fty, fn * nz + ftz, ftx, fty, ftz, fn, sliding, ux, uy, uz
+
+
+@inline
+def contact_force(nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff,
+                  k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, k):
+    """contact_law with the spring in hist[k], updated; returns (f, f_t, |f_n|, sliding)."""
+    fx, fy, fz, ftx, fty, ftz, fn, sliding, ux, uy, uz = contact_law(
+        nx, ny, nz, delta, dvx, dvy, dvz, wx, wy, wz, meff, hist[k, 0], hist[k, 1], hist[k, 2],
+        k_n, zeta2, k_t, eta_t_ratio, mu, dt)
     hist[k, 0] = ux
     hist[k, 1] = uy
     hist[k, 2] = uz
-    return fn * nx + ftx, fn * ny + fty, fn * nz + ftz, ftx, fty, ftz, fn, sliding
+    return fx, fy, fz, ftx, fty, ftz, fn, sliding
 
 
 # the rows of contact_lanes' input (gathered per touching pair) and output
@@ -86,59 +91,22 @@ LANE_OUTPUTS = 7
 
 @kernel
 def contact_lanes(lanes, out, count, k_n, zeta2, k_t, eta_t_ratio, mu, dt):
-    """contact_force for `count` touching pairs at once, one per column of `lanes`
-    (rows IN_*: the branch vector d = x_i - x_j, r_i + r_j, dv, w, the reduced mass and
-    the spring u) into `out` (rows OUT_*: the force on i, the new spring and the
-    distance). The same law with its branches as selects, so that the loop runs across
-    pairs in SIMD lanes (4x the scalar law; three more output rows, and LLVM no longer
-    vectorises it: the torque's n x f_t = n x f is left to the caller); a spring whose
-    normal part is zero keeps its length to the last bit or so (before / after of equal
-    sums)."""
-    inverse_k_t = 1.0 / k_t if k_t > 0.0 else 0.0
-    stretch = k_t > 0.0
+    """contact_law for `count` touching pairs at once, one per column of `lanes` (rows
+    IN_*: the branch vector d = x_i - x_j, r_i + r_j, dv, w, the reduced mass and the
+    spring u) into `out` (rows OUT_*: the force on i, the new spring and the distance),
+    in SIMD lanes (4x the law pair by pair). With three more output rows LLVM no longer
+    vectorises it, so the torque's n x f_t = n x f is left to the caller."""
     for m in range(count):
         dx, dy, dz = lanes[IN_DX, m], lanes[IN_DY, m], lanes[IN_DZ, m]
         r = math.sqrt(dx * dx + dy * dy + dz * dz)
         inv = 1.0 / r
-        nx, ny, nz = dx * inv, dy * inv, dz * inv
-        dvx, dvy, dvz = lanes[IN_DVX, m], lanes[IN_DVY, m], lanes[IN_DVZ, m]
-        wx, wy, wz = lanes[IN_WX, m], lanes[IN_WY, m], lanes[IN_WZ, m]
-        eta_n = zeta2 * math.sqrt(k_n * lanes[IN_MEFF, m])
-        vn = dvx * nx + dvy * ny + dvz * nz
-        fn = k_n * (lanes[IN_RSUM, m] - r) - eta_n * vn
-        fn = fn if fn > 0.0 else 0.0
-        vtx = dvx - vn * nx - (wy * nz - wz * ny)
-        vty = dvy - vn * ny - (wz * nx - wx * nz)
-        vtz = dvz - vn * nz - (wx * ny - wy * nx)
-        ux, uy, uz = lanes[IN_UX, m], lanes[IN_UY, m], lanes[IN_UZ, m]
-        un = ux * nx + uy * ny + uz * nz
-        before = ux * ux + uy * uy + uz * uz
-        ux -= un * nx
-        uy -= un * ny
-        uz -= un * nz
-        after = ux * ux + uy * uy + uz * uz
-        scale = math.sqrt(before / after) if after > 0.0 else 1.0
-        ux = ux * scale + vtx * dt
-        uy = uy * scale + vty * dt
-        uz = uz * scale + vtz * dt
-        eta_t = eta_t_ratio * eta_n
-        ftx = -k_t * ux - eta_t * vtx
-        fty = -k_t * uy - eta_t * vty
-        ftz = -k_t * uz - eta_t * vtz
-        ft2 = ftx * ftx + fty * fty + ftz * ftz
-        limit = mu * fn
-        sliding = ft2 > limit * limit
-        cap = limit / math.sqrt(ft2) if sliding else 1.0
-        ftx *= cap
-        fty *= cap
-        ftz *= cap
-        held = sliding & stretch       # the spring stretched so that it alone would give the limited force
-        ux = -(ftx + eta_t * vtx) * inverse_k_t if held else ux
-        uy = -(fty + eta_t * vty) * inverse_k_t if held else uy
-        uz = -(ftz + eta_t * vtz) * inverse_k_t if held else uz
-        out[OUT_FX, m] = fn * nx + ftx
-        out[OUT_FY, m] = fn * ny + fty
-        out[OUT_FZ, m] = fn * nz + ftz
+        fx, fy, fz, _, _, _, _, _, ux, uy, uz = contact_law(
+            dx * inv, dy * inv, dz * inv, lanes[IN_RSUM, m] - r,
+            lanes[IN_DVX, m], lanes[IN_DVY, m], lanes[IN_DVZ, m], lanes[IN_WX, m], lanes[IN_WY, m], lanes[IN_WZ, m],
+            lanes[IN_MEFF, m], lanes[IN_UX, m], lanes[IN_UY, m], lanes[IN_UZ, m], k_n, zeta2, k_t, eta_t_ratio, mu, dt)
+        out[OUT_FX, m] = fx
+        out[OUT_FY, m] = fy
+        out[OUT_FZ, m] = fz
         out[OUT_UX, m] = ux
         out[OUT_UY, m] = uy
         out[OUT_UZ, m] = uz

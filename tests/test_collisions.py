@@ -87,13 +87,41 @@ def test_oblique_sticking_matches_rigid_sphere():
     assert abs(R * w2[2] - (-2.5 * 0.1 * (1 + e) * vn)) < 2e-3 * vt
 
 
+def _law_with_branches(n, delta, dv, w, meff, u, k_n, zeta2, k_t, eta_t_ratio, mu, dt):
+    """The spring-dashpot law with its branches, written out (the reference): force on i,
+    f_t, sliding, the new spring."""
+    eta_n = zeta2 * np.sqrt(k_n * meff)
+    vn = dv @ n
+    fn = max(k_n * delta - eta_n * vn, 0.0)
+    vt = dv - vn * n - np.cross(w, n)
+    u = np.array(u, dtype=float)
+    un = u @ n
+    if un != 0.0:
+        before = u @ u
+        u = u - un * n
+        after = u @ u
+        if after > 0.0:
+            u *= np.sqrt(before / after)
+    u = u + vt * dt
+    eta_t = eta_t_ratio * eta_n
+    ft = -k_t * u - eta_t * vt
+    sliding = ft @ ft > (mu * fn) ** 2
+    if sliding:
+        ft *= mu * fn / np.sqrt(ft @ ft)
+        if k_t > 0.0:
+            u = -(ft + eta_t * vt) / k_t
+    return fn * n + ft, ft, sliding, u
+
+
 @pytest.mark.parametrize("k_t", [5.0e4, 0.0])
 def test_the_law_across_lanes_is_the_law_pair_by_pair(k_t):
-    """pdem.contacts.contact_lanes (the force pass's law, its branches as selects so that
-    it runs in SIMD lanes) against contact_force (the law with branches, which the walls
-    use) on 4,000 random touching pairs: sticking and sliding, pulled apart (no normal
-    force), no spring yet, a spring along the normal, springs at any angle; force on i,
-    n x f_t and the new spring to 1e-12 of their scale."""
+    """pdem.contacts.contact_lanes (the force pass: the law across SIMD lanes, its
+    branches as selects) and contact_force (the walls: the same law pair by pair, the
+    spring in the history array) against the law with its branches written out, on
+    4,000 random touching pairs: sticking and sliding, pulled apart (no normal force),
+    no spring yet, springs with a normal part; force on i, n x f_t and the new spring to
+    1e-12 of their scale. (A spring wholly along the normal is left out: any version
+    blows its round-off residue up to its length, in a direction round-off decides.)"""
     from pdem.contacts import (IN_DVX, IN_DX, IN_MEFF, IN_RSUM, IN_UX, IN_WX, LANE_INPUTS, LANE_OUTPUTS, OUT_FX, OUT_R,
                                OUT_UX, contact_force, contact_lanes)
     rng = np.random.default_rng(11)
@@ -114,19 +142,21 @@ def test_the_law_across_lanes_is_the_law_pair_by_pair(k_t):
     out = np.empty((LANE_OUTPUTS, m))
     contact_lanes(lanes, out, m, k_n, zeta2, k_t, eta_t_ratio, mu, dt)
     hist = u.copy()
-    expected_f, expected_c = np.empty((m, 3)), np.empty((m, 3))
-    sliding = 0
+    expected = [_law_with_branches(n[p], 1.0 - r[p], lanes[IN_DVX:IN_DVX + 3, p], lanes[IN_WX:IN_WX + 3, p],
+                                   lanes[IN_MEFF, p], u[p], k_n, zeta2, k_t, eta_t_ratio, mu, dt) for p in range(m)]
+    expected_f = np.array([e[0] for e in expected])
+    expected_c = np.cross(n, np.array([e[1] for e in expected]))
+    expected_u = np.array([e[3] for e in expected])
+    assert 0.1 * m < sum(e[2] for e in expected) < 0.9 * m            # both regimes
+    walls_f = np.empty((m, 3))
     for p in range(m):
-        fx, fy, fz, ftx, fty, ftz, fn, slid = contact_force(
-            *n[p], 1.0 - r[p], *lanes[IN_DVX:IN_DVX + 3, p], *lanes[IN_WX:IN_WX + 3, p], lanes[IN_MEFF, p],
-            k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, p)
-        expected_f[p] = fx, fy, fz
-        expected_c[p] = np.cross(n[p], (ftx, fty, ftz))
-        sliding += slid
-    assert 0.1 * m < sliding < 0.9 * m
-    scale_f = np.abs(expected_f).max()
-    np.testing.assert_allclose(out[OUT_FX:OUT_FX + 3].T, expected_f, rtol=0, atol=1e-12 * scale_f)
+        walls_f[p] = contact_force(*n[p], 1.0 - r[p], *lanes[IN_DVX:IN_DVX + 3, p], *lanes[IN_WX:IN_WX + 3, p],
+                                   lanes[IN_MEFF, p], k_n, zeta2, k_t, eta_t_ratio, mu, dt, hist, p)[:3]
+    scale_f, scale_u = np.abs(expected_f).max(), np.abs(expected_u).max()
+    for f in (out[OUT_FX:OUT_FX + 3].T, walls_f):
+        np.testing.assert_allclose(f, expected_f, rtol=0, atol=1e-12 * scale_f)
     c = np.cross(n, out[OUT_FX:OUT_FX + 3].T)          # the force pass's n x f
     np.testing.assert_allclose(c, expected_c, rtol=0, atol=1e-12 * scale_f)
-    np.testing.assert_allclose(out[OUT_UX:OUT_UX + 3].T, hist, rtol=0, atol=1e-12 * np.abs(hist).max())
+    for new_u in (out[OUT_UX:OUT_UX + 3].T, hist):
+        np.testing.assert_allclose(new_u, expected_u, rtol=0, atol=1e-12 * scale_u)
     np.testing.assert_allclose(out[OUT_R], r, rtol=1e-15)

@@ -307,12 +307,23 @@ def test_branch_weight_in_region_b_does_not_depend_on_which_end_is_first():
     assert branch_share_in_region(9.5, 0.4, height, b_lo, b_hi) == 0.0
 
 
+def _standalone_contact_heat(sim):
+    """thermal.kernels.contact_heat over the simulation's list: (q, conductance, flux)."""
+    from pdem.box import image_shifts
+    from thermal.kernels import contact_heat
+    st, th = sim.state, sim.thermal
+    q, g, flux = np.zeros(st.n_owned), np.zeros(st.n_owned), np.zeros(3)
+    shifts = np.empty((27, 3))
+    image_shifts(sim.box.lengths, sim.pair_offset, shifts)
+    contact_heat(st.x, st.radius, st.n_owned, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts,
+                 th.T_surface, th.lam, q, g, th.height, *th.region_bounds(), flux)
+    return q, g, flux
+
+
 def test_contact_heat_of_the_force_pass_equals_its_own_walk_of_the_list():
     """The force pass computes contact conduction where the pair geometry is; the
     standalone walk (thermal.kernels.contact_heat) is the reference: same heat into
     each particle, same conductances, same region-B flux, to round-off (1e-12)."""
-    from pdem.box import image_shifts
-    from thermal.kernels import contact_heat
     tables = {"particles": {"volume_fraction": 0.6, "density": 2500.0, "seed": 9,
                             "size_distribution": "uniform", "min_diameter": 0.7e-3, "max_diameter": 1.4e-3},
               "box": {"boundary": "lees_edwards", "size_in_diameters": [6, 8, 6]},
@@ -329,11 +340,7 @@ def test_contact_heat_of_the_force_pass_equals_its_own_walk_of_the_list():
     q_fused, g_fused = th._contact
     flux_fused = th.flux_cond.copy()
     n = st.n_owned
-    q, g, flux = np.zeros(n), np.zeros(n), np.zeros(3)
-    shifts = np.empty((27, 3))
-    image_shifts(sim.box.lengths, sim.pair_offset, shifts)
-    contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts, th.T_surface,
-                 th.lam, q, g, th.height, *th.region_bounds(), flux)
+    q, g, flux = _standalone_contact_heat(sim)
     assert np.count_nonzero(g) > n // 2            # most particles touch one
     scale = np.abs(q).max()
     np.testing.assert_allclose(q_fused, q, rtol=0, atol=1e-12 * scale)
@@ -347,8 +354,6 @@ def test_a_sampled_step_between_thermal_steps_gets_the_flux_and_leaves_the_heat(
     still computes the conductive flux over region B (the sample's, like the stress; the
     standalone walk is the reference), and hands no heat to a thermal step; an unsampled
     one computes neither."""
-    from pdem.box import image_shifts
-    from thermal.kernels import contact_heat
     tables = {"particles": {"volume_fraction": 0.6, "density": 2500.0, "seed": 4, "diameter": 1e-3},
               "box": {"boundary": "lees_edwards", "size_in_diameters": [6, 8, 6]},
               "shear": {"rate": 10.0, "gdot_star": 0.05},
@@ -357,19 +362,14 @@ def test_a_sampled_step_between_thermal_steps_gets_the_flux_and_leaves_the_heat(
                           "fixed_region_thickness": 1.5e-3}}
     sim = simulation(tables)
     sim.run(41)                                    # the next step, 42, ends no thermal step
-    th, st = sim.thermal, sim.state
+    th = sim.thermal
     th.T_surface[:] = np.random.default_rng(5).uniform(300.0, 400.0, len(th.T_surface))
     th.flux_cond[:] = np.nan
     sim.compute_forces(with_stress=False)
     assert th._contact is None and np.all(np.isnan(th.flux_cond))
     sim.compute_forces(with_stress=True)
     assert th._contact is None
-    n = st.n_owned
-    q, g, flux = np.zeros(n), np.zeros(n), np.zeros(3)
-    shifts = np.empty((27, 3))
-    image_shifts(sim.box.lengths, sim.pair_offset, shifts)
-    contact_heat(st.x, st.radius, n, sim.nlist.start, sim.nlist.partners, sim.nlist.images, shifts, th.T_surface,
-                 th.lam, q, g, th.height, *th.region_bounds(), flux)
+    _, _, flux = _standalone_contact_heat(sim)
     assert np.abs(flux).max() > 0.0
     np.testing.assert_allclose(th.flux_cond, flux, rtol=1e-12, atol=1e-12 * np.abs(flux).max())
 
