@@ -173,8 +173,10 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
     a walk row by row, contacts inline, mispredicted the end of nearly every row and
     nearly every contact."""
     touched = np.empty(CONTACT_CHUNK, dtype=np.int64)
-    lanes = np.empty((LANE_INPUTS, CONTACT_CHUNK))
-    out = np.empty((LANE_OUTPUTS, CONTACT_CHUNK))
+    # rows padded off a multiple of 4 kB: rows 4 kB apart fall in one set of the first
+    # cache level (512 pairs per chunk unpadded took 45 % longer than 256)
+    lanes = np.empty((LANE_INPUTS, CONTACT_CHUNK + 8))
+    out = np.empty((LANE_OUTPUTS, CONTACT_CHUNK + 8))
     lam, height, b_lo, b_hi = heat_params[0], heat_params[1], heat_params[2], heat_params[3]
     hx = hy = hz = 0.0
     contacts = 0.0
