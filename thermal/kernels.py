@@ -73,9 +73,10 @@ def shell_factors(n_owned, shells, radius, rho_c, lam, alpha, dt):
 
 @kernel
 def lumped_factors(n_owned, radius, rho_c, alpha, dt):
-    """The lumped model's constants per particle (or class), in the columns of
-    shell_factors' surface table: C / dt (C = rho c V), alpha A, and 1 / (C / dt + alpha A),
-    the response dT/dq_ext of a backward Euler step."""
+    """The lumped model's constants per particle (or class) as a table of
+    SURFACE_COLUMNS columns (the type of shell_factors' surface table, so both models
+    pass the same arrays), of which three are used: C / dt (C = rho c V), alpha A, and
+    1 / (C / dt + alpha A), the response dT/dq_ext of a backward Euler step."""
     surface = np.zeros((n_owned, SURFACE_COLUMNS))
     for i in range(n_owned):
         R = radius[i]
@@ -461,8 +462,8 @@ def coupling_ratios(conductance, inverse_surface_conductance, inverse_capacity):
     """Largest G / (A g) of the surface node (empty inverse_surface_conductance: no
     shells) and largest G / C of the surface shell over the particles, in one pass
     (the inverses are kept per layout: products, not divisions, every step; one value
-    of each for particles of one class: the largest G times it). Eight running maxima:
-    a maximum is exact in any order, and they vectorise."""
+    of each for particles of one class: the largest G times it). Eight running maxima
+    (a maximum is exact in any order): no chain of compares one after the other."""
     n = conductance.shape[0]
     with_shells = inverse_surface_conductance.shape[0] > 0
     one = inverse_capacity.shape[0] == 1
