@@ -109,14 +109,14 @@ def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_clas
     adds to: no pass of their own to clear them). Returns the heat to the fluid [W], at
     the new time, summed per block (finiteness is checked outside: fastmath may assume
     it here)."""
+    shells = T.shape[0]
+    if shells == 1:       # lumped: uniform temperature, lumped_factors per class, the ratios in its loop
+        return advance_lumped(T[0], n_owned, T_f, q_ext, surface_factors, factor_class, T_surface, response,
+                              conductance, inverse_capacity, limits, consume)
     want_response = response.shape[0] == n_owned
     if limits.shape[0] == 2:
         limits[0], limits[1] = coupling_ratios(conductance[:n_owned], inverse_surface_conductance,
                                                inverse_capacity)
-    shells = T.shape[0]
-    if shells == 1:       # lumped: uniform temperature, lumped_factors per class
-        return advance_lumped(T[0], n_owned, T_f, q_ext, surface_factors, factor_class, T_surface, response,
-                              conductance, consume)
     last = shells - 1
     transfer = np.empty(SHELL_BLOCK)           # per block: only their sum is wanted
     total = 0.0
@@ -226,41 +226,64 @@ def clear_block(q_ext, conductance, first, count):
 
 
 @kernel
-def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, response, conductance, consume):
+def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, response, conductance,
+                   inverse_capacity, limits, consume):
     """advance_shells of the lumped model: T_new = (C/dt T + q_ext + alpha A T_f) /
     (C/dt + alpha A) per particle, `lumped` from lumped_factors, per class (one class:
-    scalars, the loop reads nothing per particle but T and q_ext) or per particle;
-    consume as in advance_shells. Returns the heat to the fluid [W], summed per block."""
+    scalars, the loop reads nothing per particle but T, q_ext and G) or per particle;
+    limits (two entries: else skipped) receive coupling_ratios' two ratios (no surface
+    node: the first is 0) from the same loop, and consume is as in advance_shells. One
+    loop per block over slices of it (the ratios' pass, the clearing and the update apart
+    cost 2.5x: each its own pass over memory, and the indexed loops were not vectorised).
+    Returns the heat to the fluid [W], summed per block."""
     want_response = response.shape[0] == n_owned
+    want_limits = limits.shape[0] == 2
     one = lumped.shape[0] == 1
     classes = factor_class.shape[0] == n_owned
     cap, h_area, inverse = lumped[0, 0], lumped[0, 1], lumped[0, 2]
+    inverse_one = inverse_capacity.shape[0] == 1
     transfer = np.empty(SHELL_BLOCK)
+    largest = np.zeros(SHELL_BLOCK)     # running maxima per lane (a maximum is exact in any order)
+    source = h_area * T_f
     total = 0.0
     for first in range(0, n_owned, SHELL_BLOCK):
         count = min(SHELL_BLOCK, n_owned - first)
+        stop = first + count
+        temperature, heat, surface = T[first:stop], q_ext[first:stop], T_surface[first:stop]
+        exchange = conductance[first:stop]
         if one:
             for p in range(count):
-                i = first + p
-                t_new = (cap * T[i] + q_ext[i] + h_area * T_f) * inverse
-                T[i] = t_new
-                T_surface[i] = t_new
+                t_new = (cap * temperature[p] + heat[p] + source) * inverse
+                temperature[p] = t_new
+                surface[p] = t_new
                 transfer[p] = h_area * (t_new - T_f)
         else:
             for p in range(count):
                 i = first + p
                 c = factor_class[i] if classes else i
-                t_new = (lumped[c, 0] * T[i] + q_ext[i] + lumped[c, 1] * T_f) * lumped[c, 2]
-                T[i] = t_new
-                T_surface[i] = t_new
+                t_new = (lumped[c, 0] * temperature[p] + heat[p] + lumped[c, 1] * T_f) * lumped[c, 2]
+                temperature[p] = t_new
+                surface[p] = t_new
                 transfer[p] = lumped[c, 1] * (t_new - T_f)
+        if want_limits:
+            if inverse_one:         # one class: the largest G, times its inverse at the end
+                for p in range(count):
+                    largest[p] = max(largest[p], exchange[p])
+            else:
+                for p in range(count):
+                    largest[p] = max(largest[p], exchange[p] * inverse_capacity[first + p])
         if want_response:
             for p in range(count):
                 i = first + p
                 response[i] = inverse if one else lumped[factor_class[i] if classes else i, 2]
         total += lane_sum(transfer, count)
         if consume:
-            clear_block(q_ext, conductance, first, count)
+            for p in range(count):
+                heat[p] = 0.0
+                exchange[p] = 0.0
+    if want_limits:
+        limits[0] = 0.0
+        limits[1] = largest.max() * (inverse_capacity[0] if inverse_one else 1.0)
     return total
 
 

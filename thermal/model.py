@@ -218,6 +218,10 @@ class ThermalModel(Model):
         n = st.n_owned
         if self.energy0 is None:
             self.energy0 = self.energy(st)
+        plan = self._lean_plan(sim)
+        if plan is not None:
+            self._lean_step(sim, plan)
+            return
         if self.radiation is not None:
             with sim.timers.phase("radiation"):
                 domain.update_ghosts(st, deep=True)      # the radiation halo moves only now
@@ -277,6 +281,51 @@ class ThermalModel(Model):
         # (checked here: fastmath kernels may assume finite values)
         if n and not math.isfinite(transferred):
             sim.health.flag_temperature()       # reduced with the next step's check: no extra message
+
+    def _lean_plan(self, sim):
+        """The kernels' arguments of a thermal step that needs nothing but them: the
+        force pass took the contacts, no radiation, no heated walls, alpha fixed by the
+        layout (not Gunn's). Kept per layout (the cache is cleared with it) and checked
+        against the arrays it holds: with coupling_interval = 1 the step's Python
+        (attribute lookups, a dozen calls, in a cache the DEM step just evicted) cost
+        about as much as its kernels."""
+        if (self._contact is None or self.radiation is not None or self.th.nusselt == "gunn"
+                or (self.walls and self.th.top is not None)):
+            return None
+        st = sim.state
+        plan = self._cache.get("plan")
+        if (plan is None or plan[0] is not self._contact[0] or plan[1] is not st.x or plan[2] is not self.T_shells
+                or plan[3] is not self.T_surface or plan[4] != self.dt):
+            n = st.n_owned
+            q, conductance = self._contact
+            rho_c = self.rho_c(st, n)
+            factors = self.factors(st, n, rho_c, self.alpha(st, n, None))
+            surface = self.T_surface[:n]
+            advance = (self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, conductance,
+                       *self.coupling_inverses(st, n, factors), self._limits, True)
+            hold = ((self.T_shells, self.region_rows, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
+                     self.th.bottom, self.th.top, surface) if self.th.region else None)
+            plan = self._cache["plan"] = (q, st.x, self.T_shells, self.T_surface, self.dt, advance, hold,
+                                          sim.domain.size == 1)
+        return plan
+
+    def _lean_step(self, sim, plan):
+        """step() with the arguments of _lean_plan: the same kernels in the same order."""
+        transferred = advance_shells(*plan[5])         # consumes q and the conductances
+        self._contact = None
+        self._contact_dirty = False
+        limits = self._limits
+        # one rank refuses here alone; several reduce the limits, so all of them refuse together
+        if not plan[7] or limits[0] > 1.0 or limits[1] * self.dt > 1.0:
+            self._check_coupling(sim.domain)
+        added = hold_regions(*plan[6]) if plan[6] is not None else 0.0
+        sim.domain.update_ghost_values(self.T_surface)
+        self.q_trans_local = transferred
+        self.transferred += self.dt * transferred
+        self.boundary += added
+        self.steps += 1
+        if not math.isfinite(transferred) and plan[5][1]:
+            sim.health.flag_temperature()
 
     def coupling_inverses(self, st, n, factors):
         """1 / (A g) of the surface node (empty without shells) and 1 / C of the surface
