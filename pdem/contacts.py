@@ -142,12 +142,15 @@ def pair_segments_by_ghost_partners(nbr_start, nbr_j, n_owned):
 
 
 CONTACT_CHUNK = 256     # listed pairs tested per chunk: its touching pairs' lanes stay in the first cache level
+NEAR_OFF, NEAR_BUILD, NEAR_USE = 0, 1, 2      # pair_forces' near_mode
+NEAR_MARGIN_OF_SKIN = 0.1     # the near list's margin, of the neighbour skin
+NEAR_SHORTEST = 3             # steps a near list must last to be worth making (one costs ~10 % of a pass)
 
 
 @kernel
 def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, segments, hist, touching, force,
                 torque, box, offset, vshift, k_n, zeta2, k_t, eta_t_ratio, mu, dt,
-                stress, with_stress, with_heat, T_surface, heat_params, q, conductance, flux):
+                stress, with_stress, with_heat, T_surface, heat_params, q, conductance, flux, near, near_mode, margin):
     """Adds pair forces and torques on owned particles (force, torque zeroed by the
     caller); returns the number of touching pairs and the largest overlap as a
     fraction of the smaller diameter of its pair (the health guard reads it). Contacts that opened get their
@@ -171,7 +174,16 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
     (which pairs touch, which opened), then the touching pairs alone. A sixth of the
     listed pairs touch, scattered along the list, and rows hold three or four pairs:
     a walk row by row, contacts inline, mispredicted the end of nearly every row and
-    nearly every contact."""
+    nearly every contact.
+    near, near_mode: the listed pairs whose surfaces were within `margin` of touching
+    when the near list was made (ContactHistory.forces says when it stays valid): with
+    NEAR_BUILD the walk of `segments` also writes them into `near` (the count is
+    returned), with NEAR_USE it walks near[segments[0, 0]:segments[0, 1]] instead of
+    the list (a half of the listed pairs, in the same order: the same sums to the bit),
+    NEAR_OFF neither."""
+    use_near = near_mode == NEAR_USE
+    build_near = near_mode == NEAR_BUILD
+    n_near = 0
     touched = np.empty(CONTACT_CHUNK, dtype=np.int64)
     # rows padded off a multiple of 4 kB: rows 4 kB apart fall in one set of the first
     # cache level (512 pairs per chunk unpadded took 45 % longer than 256)
@@ -188,15 +200,24 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
             stop = min(first + CONTACT_CHUNK, segments[segment, 1])
             # phase 1: which pairs touch (no branch but where a contact is made or opened)
             found = 0
-            for k in range(first, stop):
-                i = pair_row[k]
-                j = nbr_j[k]
-                code = nbr_image[k]
+            for c in range(first, stop):
+                if use_near:
+                    k, i, j, code = near[0, c], near[1, c], near[2, c], near[3, c]
+                else:
+                    k, i, j, code = c, pair_row[c], nbr_j[c], nbr_image[c]
                 dx = x[i, 0] - x[j, 0] - shift[code, 0]
                 dy = x[i, 1] - x[j, 1] - shift[code, 1]
                 dz = x[i, 2] - x[j, 2] - shift[code, 2]
                 rsum = radius[i] + radius[j]
-                hit = dx * dx + dy * dy + dz * dz < rsum * rsum
+                d2 = dx * dx + dy * dy + dz * dz
+                hit = d2 < rsum * rsum
+                if build_near:
+                    reach = rsum + margin
+                    near[0, n_near] = k
+                    near[1, n_near] = i
+                    near[2, n_near] = j
+                    near[3, n_near] = code
+                    n_near += d2 < reach * reach
                 touched[found] = k
                 found += hit
                 if touching[k] != hit:          # a contact made or opened: a few pairs in a thousand per step
@@ -291,7 +312,7 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
     flux[0] += hx
     flux[1] += hy
     flux[2] += hz
-    return contacts, worst
+    return contacts, worst, n_near
 
 
 @kernel
@@ -446,6 +467,7 @@ def _canonical_springs(id_a, id_b, u):
 
 _NO_HEAT = (np.zeros(0), np.zeros(4), np.zeros(0), np.zeros(0), np.zeros(3))
 _NO_SEGMENTS = np.zeros((0, 2), dtype=np.int64)
+_NO_NEAR = np.zeros((4, 0), dtype=np.int32)
 
 
 class ContactHistory(Model):
@@ -465,6 +487,15 @@ class ContactHistory(Model):
         self.pair_row = np.zeros(0, dtype=np.int32)          # the row of each listed pair (set at adopt)
         self.segments = (_NO_SEGMENTS,) * 3                   # pairs of all rows, without, with a ghost partner
         self._heat = None
+        # the near list (pair_forces' near): per kind of rows (all, without, with a ghost
+        # partner), the pairs within near_margin of touching when made, as (pair, row,
+        # partner, image) columns, walked in order; a tenth of the skin: two in three
+        # listed pairs in the peers' scene are farther, and it is made again every ~13 steps
+        self.near_margin = NEAR_MARGIN_OF_SKIN * sim.nlist.skin
+        self.near = [np.zeros((4, 0), dtype=np.int32) for _ in range(3)]
+        self.near_segments = [np.zeros((1, 2), dtype=np.int64) for _ in range(3)]
+        self.near_builds = 0
+        self.last_near_mode = NEAR_OFF       # of the last pass (a diagnostic)
 
     def declare(self, sim):
         nlist, ids = sim.nlist, sim.state.ids
@@ -491,6 +522,8 @@ class ContactHistory(Model):
         self.pair_row = pair_rows(nlist.start)
         every = np.array([[0, nlist.start[-1]]], dtype=np.int64)
         self.segments = (every, *pair_segments_by_ghost_partners(nlist.start, nlist.partners, sim.state.n_owned))
+        for rows in range(3):          # made by the next step's pass (Simulation.near_mode_of_step)
+            self.near_segments[rows][0, 1] = 0
 
     def forces(self, sim, with_stress, rows=ALL_ROWS):
         """rows=ROWS_WITHOUT_GHOSTS then ROWS_WITH_GHOSTS: the step's pass in two
@@ -506,11 +539,22 @@ class ContactHistory(Model):
             self._heat = sim.thermal.contact_heat_targets(sim, with_stress) if sim.thermal is not None else None
         with_heat = self._heat is not None
         T_surface, heat_params, q, conductance, flux = self._heat if with_heat else _NO_HEAT
-        contacts, worst = pair_forces(
+        near_mode, near = sim.near_mode, _NO_NEAR
+        if near_mode == NEAR_BUILD:
+            near = self.near[rows]
+            if near.shape[1] < nl.n_pairs:
+                near = self.near[rows] = np.empty((4, len(nl.partners)), dtype=np.int32)
+        elif near_mode == NEAR_USE:
+            near, segments = self.near[rows], self.near_segments[rows]
+        contacts, worst, n_near = pair_forces(
             st.x, st.v, st.omega, st.radius, st.mass, st.n_owned, self.pair_row, nl.partners, nl.images, segments,
             self.hist, self.touching, sim.force, sim.torque, box.lengths, sim.pair_offset, box.vshift,
             k_n, zeta2, k_t, eta_t_ratio, mu, sim.dt, self.stress, with_stress,
-            with_heat, T_surface, heat_params, q, conductance, flux)
+            with_heat, T_surface, heat_params, q, conductance, flux, near, near_mode, self.near_margin)
+        if near_mode == NEAR_BUILD:
+            self.near_segments[rows][0, 1] = n_near
+            self.near_builds += rows != ROWS_WITH_GHOSTS
+        self.last_near_mode = near_mode
         if rows == ROWS_WITH_GHOSTS:
             self.n_contacts += contacts
             self.worst_overlap = max(self.worst_overlap, worst)

@@ -14,7 +14,7 @@ import numpy as np
 from .box import image_shifts
 from .errors import RunError
 
-MEASURE, OVERLAP, TEMPERATURE, CHECKPOINT, STOP = range(5)
+MEASURE, OVERLAP, TEMPERATURE, CHECKPOINT, STOP, NEAR = range(6)
 
 
 class Health:
@@ -25,14 +25,16 @@ class Health:
     def flag_temperature(self):
         self.temperature_broken = True
 
-    def reduce(self, sim, measure, requests=(0.0, 0.0)):
+    def reduce(self, sim, measure, requests=(0.0, 0.0), near_measure=math.inf):
         """The step's one reduction: [rebuild measure (inf if not finite), largest overlap,
-        broken temperatures, checkpoint wanted, stop wanted], each the max over ranks."""
+        broken temperatures, checkpoint wanted, stop wanted, the contacts' near-list
+        measure (Simulation.near_mode_of_step)], each the max over ranks."""
         walls = sim.wall_model
         overlap = sim.contacts.worst_overlap if walls is None else max(sim.contacts.worst_overlap,
                                                                         walls.worst_overlap)
         return sim.domain.max([measure if measure == measure else math.inf, overlap,
-                               float(self.temperature_broken), *requests])
+                               float(self.temperature_broken), *requests,
+                               near_measure if near_measure == near_measure else math.inf])
 
     def broken(self, reduced):
         return (not math.isfinite(reduced[MEASURE]) or reduced[OVERLAP] > self.max_overlap

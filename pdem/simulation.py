@@ -14,10 +14,10 @@ import numpy as np
 
 from .box import Box, wrap_all
 from . import faults
-from .contacts import ROWS_WITH_GHOSTS, ROWS_WITHOUT_GHOSTS, ContactHistory, Walls
+from .contacts import NEAR_BUILD, NEAR_OFF, NEAR_SHORTEST, NEAR_USE, ROWS_WITH_GHOSTS, ROWS_WITHOUT_GHOSTS, ContactHistory, Walls
 from .diagnostics import sample
 from .errors import RunError, SceneError
-from .health import CHECKPOINT, MEASURE, STOP, Health
+from .health import CHECKPOINT, MEASURE, NEAR, STOP, Health
 from .integrator import kick, kick_drift
 from .models import Declared, Model, Timers
 from .neighbours import NeighbourList
@@ -141,6 +141,11 @@ class Simulation:
             self.state = checkpoint.particles(domain)
         n = len(self.state)
         self.force, self.torque, self.disp = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        self.disp_near = np.zeros((n, 3))
+        self.time_since_near = 0.0
+        self.near_mode = NEAR_OFF            # how this step's force pass uses the contacts' near list
+        self.near_due = True                 # the next step makes the near list afresh
+        self.near_made_at = None             # the step count when it was made (None: not in use)
         # the models, in the order their hooks run
         self.contacts = ContactHistory(self)
         self.wall_model = Walls(self) if self.walls else None
@@ -163,7 +168,8 @@ class Simulation:
             self._resume(checkpoint)
         # compile (or load) the integrator now, not inside the timed loop: dt = 0 is a no-op
         st = self.state
-        kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0, 0.0, self.disp, 0.0, 0.0)
+        kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0, 0.0, self.disp,
+                   self.disp_near, 0.0, 0.0)
         kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0)
 
     # --- declared state
@@ -238,6 +244,8 @@ class Simulation:
         n = st.n_owned
         self.force, self.torque = fields[("motion", "force")], fields[("motion", "torque")]   # until the next force pass
         self.disp = np.zeros_like(self.force)
+        self.disp_near = np.zeros_like(self.force)
+        self.near_due = True          # the list's pairs changed: the next step's pass makes the near list
         self.nlist.build(st.x, st.radius, n, self.box.lengths, self.box.offset)
         for model in self.models:
             own = {key: value for (name, key), value in fields.items() if name == model.name}
@@ -287,12 +295,41 @@ class Simulation:
                 return np.full(n, since / n)
         return np.ones(n)
 
-    def rebuild_measure(self, worst_disp2):
-        """Upper bound of how much closer any two particles got since the rebuild:
-        both non-affine displacements plus the affine drift of neighbours, at most
-        stream_rate * (cutoff + skin) per unit time (LE images shear with the flow)."""
-        affine = self.stream_rate * (self.nlist.cutoff + self.nlist.skin) * self.time_since_build
+    def rebuild_measure(self, worst_disp2, since=None):
+        """Upper bound of how much closer any two particles got since the rebuild (or
+        `since` seconds, over displacements accumulated as long): both non-affine
+        displacements plus the affine drift of neighbours, at most stream_rate * (cutoff
+        + skin) per unit time (LE images shear with the flow)."""
+        since = self.time_since_build if since is None else since
+        affine = self.stream_rate * (self.nlist.cutoff + self.nlist.skin) * since
         return 2.0 * math.sqrt(worst_disp2) + affine
+
+    def near_mode_of_step(self, rebuilt, near_measure):
+        """The contacts' near list for this step's pass: the listed pairs whose surfaces
+        were within its margin when it was made (ContactHistory.near_margin), walked
+        instead of the whole list while no pair can have closed that margin since
+        (near_measure, reduced over ranks like the rebuild's: a pair with a ghost is
+        bounded by its owner's displacement too); else made afresh by this pass, its
+        displacements counted from now, on every rank at the same step (the measure and
+        the rebuild are reduced). A rebuild's own pass walks the whole list: the ghosts'
+        rows change with it, and the next pass makes the near list. The same decision on
+        every rank: it reads only reduced values and step counts."""
+        if rebuilt:
+            self.near_due = True
+            return NEAR_OFF
+        if near_measure <= self.contacts.near_margin and not self.near_due:
+            return NEAR_USE if self.near_made_at is not None else NEAR_OFF
+        # a list that lasted fewer than NEAR_SHORTEST steps costs more to make than it
+        # saves: the whole list until the next rebuild (which tries again)
+        if not self.near_due and (self.near_made_at is None
+                                  or self.step_count - self.near_made_at < NEAR_SHORTEST):
+            self.near_made_at = None
+            return NEAR_OFF
+        self.near_due = False
+        self.near_made_at = self.step_count
+        self.disp_near.fill(0.0)
+        self.time_since_near = 0.0
+        return NEAR_BUILD
 
     @property
     def pair_offset(self):
@@ -335,14 +372,16 @@ class Simulation:
         box.advance(self.dt)
         opening = self.dt if self.kick_pending else 0.5 * self.dt
         self.kick_pending = False
-        worst2, probe = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, st.n_owned,
-                                   self.dt, opening, self.disp, self.stream_rate, 0.5 * box.lengths[1])
+        worst2, worst_near2, probe = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia,
+                                                st.n_owned, self.dt, opening, self.disp, self.disp_near,
+                                                self.stream_rate, 0.5 * box.lengths[1])
         t1 = _time.perf_counter()
         self.time_since_build += self.dt
+        self.time_since_near += self.dt
         measure = self.rebuild_measure(worst2) if math.isfinite(probe) else math.inf
         self.domain.begin_ghost_update(st)          # travels during the reduction and the owned pairs' forces
         requests = self.checkpointer.requests() if self.checkpointer is not None else (0.0, 0.0)
-        reduced = self.health.reduce(self, measure, requests)
+        reduced = self.health.reduce(self, measure, requests, self.rebuild_measure(worst_near2, self.time_since_near))
         self.requested = reduced[CHECKPOINT] > 0.0, int(reduced[STOP])     # STOP: the signal number
         t2 = _time.perf_counter()
         measure = reduced[MEASURE]
@@ -361,7 +400,11 @@ class Simulation:
             st = self.state
         t3 = _time.perf_counter()
         self.ghost_wait = 0.0
-        self.compute_forces(with_stress, ghosts_travelling=not rebuilt)
+        self.near_mode = self.near_mode_of_step(rebuilt, reduced[NEAR])
+        try:
+            self.compute_forces(with_stress, ghosts_travelling=not rebuilt)
+        finally:
+            self.near_mode = NEAR_OFF        # any other pass (a model's, a test's) walks the whole list
         t4 = _time.perf_counter()
         self.step_count += 1
         self.time += self.dt
