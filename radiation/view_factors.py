@@ -16,7 +16,7 @@ import time
 import numpy as np
 import scipy.sparse
 
-from pdem.jit import inline, kernel
+from pdem.jit import inline, kernel, popcount, prefetch
 from pdem.neighbours import Frame, NeighbourList
 
 from .exact import tabulated_view_factor_u, table as exact_table
@@ -135,14 +135,6 @@ def cap_masks(points):
 
 
 @inline
-def _popcount(v):
-    v = v - ((v >> np.uint64(1)) & np.uint64(0x5555555555555555))
-    v = (v & np.uint64(0x3333333333333333)) + ((v >> np.uint64(2)) & np.uint64(0x3333333333333333))
-    v = (v + (v >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
-    return int((v * np.uint64(0x0101010101010101)) >> np.uint64(56))
-
-
-@inline
 def mask_level(cos_star):
     """The half-angle step of a cap of cos(half-angle) cos_star in the mask table."""
     return min(LEVELS, int(_rough_acos(cos_star) / (0.5 * math.pi / LEVELS) + 0.5))
@@ -168,11 +160,10 @@ def masked_share_at(masks, nearest, free_bits, cell, level):
             return 1.0, 1
         return 0.0, 0
     free = 0
-    for w in range(words):
+    for w in range(words):           # no branch: whether a word holds free points inside is a coin toss
         hit = masks[cell, level, w] & free_bits[w]
-        if hit:
-            free += _popcount(hit)
-            free_bits[w] ^= hit
+        free += popcount(hit)
+        free_bits[w] ^= hit
     return free / inside, free
 
 
@@ -432,7 +423,6 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
     key_cell = np.zeros(longest, dtype=np.int64)
     key_level = np.zeros(longest, dtype=np.int64)
-    sink = np.uint64(0)                                # the reads ahead, kept from being optimised away
     for i in range(n_owned):
         m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
                            dists, gaps)
@@ -500,20 +490,20 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
             if use_masks:
                 ahead = q + MASK_AHEAD
                 if ahead < m and pair_f[ahead] >= 0.0:
-                    sink ^= masks[key_cell[ahead], key_level[ahead], 0]
+                    prefetch(masks, key_cell[ahead], key_level[ahead])
                 visible, marked = masked_share_at(masks, nearest, free_bits, key_cell[q], key_level[q])
             else:
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[q, 0],
                                                 direction[q, 1], direction[q, 2], 1.0 - 2.0 * f)
             untaken -= marked
             f = min(f * visible, left)
+            if f == 0.0:          # hidden (most of the far ones): no read of its entry, a miss for the pairs seen from j
+                continue
             left -= f
             if near_pair[e] >= 0:
                 out_ij[near_pair[e]] += weight[i] * f
             else:
                 out_ji[-1 - near_pair[e]] += weight[i] * f
-    if sink == np.uint64(0x9E3779B97F4A7C15) and n_owned:    # never in practice; adds nothing if it is
-        F_wall[0, 0] += 0.0
     return F_wall
 
 
