@@ -542,8 +542,9 @@ class ContactHistory(Model):
         near_mode, near = sim.near_mode, _NO_NEAR
         if near_mode == NEAR_BUILD:
             near = self.near[rows]
-            if near.shape[1] < nl.n_pairs:
-                near = self.near[rows] = np.empty((4, len(nl.partners)), dtype=np.int32)
+            walked = int(np.sum(segments[:, 1] - segments[:, 0]))
+            if near.shape[1] < walked:     # room for all the pairs it walks, a fifth more to grow into
+                near = self.near[rows] = np.empty((4, walked + walked // 5 + 16), dtype=np.int32)
         elif near_mode == NEAR_USE:
             near, segments = self.near[rows], self.near_segments[rows]
         contacts, worst, n_near = pair_forces(

@@ -115,10 +115,13 @@ def tabulated_view_factor_u(distance, r_i, r_j, u, table):
     j0, j1 = max(j - 1, 0), j
     j2, j3 = min(j + 1, TABLE_U - 1), min(j + 2, TABLE_U - 1)
     i0, i3 = max(i - 1, 0), min(i + 2, TABLE_W - 1)
-    g0 = _catmull_rom(table[i0, j0], table[i0, j1], table[i0, j2], table[i0, j3], y)
-    g1 = _catmull_rom(table[i, j0], table[i, j1], table[i, j2], table[i, j3], y)
-    g2 = _catmull_rom(table[i + 1, j0], table[i + 1, j1], table[i + 1, j2], table[i + 1, j3], y)
-    g3 = _catmull_rom(table[i3, j0], table[i3, j1], table[i3, j2], table[i3, j3], y)
+    if y == 0.0:         # on a node in u (equal spheres: u = 0), where the spline is that node's value exactly
+        g0, g1, g2, g3 = table[i0, j1], table[i, j1], table[i + 1, j1], table[i3, j1]
+    else:
+        g0 = _catmull_rom(table[i0, j0], table[i0, j1], table[i0, j2], table[i0, j3], y)
+        g1 = _catmull_rom(table[i, j0], table[i, j1], table[i, j2], table[i, j3], y)
+        g2 = _catmull_rom(table[i + 1, j0], table[i + 1, j1], table[i + 1, j2], table[i + 1, j3], y)
+        g3 = _catmull_rom(table[i3, j0], table[i3, j1], table[i3, j2], table[i3, j3], y)
     g = _catmull_rom(g0, g1, g2, g3, x)
     return g * q * q * t * t / (4.0 * (1.0 + q) ** 2)
 

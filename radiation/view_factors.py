@@ -77,13 +77,17 @@ MASK_AHEAD = 4     # neighbours ahead whose mask read starts early (each read mi
 
 @kernel
 def cube_cell(ux, uy, uz):
+    """The cell of direction u on the cube map (faces +x, -x, +y, -y, +z, -z). Its face
+    by selects, not branches: which axis is largest is a coin toss from one neighbour
+    to the next."""
     ax, ay, az = abs(ux), abs(uy), abs(uz)
-    if ax >= ay and ax >= az:
-        face, a, b = (0 if ux > 0.0 else 1), uy / ax, uz / ax
-    elif ay >= az:
-        face, a, b = (2 if uy > 0.0 else 3), ux / ay, uz / ay
-    else:
-        face, a, b = (4 if uz > 0.0 else 5), ux / az, uy / az
+    along_x = (ax >= ay) & (ax >= az)
+    along_y = (ay >= az) & (not along_x)
+    major = ax if along_x else (ay if along_y else az)
+    signed = ux if along_x else (uy if along_y else uz)
+    face = (0 if along_x else (2 if along_y else 4)) + (0 if signed > 0.0 else 1)
+    a = (uy if along_x else ux) / major
+    b = (uy if not (along_x | along_y) else uz) / major
     ia = min(CUBE - 1, max(0, int((a + 1.0) * 0.5 * CUBE)))
     ib = min(CUBE - 1, max(0, int((b + 1.0) * 0.5 * CUBE)))
     return (face * CUBE + ia) * CUBE + ib
@@ -463,7 +467,9 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 key_level[q] = mask_level(1.0 - 2.0 * f)
         o = 0                                     # the next particle in gap order
         while untaken > 0 and left > 0.0:         # all points marked: the rest is hidden
-            w = due_plane(pending_lo, pending_hi, wall_gap_lo, wall_gap_hi, gaps[order[o]] if o < m else 0.0, o < m)
+            w = -1
+            if pending_lo or pending_hi:
+                w = due_plane(pending_lo, pending_hi, wall_gap_lo, wall_gap_hi, gaps[order[o]] if o < m else 0.0, o < m)
             if w >= 0:
                 if use_masks:
                     visible, marked = masked_share(masks, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
