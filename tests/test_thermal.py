@@ -432,3 +432,31 @@ def test_shared_shell_factors_give_the_per_particle_step(shells):
             np.testing.assert_array_equal(surface, T[:, 0])
             np.testing.assert_allclose(response, 1.0 / (capacity_rate + h_area), rtol=1e-13)
             assert total == pytest.approx(np.sum(h_area * (expected - T_f)), rel=1e-11)
+
+
+@pytest.mark.parametrize("model", ["lumped", "radial"])
+def test_the_step_from_kept_arguments_is_the_general_step(model):
+    """With coupling_interval = 1 a thermal step that needs only its kernels runs from
+    their arguments kept per layout (the lumped model holding its regions inside its
+    blocks): the same temperatures and budgets to the bit as the general step, across
+    rebuilds (each a new layout) and sampled steps."""
+    tables = {"particles": {"volume_fraction": 0.58, "diameter": 1e-3, "density": 2500.0, "seed": 5},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [7, 9, 7]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05},
+              "contact": {"friction": 0.3},
+              "thermal": {"model": model, **({"shells": 5} if model == "radial" else {}), "peclet": 1.0, "conductivity": 1.0, "biot": 1.0,
+                          "top_temperature": 400.0, "bottom_temperature": 300.0, "fixed_region_thickness": 1.5e-3,
+                          "coupling_interval": 1}}
+    kept, general = simulation(tables), simulation(tables)
+    general.thermal._lean_plan = lambda sim: None
+    for _ in range(4):
+        kept.run(60)
+        general.run(60)
+        kept.step(with_stress=True)
+        general.step(with_stress=True)
+    assert kept.nlist.builds > 2 and kept.thermal.boundary != 0.0
+    assert np.array_equal(kept.thermal.T_shells, general.thermal.T_shells)
+    assert np.array_equal(kept.thermal.T_surface[:kept.state.n_owned], general.thermal.T_surface[:general.state.n_owned])
+    for name in ("boundary", "transferred", "q_trans_local"):
+        assert getattr(kept.thermal, name) == getattr(general.thermal, name)
+    assert np.array_equal(kept.thermal.flux_cond, general.thermal.flux_cond)

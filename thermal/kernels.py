@@ -88,6 +88,8 @@ def lumped_factors(n_owned, radius, rho_c, alpha, dt):
     return surface
 
 
+_NO_ROWS, _NO_X, _NO_VALUES = np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0)   # advance_lumped: no held rows
+
 SHELL_BLOCK = 256      # particles per block of advance_shells: a block's shells (20 kB) stay in the first cache level
 
 
@@ -111,8 +113,9 @@ def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_clas
     it here)."""
     shells = T.shape[0]
     if shells == 1:       # lumped: uniform temperature, lumped_factors per class, the ratios in its loop
-        return advance_lumped(T[0], n_owned, T_f, q_ext, surface_factors, factor_class, T_surface, response,
-                              conductance, inverse_capacity, limits, consume)
+        return advance_lumped(T, n_owned, T_f, q_ext, surface_factors, factor_class, T_surface, response,
+                              conductance, inverse_capacity, limits, consume, _NO_ROWS, _NO_X, _NO_VALUES, _NO_VALUES,
+                              1.0, 0.0, 0.0, 0.0)[0]
     want_response = response.shape[0] == n_owned
     if limits.shape[0] == 2:
         limits[0], limits[1] = coupling_ratios(conductance[:n_owned], inverse_surface_conductance,
@@ -227,7 +230,7 @@ def clear_block(q_ext, conductance, first, count):
 
 @kernel
 def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, response, conductance,
-                   inverse_capacity, limits, consume):
+                   inverse_capacity, limits, consume, rows, x, radius, rho_c, height, thickness, T_bottom, T_top):
     """advance_shells of the lumped model: T_new = (C/dt T + q_ext + alpha A T_f) /
     (C/dt + alpha A) per particle, `lumped` from lumped_factors, per class (one class:
     scalars, the loop reads nothing per particle but T, q_ext and G) or per particle;
@@ -235,7 +238,11 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
     node: the first is 0) from the same loop, and consume is as in advance_shells. One
     loop per block over slices of it (the ratios' pass, the clearing and the update apart
     cost 2.5x: each its own pass over memory, and the indexed loops were not vectorised).
-    Returns the heat to the fluid [W], summed per block."""
+    rows, x, ... T_top: hold_regions' arguments (no rows: none held), its rows of each block held right after
+    the block's update, while its temperatures are in the first cache level (as a pass
+    of its own, the thermal step took 12 % longer; the same results to the bit).
+    Returns the heat to the fluid [W], summed per block, and the energy the held rows
+    took [J]."""
     want_response = response.shape[0] == n_owned
     want_limits = limits.shape[0] == 2
     one = lumped.shape[0] == 1
@@ -246,10 +253,12 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
     largest = np.zeros(SHELL_BLOCK)     # running maxima per lane (a maximum is exact in any order)
     source = h_area * T_f
     total = 0.0
+    added = 0.0
+    held = 0             # the next of `rows`
     for first in range(0, n_owned, SHELL_BLOCK):
         count = min(SHELL_BLOCK, n_owned - first)
         stop = first + count
-        temperature, heat, surface = T[first:stop], q_ext[first:stop], T_surface[first:stop]
+        temperature, heat, surface = T[0, first:stop], q_ext[first:stop], T_surface[first:stop]
         exchange = conductance[first:stop]
         if one:
             for p in range(count):
@@ -281,10 +290,16 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
             for p in range(count):
                 heat[p] = 0.0
                 exchange[p] = 0.0
+        stop_row = held
+        while stop_row < rows.shape[0] and rows[stop_row] < stop:
+            stop_row += 1
+        added = hold_rows(T, rows, held, stop_row, x, radius, rho_c, height, thickness, T_bottom, T_top, T_surface,
+                          added)
+        held = stop_row
     if want_limits:
         limits[0] = 0.0
         limits[1] = largest.max() * (inverse_capacity[0] if inverse_one else 1.0)
-    return total
+    return total, added
 
 
 @kernel
@@ -331,17 +346,20 @@ def rows_near_regions(x, n_owned, height, reach):
 
 
 @kernel
-def hold_regions(T, rows, x, mass, radius, rho_c, height, thickness, T_bottom, T_top, T_surface):
+def hold_regions(T, rows, x, radius, rho_c, height, thickness, T_bottom, T_top, T_surface):
     """Particles (of `rows`, see rows_near_regions) whose centre lies within `thickness`
     of y = 0 or y = H are held at T_bottom or T_top in every shell (T shells-major);
     returns the energy that took [J]."""
+    return hold_rows(T, rows, 0, rows.shape[0], x, radius, rho_c, height, thickness, T_bottom, T_top, T_surface, 0.0)
+
+
+@inline
+def hold_rows(T, rows, first, stop, x, radius, rho_c, height, thickness, T_bottom, T_top, T_surface, added):
+    """hold_regions over rows[first:stop], adding to `added` (the sum runs on over the
+    rows, whether in one call or in several)."""
     shells = T.shape[0]
-    volume = np.empty(shells)                 # shell volumes in units of (R / shells)^3 4 pi / 3
-    for k in range(shells):
-        volume[k] = (k + 1.0) ** 3 - k ** 3
-    added = 0.0
     per_height = 1.0 / height
-    for row in range(rows.shape[0]):
+    for row in range(first, stop):
         i = rows[row]
         y = x[i, 1] - height * math.floor(x[i, 1] * per_height)
         if y < thickness:
@@ -351,8 +369,8 @@ def hold_regions(T, rows, x, mass, radius, rho_c, height, thickness, T_bottom, T
         else:
             continue
         change = 0.0
-        for k in range(shells):
-            change += volume[k] * (target - T[k, i])
+        for k in range(shells):           # shell k's volume in units of (R / shells)^3 4 pi / 3
+            change += ((k + 1.0) ** 3 - k ** 3) * (target - T[k, i])
             T[k, i] = target
         added += rho_c[i] * (4.0 / 3.0) * math.pi * (radius[i] / shells) ** 3 * change
         T_surface[i] = target

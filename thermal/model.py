@@ -10,7 +10,7 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (advance_shells, contact_heat, hold_regions, lumped_factors, rows_near_regions, shell_energy,
+from .kernels import (advance_lumped, advance_shells, contact_heat, hold_regions, lumped_factors, rows_near_regions, shell_energy,
                       shell_factors, volume_mean, wall_heat)
 from .setup import nusselt
 
@@ -268,7 +268,7 @@ class ThermalModel(Model):
             self._check_coupling(domain)
         added = 0.0
         if self.th.region:     # a pass of its own: fused into the shell loop it cost that loop its speed
-            added = hold_regions(self.T_shells, self.region_rows, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
+            added = hold_regions(self.T_shells, self.region_rows, st.x, st.radius, rho_c, self.height, self.th.region,
                                  self.th.bottom, self.th.top, surface)
         domain.update_ghost_values(self.T_surface)       # for the next force pass (and radiation)
         self.q_trans_local = transferred                 # heat rate to the fluid [W]
@@ -301,24 +301,40 @@ class ThermalModel(Model):
             rho_c = self.rho_c(st, n)
             factors = self.factors(st, n, rho_c, self.alpha(st, n, None))
             surface = self.T_surface[:n]
-            advance = (self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, conductance,
-                       *self.coupling_inverses(st, n, factors), self._limits, True)
-            hold = ((self.T_shells, self.region_rows, st.x, st.mass, st.radius, rho_c, self.height, self.th.region,
-                     self.th.bottom, self.th.top, surface) if self.th.region else None)
+            inverse_sc, inverse_capacity = self.coupling_inverses(st, n, factors)
+            hold = ((self.region_rows, st.x, st.radius, rho_c, self.height, self.th.region, self.th.bottom,
+                     self.th.top) if self.th.region else None)
+            if self.shells == 1 and hold is not None:
+                # lumped with held regions: advance_lumped holds each block's rows while they are in cache
+                table, lumped, factor_class = factors
+                advance = (self.T_shells, n, self.th.fluid, q, lumped, factor_class, surface, _NONE, conductance,
+                           inverse_capacity, self._limits, True, *hold)
+                hold = None
+            else:
+                advance = (self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, conductance,
+                           inverse_sc, inverse_capacity, self._limits, True)
+                if hold is not None:
+                    hold = (self.T_shells, *hold, surface)
             plan = self._cache["plan"] = (q, st.x, self.T_shells, self.T_surface, self.dt, advance, hold,
-                                          sim.domain.size == 1)
+                                          sim.domain.size == 1, self.shells == 1 and bool(self.th.region))
         return plan
 
     def _lean_step(self, sim, plan):
-        """step() with the arguments of _lean_plan: the same kernels in the same order."""
-        transferred = advance_shells(*plan[5])         # consumes q and the conductances
+        """step() with the arguments of _lean_plan: the same kernels in the same order
+        (the lumped model with held regions: both in one, advance_lumped)."""
+        advance, hold, holds_inside = plan[5], plan[6], plan[8]
+        if holds_inside:
+            transferred, added = advance_lumped(*advance)       # consumes q and the conductances
+        else:
+            transferred = advance_shells(*advance)
         self._contact = None
         self._contact_dirty = False
         limits = self._limits
         # one rank refuses here alone; several reduce the limits, so all of them refuse together
         if not plan[7] or limits[0] > 1.0 or limits[1] * self.dt > 1.0:
             self._check_coupling(sim.domain)
-        added = hold_regions(*plan[6]) if plan[6] is not None else 0.0
+        if not holds_inside:
+            added = hold_regions(*hold) if hold is not None else 0.0
         sim.domain.update_ghost_values(self.T_surface)
         self.q_trans_local = transferred
         self.transferred += self.dt * transferred
