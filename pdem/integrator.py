@@ -12,16 +12,17 @@ def _half_kick(v, omega, force, torque, mass, inertia, i, half):
 
 
 @kernel
-def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, kick_dt, disp, disp_near, stream_rate, y_mid):
+def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, kick_dt, disp, disp_then, stream_rate, y_mid):
     """Half kick and full drift. Positions are wrapped into the box only at rebuilds,
     so the pair images stored in the neighbour list stay valid in between. kick_dt:
     dt / 2, or dt when the previous step left its closing half-kick to this one (the
     two half-kicks of unobserved steps in one pass over the arrays: Simulation.step).
 
     disp accumulates each particle's displacement relative to the streaming flow
-    vx = stream_rate (y - y_mid) since the last rebuild, disp_near the same since the
-    contacts' near list was made; returns the largest squared one of each and the sum
-    of the first.
+    vx = stream_rate (y - y_mid) since the last rebuild; returns the largest squared one,
+    the largest squared difference to disp_then (disp when the contacts' near list was
+    made: a copy read, where a second accumulator cost a write stream too, 12 us of 71
+    per step on the peers' scene) and the sum of the first.
     Neighbours drift apart affinely by at most stream_rate |dy| dt, which the
     rebuild check adds separately, so sheared boxes rebuild far less often.
 
@@ -37,13 +38,11 @@ def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, kick_dt, 
             step = dt * v[i, c]
             x[i, c] += step
             disp[i, c] += step
-            disp_near[i, c] += step
-        affine = dt * stream_rate * (x[i, 1] - y_mid)
-        disp[i, 0] -= affine
-        disp_near[i, 0] -= affine
+        disp[i, 0] -= dt * stream_rate * (x[i, 1] - y_mid)
         d2 = disp[i, 0] ** 2 + disp[i, 1] ** 2 + disp[i, 2] ** 2
         worst = max(worst, d2)
-        worst_near = max(worst_near, disp_near[i, 0] ** 2 + disp_near[i, 1] ** 2 + disp_near[i, 2] ** 2)
+        e0, e1, e2 = disp[i, 0] - disp_then[i, 0], disp[i, 1] - disp_then[i, 1], disp[i, 2] - disp_then[i, 2]
+        worst_near = max(worst_near, e0 * e0 + e1 * e1 + e2 * e2)
         probe += d2
     return worst, worst_near, probe
 

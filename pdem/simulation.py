@@ -141,7 +141,7 @@ class Simulation:
             self.state = checkpoint.particles(domain)
         n = len(self.state)
         self.force, self.torque, self.disp = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
-        self.disp_near = np.zeros((n, 3))
+        self.disp_at_near = np.zeros((n, 3))     # disp when the contacts' near list was made
         self.time_since_near = 0.0
         self.near_mode = NEAR_OFF            # how this step's force pass uses the contacts' near list
         self.near_due = True                 # the next step makes the near list afresh
@@ -169,7 +169,7 @@ class Simulation:
         # compile (or load) the integrator now, not inside the timed loop: dt = 0 is a no-op
         st = self.state
         kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0, 0.0, self.disp,
-                   self.disp_near, 0.0, 0.0)
+                   self.disp_at_near, 0.0, 0.0)
         kick(st.v, st.omega, self.force, self.torque, st.mass, st.inertia, 0, 0.0)
 
     # --- declared state
@@ -244,7 +244,7 @@ class Simulation:
         n = st.n_owned
         self.force, self.torque = fields[("motion", "force")], fields[("motion", "torque")]   # until the next force pass
         self.disp = np.zeros_like(self.force)
-        self.disp_near = np.zeros_like(self.force)
+        self.disp_at_near = np.zeros_like(self.force)
         self.near_due = True          # the list's pairs changed: the next step's pass makes the near list
         self.nlist.build(st.x, st.radius, n, self.box.lengths, self.box.offset)
         for model in self.models:
@@ -327,7 +327,7 @@ class Simulation:
             return NEAR_OFF
         self.near_due = False
         self.near_made_at = self.step_count
-        self.disp_near.fill(0.0)
+        self.disp_at_near[:] = self.disp
         self.time_since_near = 0.0
         return NEAR_BUILD
 
@@ -373,7 +373,7 @@ class Simulation:
         opening = self.dt if self.kick_pending else 0.5 * self.dt
         self.kick_pending = False
         worst2, worst_near2, probe = kick_drift(st.x, st.v, st.omega, self.force, self.torque, st.mass, st.inertia,
-                                                st.n_owned, self.dt, opening, self.disp, self.disp_near,
+                                                st.n_owned, self.dt, opening, self.disp, self.disp_at_near,
                                                 self.stream_rate, 0.5 * box.lengths[1])
         t1 = _time.perf_counter()
         self.time_since_build += self.dt
