@@ -29,11 +29,17 @@ def kick_drift(x, v, omega, force, torque, mass, inertia, n_owned, dt, kick_dt, 
     The sum is the health guard's probe, free of charge: a non-finite position,
     velocity or force (through the displacement) makes it non-finite. The caller tests
     it outside this kernel, where fastmath cannot assume it finite, and a max would
-    drop a NaN where a sum keeps it."""
+    drop a NaN where a sum keeps it (a non-finite force shows in the velocity it gave).
+
+    Leaves force and torque zero behind the kick, for the next force pass to add to
+    (their lines are in cache here: a clearing pass of their own took 15-40 us)."""
     worst = worst_near = 0.0
     probe = 0.0
     for i in range(n_owned):
         _half_kick(v, omega, force, torque, mass, inertia, i, kick_dt)
+        for c in range(3):
+            force[i, c] = 0.0
+            torque[i, c] = 0.0
         for c in range(3):
             step = dt * v[i, c]
             x[i, c] += step

@@ -337,11 +337,13 @@ class Simulation:
         offset at the rebuild plus the shear since (continuous, never re-reduced)."""
         return self.build_offset + (self.box.strain_offset - self.offset_at_build)
 
-    def compute_forces(self, with_stress, ghosts_travelling=False):
+    def compute_forces(self, with_stress, ghosts_travelling=False, cleared=False):
         """ghosts_travelling: the ghosts' update was posted (domain.begin_ghost_update);
-        the rows without a ghost partner are computed while it travels, then the rest."""
-        self.force[:] = 0.0
-        self.torque[:] = 0.0
+        the rows without a ghost partner are computed while it travels, then the rest.
+        cleared: force and torque are zero already (kick_drift leaves them so)."""
+        if not cleared:
+            self.force[:] = 0.0
+            self.torque[:] = 0.0
         split = ghosts_travelling and self.state.n_owned < len(self.state.radius)
         if not split:
             for model in self.contact_models:
@@ -402,7 +404,7 @@ class Simulation:
         self.ghost_wait = 0.0
         self.near_mode = self.near_mode_of_step(rebuilt, reduced[NEAR])
         try:
-            self.compute_forces(with_stress, ghosts_travelling=not rebuilt)
+            self.compute_forces(with_stress, ghosts_travelling=not rebuilt, cleared=True)
         finally:
             self.near_mode = NEAR_OFF        # any other pass (a model's, a test's) walks the whole list
         t4 = _time.perf_counter()
