@@ -36,24 +36,34 @@ def popcount(typingctx, word):
     return types.int64(types.uint64), codegen
 
 
+def _prefetch_codegen(context, builder, signature, args):
+    """llvm.prefetch (read, keep in all levels, data) of the element the index
+    arguments name, the array's remaining axes at 0."""
+    array_type = signature.args[0]
+    view = context.make_array(array_type)(context, builder, args[0])
+    index = [context.cast(builder, value, kind, types.intp) for value, kind in zip(args[1:], signature.args[1:])]
+    index += [context.get_constant(types.intp, 0)] * (array_type.ndim - len(index))
+    pointer = cgutils.get_item_pointer(context, builder, array_type, view, index, wraparound=False)
+    byte_pointer = ir.PointerType(ir.IntType(8))
+    function = cgutils.get_or_insert_function(
+        builder.module, ir.FunctionType(ir.VoidType(), [byte_pointer] + [ir.IntType(32)] * 3), "llvm.prefetch")
+    read, keep, data = (ir.Constant(ir.IntType(32), v) for v in (0, 3, 1))
+    builder.call(function, [builder.bitcast(pointer, byte_pointer), read, keep, data])
+    return context.get_dummy_value()
+
+
 @intrinsic
 def prefetch(typingctx, array, i, j):
     """Start reading the cache line of array[i, j, 0] (a 3-D C-contiguous array)."""
     if not (isinstance(array, types.Array) and array.ndim == 3 and isinstance(i, types.Integer)
             and isinstance(j, types.Integer)):
         return None
+    return types.void(array, i, j), _prefetch_codegen
 
-    def codegen(context, builder, signature, args):
-        array_type = signature.args[0]
-        view = context.make_array(array_type)(context, builder, args[0])
-        zero = context.get_constant(types.intp, 0)
-        index = [context.cast(builder, args[1], signature.args[1], types.intp),
-                 context.cast(builder, args[2], signature.args[2], types.intp), zero]
-        pointer = cgutils.get_item_pointer(context, builder, array_type, view, index, wraparound=False)
-        byte_pointer = ir.PointerType(ir.IntType(8))
-        function = cgutils.get_or_insert_function(
-            builder.module, ir.FunctionType(ir.VoidType(), [byte_pointer] + [ir.IntType(32)] * 3), "llvm.prefetch")
-        read, keep, data = (ir.Constant(ir.IntType(32), v) for v in (0, 3, 1))
-        builder.call(function, [builder.bitcast(pointer, byte_pointer), read, keep, data])
-        return context.get_dummy_value()
-    return types.void(array, i, j), codegen
+
+@intrinsic
+def prefetch_item(typingctx, array, i):
+    """Start reading the cache line of array[i] (a 1-D array)."""
+    if not (isinstance(array, types.Array) and array.ndim == 1 and isinstance(i, types.Integer)):
+        return None
+    return types.void(array, i), _prefetch_codegen

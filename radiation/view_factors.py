@@ -16,7 +16,7 @@ import time
 import numpy as np
 import scipy.sparse
 
-from pdem.jit import inline, kernel, popcount, prefetch
+from pdem.jit import inline, kernel, popcount, prefetch, prefetch_item
 from pdem.neighbours import Frame, NeighbourList
 
 from .exact import tabulated_view_factor_u, table as exact_table
@@ -497,6 +497,13 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 ahead = q + MASK_AHEAD
                 if ahead < m and pair_f[ahead] >= 0.0:
                     prefetch(masks, key_cell[ahead], key_level[ahead])
+                further = q + 2 * MASK_AHEAD
+                if further < m:                      # and its entry, added to if it is seen
+                    pair = near_pair[order[further]]
+                    if pair >= 0:
+                        prefetch_item(out_ij, pair)
+                    else:
+                        prefetch_item(out_ji, -1 - pair)
                 visible, marked = masked_share_at(masks, nearest, free_bits, key_cell[q], key_level[q])
             else:
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[q, 0],
