@@ -17,7 +17,7 @@ from thermal.kernels import contact_conductance_at, region_weight
 
 from .box import image_shifts
 from .ids import split_pair_key, unordered_pair_key
-from .jit import inline, kernel
+from .jit import inline, kernel, prefetch_item
 from .models import Declared, Model
 from .neighbours import pair_rows
 
@@ -211,6 +211,12 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
                 rsum = radius[i] + radius[j]
                 d2 = dx * dx + dy * dy + dz * dz
                 hit = d2 < rsum * rsum
+                if use_near:      # what phase 2 reads of a touching pair, started now (no branch: a third touch)
+                    prefetch_item(v, j)
+                    prefetch_item(omega, j)
+                    prefetch_item(hist, k)
+                    prefetch_item(force, j)
+                    prefetch_item(torque, j)
                 if build_near:
                     reach = rsum + margin
                     near[0, n_near] = k

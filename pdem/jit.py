@@ -63,7 +63,7 @@ def prefetch(typingctx, array, i, j):
 
 @intrinsic
 def prefetch_item(typingctx, array, i):
-    """Start reading the cache line of array[i] (a 1-D array)."""
-    if not (isinstance(array, types.Array) and array.ndim == 1 and isinstance(i, types.Integer)):
+    """Start reading the cache line of array[i] (of its row i, at its start)."""
+    if not (isinstance(array, types.Array) and isinstance(i, types.Integer)):
         return None
     return types.void(array, i), _prefetch_codegen
