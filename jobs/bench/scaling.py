@@ -14,7 +14,10 @@ seconds_per_phase and step_sync_bound (the ranks' own compute seconds over the s
 each step's slowest rank: what a run that synchronises every step could reach were
 communication free; below 1 when the cores' speed varies from step to step). The capacity of K cores is measured in the same invocation:
 K concurrent one-rank runs of N/K particles each (on shared vCPUs two processes do
-not get twice the throughput of one). `weak_runs` keeps N/K fixed, stretching z.
+not get twice the throughput of one), their timed steps started together, as all their
+particle-steps over the span until the last one ends (what K cores do together; the
+sum of each run's own rate, `capacity_sum_of_rates`, also counts the end of a run that
+finished early, which ran alone and faster). `weak_runs` keeps N/K fixed, stretching z.
 With --lammps the peers' LAMMPS deck runs on the same rank counts, interleaved.
 """
 import argparse
@@ -65,10 +68,13 @@ def write_state(path, n, tiles=1):
     return d.box
 
 
-def pdem_worker(ranks, data, box, args, concurrent=1):
-    """Throughput of `concurrent` simultaneous runs (one JSON row each)."""
+def pdem_worker(ranks, data, box, args, concurrent=1, together=None):
+    """Throughput of `concurrent` simultaneous runs (one JSON row each); `together`: a
+    fresh directory through which they start their timed steps at once."""
     command = [sys.executable, os.path.join(HERE, "scaling_run.py"), "--data", data,
                "--steps", str(args.steps), "--warmup", str(args.warmup)]
+    if together:
+        command += ["--start-with", together, str(concurrent)]
     if args.balance_interval:
         command += ["--balance-interval", str(args.balance_interval), "--balance-weight", args.balance_weight]
     if ranks > 1:
@@ -135,7 +141,14 @@ def main():
             else:
                 part = os.path.join(work, f"state{n // k}.h5")
                 part_box = write_state(part, n // k)
-                capacity = sum(r["particle_steps_per_second"] for r in pdem_worker(1, part, part_box, args, concurrent=k))
+                together = tempfile.mkdtemp(dir=work)
+                parts = pdem_worker(1, part, part_box, args, concurrent=k, together=together)
+                # what the k cores do together: all the particle-steps over the span until
+                # the last run ends (their timed steps start at once); the sum of each run's
+                # own rate counted the end of a run that finished early and ran alone
+                capacity = (sum(r["n_particles"] * r["steps"] for r in parts)
+                            / max(r["wall_seconds"] for r in parts))
+                row["capacity_sum_of_rates"] = sum(r["particle_steps_per_second"] for r in parts)
             row["capacity_particle_steps_per_second"] = capacity
             row["efficiency_vs_capacity"] = row["particle_steps_per_second"] / capacity if capacity else None
             runs.append(row)

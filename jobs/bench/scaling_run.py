@@ -31,6 +31,18 @@ def make_scene(n, stretch, data, box=None, balance_interval=0, balance_weight="c
     return load_scene(text=text)
 
 
+def start_together(directory, count, timeout=600.0):
+    """Wait until `count` runs have written their mark in `directory`: concurrent runs
+    that measure what the cores give together must run their timed steps together (one
+    that starts its window early, or ends it early, runs part of it alone and faster)."""
+    open(os.path.join(directory, f"ready.{os.getpid()}"), "w").close()
+    deadline = time.monotonic() + timeout
+    while sum(name.startswith("ready.") for name in os.listdir(directory)) < int(count):
+        if time.monotonic() > deadline:
+            sys.exit("scaling_run.py: the other concurrent runs never got ready")
+        time.sleep(0.002)
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--n", type=int, default=50000)
@@ -41,6 +53,8 @@ def main():
     parser.add_argument("--balance-interval", type=int, default=0)
     parser.add_argument("--balance-weight", default="count")
     parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--start-with", nargs=2, metavar=("DIR", "K"),
+                        help="start timing only once K runs given the same DIR are warm (scaling.py's capacity)")
     args = parser.parse_args()
 
     from decomposition import make_domain
@@ -64,6 +78,8 @@ def main():
         work.append(sum(sim.timers[p] for p in sim.COMPUTE_PHASES) - before)
 
     sim.step = timed_step
+    if args.start_with:
+        start_together(*args.start_with)
     if domain.size > 1:
         domain.comm.Barrier()
     t0 = time.perf_counter()
