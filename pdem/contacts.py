@@ -176,11 +176,11 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
     a walk row by row, contacts inline, mispredicted the end of nearly every row and
     nearly every contact.
     near, near_mode: the listed pairs whose surfaces were within `margin` of touching
-    when the near list was made (ContactHistory.forces says when it stays valid): with
+    when the near list was made (Simulation.near_mode_of_step says when it stays valid): with
     NEAR_BUILD the walk of `segments` also writes them into `near` (the count is
     returned), with NEAR_USE it walks near[segments[0, 0]:segments[0, 1]] instead of
-    the list (a half of the listed pairs, in the same order: the same sums to the bit),
-    NEAR_OFF neither."""
+    the list (a half of the listed pairs, in the same order: the same sums to the bit)
+    and prefetches what phase 2 reads and writes of each of them, NEAR_OFF neither."""
     use_near = near_mode == NEAR_USE
     build_near = near_mode == NEAR_BUILD
     n_near = 0
