@@ -448,7 +448,7 @@ def test_the_step_from_kept_arguments_is_the_general_step(model):
                           "top_temperature": 400.0, "bottom_temperature": 300.0, "fixed_region_thickness": 1.5e-3,
                           "coupling_interval": 1}}
     kept, general = simulation(tables), simulation(tables)
-    general.thermal._lean_plan = lambda sim: None
+    general.thermal._kept_arguments = lambda sim: None
     for _ in range(4):
         kept.run(60)
         general.run(60)

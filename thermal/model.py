@@ -15,6 +15,8 @@ from .kernels import (advance_lumped, advance_shells, contact_heat, hold_regions
 from .setup import nusselt
 
 _NONE = np.empty(0)     # an optional array of the kernels, not given
+# advance_lumped's held rows when there are none
+_NO_HELD = (np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0), 1.0, 0.0, 0.0, 0.0)
 _NO_SHELL_TABLE = np.empty((0, 1, 4))     # lumped: no shells to eliminate
 
 
@@ -218,9 +220,13 @@ class ThermalModel(Model):
         n = st.n_owned
         if self.energy0 is None:
             self.energy0 = self.energy(st)
-        plan = self._lean_plan(sim)
-        if plan is not None:
-            self._lean_step(sim, plan)
+        kept = self._kept_arguments(sim)
+        if kept is not None:          # the force pass took the contacts and nothing else adds heat
+            transferred, added = self._advance_and_hold(*kept)     # consumes q and the conductances
+            self._contact = None
+            self._contact_dirty = False
+            self._check_coupling(domain)
+            self._close_step(sim, n, transferred, 0.0, added)
             return
         if self.radiation is not None:
             with sim.timers.phase("radiation"):
@@ -261,20 +267,43 @@ class ThermalModel(Model):
                 q += self.radiation.implicit_heat(sim, self, trial, response, b_lo, b_hi)
             coupling = (conductance, _NONE, _NONE, _NONE)
         # consumes q and the conductances: the force pass's buffers are left zero for the next step
-        transferred = advance_shells(self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, *coupling, True)
+        transferred, added = self._advance_and_hold(n, q, factors, surface, *coupling, self._held_rows(st, rho_c))
         if consumed:
             self._contact_dirty = False
         if self.radiation is None:
             self._check_coupling(domain)
-        added = 0.0
-        if self.th.region:     # a pass of its own: fused into the shell loop it cost that loop its speed
-            added = hold_regions(self.T_shells, self.region_rows, st.x, st.radius, rho_c, self.height, self.th.region,
-                                 self.th.bottom, self.th.top, surface)
-        domain.update_ghost_values(self.T_surface)       # for the next force pass (and radiation)
-        self.q_trans_local = transferred                 # heat rate to the fluid [W]
-        self.transferred += self.dt * self.q_trans_local
-        if self.radiation is not None:
+        else:
             from_walls += self.radiation.wall_heat           # radiating walls (explicit + implicit part)
+        self._close_step(sim, n, transferred, from_walls, added)
+
+    def _held_rows(self, st, rho_c):
+        """hold_regions' arguments but for the temperatures, or None without held regions."""
+        if not self.th.region:
+            return None
+        return (self.region_rows, st.x, st.radius, rho_c, self.height, self.th.region, self.th.bottom, self.th.top)
+
+    def _advance_and_hold(self, n, q, factors, surface, conductance, inverse_surface_conductance, inverse_capacity,
+                          limits, held):
+        """The shells' implicit step (consuming q and the conductances), then the held
+        regions (`held`: _held_rows); returns (heat to the fluid [W], energy the held rows
+        took [J]). The lumped model holds each block's rows right after the block's update,
+        in one kernel (advance_lumped: as a pass of its own the step took 12 % longer);
+        the shells' update is too large a block for that, so hold_regions follows it."""
+        if self.shells == 1:
+            table, lumped, factor_class = factors
+            rows = held if held is not None else _NO_HELD
+            return advance_lumped(self.T_shells, n, self.th.fluid, q, lumped, factor_class, surface, _NONE, conductance,
+                                  inverse_capacity, limits, True, *rows)
+        transferred = advance_shells(self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, conductance,
+                                     inverse_surface_conductance, inverse_capacity, limits, True)
+        added = hold_regions(self.T_shells, *held, surface) if held is not None else 0.0
+        return transferred, added
+
+    def _close_step(self, sim, n, transferred, from_walls, added):
+        """The surface temperatures to the ghosts, the budgets, the step count."""
+        sim.domain.update_ghost_values(self.T_surface)       # for the next force pass (and radiation)
+        self.q_trans_local = transferred                     # heat rate to the fluid [W]
+        self.transferred += self.dt * self.q_trans_local
         self.boundary += self.dt * from_walls + added
         self.steps += 1
         # a NaN or inf surface temperature makes its transfer, hence the sum, non-finite
@@ -282,66 +311,28 @@ class ThermalModel(Model):
         if n and not math.isfinite(transferred):
             sim.health.flag_temperature()       # reduced with the next step's check: no extra message
 
-    def _lean_plan(self, sim):
-        """The kernels' arguments of a thermal step that needs nothing but them: the
+    def _kept_arguments(self, sim):
+        """_advance_and_hold's arguments for a thermal step that needs nothing else: the
         force pass took the contacts, no radiation, no heated walls, alpha fixed by the
         layout (not Gunn's). Kept per layout (the cache is cleared with it) and checked
-        against the arrays it holds: with coupling_interval = 1 the step's Python
+        against the arrays they hold: with coupling_interval = 1 the step's Python
         (attribute lookups, a dozen calls, in a cache the DEM step just evicted) cost
         about as much as its kernels."""
         if (self._contact is None or self.radiation is not None or self.th.nusselt == "gunn"
                 or (self.walls and self.th.top is not None)):
             return None
         st = sim.state
-        plan = self._cache.get("plan")
-        if (plan is None or plan[0] is not self._contact[0] or plan[1] is not st.x or plan[2] is not self.T_shells
-                or plan[3] is not self.T_surface or plan[4] != self.dt):
+        kept = self._cache.get("kept")
+        if (kept is None or kept[0] is not self._contact[0] or kept[1] is not st.x or kept[2] is not self.T_shells
+                or kept[3] is not self.T_surface or kept[4] != self.dt):
             n = st.n_owned
             q, conductance = self._contact
             rho_c = self.rho_c(st, n)
             factors = self.factors(st, n, rho_c, self.alpha(st, n, None))
-            surface = self.T_surface[:n]
-            inverse_sc, inverse_capacity = self.coupling_inverses(st, n, factors)
-            hold = ((self.region_rows, st.x, st.radius, rho_c, self.height, self.th.region, self.th.bottom,
-                     self.th.top) if self.th.region else None)
-            if self.shells == 1 and hold is not None:
-                # lumped with held regions: advance_lumped holds each block's rows while they are in cache
-                table, lumped, factor_class = factors
-                advance = (self.T_shells, n, self.th.fluid, q, lumped, factor_class, surface, _NONE, conductance,
-                           inverse_capacity, self._limits, True, *hold)
-                hold = None
-            else:
-                advance = (self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, conductance,
-                           inverse_sc, inverse_capacity, self._limits, True)
-                if hold is not None:
-                    hold = (self.T_shells, *hold, surface)
-            plan = self._cache["plan"] = (q, st.x, self.T_shells, self.T_surface, self.dt, advance, hold,
-                                          sim.domain.size == 1, self.shells == 1 and bool(self.th.region))
-        return plan
-
-    def _lean_step(self, sim, plan):
-        """step() with the arguments of _lean_plan: the same kernels in the same order
-        (the lumped model with held regions: both in one, advance_lumped)."""
-        advance, hold, holds_inside = plan[5], plan[6], plan[8]
-        if holds_inside:
-            transferred, added = advance_lumped(*advance)       # consumes q and the conductances
-        else:
-            transferred = advance_shells(*advance)
-        self._contact = None
-        self._contact_dirty = False
-        limits = self._limits
-        # one rank refuses here alone; several reduce the limits, so all of them refuse together
-        if not plan[7] or limits[0] > 1.0 or limits[1] * self.dt > 1.0:
-            self._check_coupling(sim.domain)
-        if not holds_inside:
-            added = hold_regions(*hold) if hold is not None else 0.0
-        sim.domain.update_ghost_values(self.T_surface)
-        self.q_trans_local = transferred
-        self.transferred += self.dt * transferred
-        self.boundary += added
-        self.steps += 1
-        if not math.isfinite(transferred) and plan[5][1]:
-            sim.health.flag_temperature()
+            arguments = (n, q, factors, self.T_surface[:n], conductance, *self.coupling_inverses(st, n, factors),
+                         self._limits, self._held_rows(st, rho_c))
+            kept = self._cache["kept"] = (q, st.x, self.T_shells, self.T_surface, self.dt, arguments)
+        return kept[5]
 
     def coupling_inverses(self, st, n, factors):
         """1 / (A g) of the surface node (empty without shells) and 1 / C of the surface
@@ -362,8 +353,12 @@ class ThermalModel(Model):
         """Explicit contact exchange stays monotone (no overshoot) while
         dt * sum(G) <= heat capacity of the surface shell, and the surface node holds
         while sum(G) <= A g; beyond either, refuse, on every rank alike (the limits the
-        shell pass found are reduced, so no rank waits for one that stopped)."""
-        thin, worst = domain.max([self._limits[0], self._limits[1] * self.dt])
+        shell pass found are reduced, so no rank waits for one that stopped; one rank
+        looks at its own, without building the reduction's list)."""
+        limits = self._limits
+        if domain.size == 1 and limits[0] <= 1.0 and limits[1] * self.dt <= 1.0:
+            return
+        thin, worst = domain.max([limits[0], limits[1] * self.dt])
         if thin > 1.0:
             raise RunError(f"the surface shell is too thin for the heat exchanged through it ({thin:.2f}x "
                            f"its conductance): lower thermal.shells (now {self.shells}) or use thermal.model = 'lumped'",
