@@ -131,7 +131,10 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
     returns the number of pairs found. If that exceeds len(nbr_j) the list is
     incomplete and the caller grows nbr_j and retries. Partners are searched in
     copies of x and radius sorted by cell (contiguous runs, _stencil); the pairs
-    and their order are those of a cell-by-cell search."""
+    and their order are those of a cell-by-cell search. A row with room for all of
+    its candidates appends without a branch (every candidate is written, the count
+    advances by the test): one in eight candidates is a pair, at random, and the
+    branch cost a quarter of the build."""
     capacity = nbr_j.shape[0]
     n_all = members.shape[0]
     xs = np.empty((n_all, 4))
@@ -147,6 +150,8 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
     run_first = np.empty(36, dtype=np.int64)
     run_last = np.empty(36, dtype=np.int64)
     run_top = np.empty(36, dtype=np.int64)
+    run_begin = np.empty(36, dtype=np.int64)     # the run's range of the sorted arrays
+    run_end = np.empty(36, dtype=np.int64)
     code = np.empty(36, dtype=np.int64)
     shift = np.empty((36, 3))
     # with >= 3 cells (4 along x) on every wrapping axis each stencil cell is one image
@@ -155,21 +160,39 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
     count = 0
     current = -1
     m = 0
+    candidates = 0       # in the runs of the current cell
     for i in range(n_rows):
         nbr_start[i] = min(count, capacity)
         if cell_of[i] != current:
             current = cell_of[i]
             m = _stencil(current, ncell, periodic, box, offset, csx, run_first, run_last, code, shift)
+            candidates = 0
             for s in range(m):
                 run_top[s] = -1
                 for c in range(run_first[s], run_last[s] + 1):
                     run_top[s] = max(run_top[s], cell_top[c])
+                run_begin[s] = start[run_first[s]]
+                run_end[s] = start[run_last[s] + 1]
+                candidates += run_end[s] - run_begin[s]
         xi, yi, zi, ri = x[i, 0], x[i, 1], x[i, 2], radius[i]
+        unchecked = direct and count + candidates <= capacity
         for s in range(m):
             if run_top[s] <= i:      # all of the run is in earlier rows: those pairs are there
                 continue
             sx, sy, sz = shift[s, 0], shift[s, 1], shift[s, 2]
-            for k in range(start[run_first[s]], start[run_last[s] + 1]):
+            if unchecked:
+                image = code[s]
+                for k in range(run_begin[s], run_end[s]):
+                    j = members[k]
+                    dx = xi - xs[k, 0] - sx
+                    dy = yi - xs[k, 1] - sy
+                    dz = zi - xs[k, 2] - sz
+                    reach = ri + xs[k, 3]
+                    nbr_j[count] = j
+                    nbr_image[count] = image
+                    count += (j > i) & (dx * dx + dy * dy + dz * dz < reach * reach)
+                continue
+            for k in range(run_begin[s], run_end[s]):
                 j = members[k]
                 if j <= i:
                     continue
@@ -211,10 +234,14 @@ class NeighbourList:
     """Cell grid + half list over a Frame. `sort_order` gives the order the owned
     particles must be permuted into before `build`."""
 
-    def __init__(self, frame, max_diameter, skin, index_type=np.int64):
+    def __init__(self, frame, max_diameter, skin, index_type=np.int64, keep_grid=False):
         """index_type: of the partner indices (np.int32 halves a long-reaching list
-        that is used once, such as the radiation pairs of a view-factor update)."""
+        that is used once, such as the radiation pairs of a view-factor update).
+        keep_grid: keep the last build's cell grid as `grid` = (cell of each particle,
+        cell starts, members by cell), for searches near the built positions."""
         self.skin = float(skin)
+        self.keep_grid = keep_grid
+        self.grid = None
         self.cutoff = float(max_diameter) + self.skin
         self.index_type = index_type
         self.set_frame(frame)
@@ -253,6 +280,8 @@ class NeighbourList:
                 break
             self._allocate(int(1.3 * found) + 16)
         self.builds += 1
+        if self.keep_grid:
+            self.grid = (cells, start, members)
 
     def drop_pairs(self):
         """Free the pair arrays until the next build (a list used once per update)."""

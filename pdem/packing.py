@@ -6,8 +6,8 @@ import math
 import numpy as np
 
 from .errors import SceneError
-from .jit import kernel
-from .box import image_shifts
+from .jit import inline, kernel
+from .box import image_shifts, minimum_image
 from .neighbours import Frame, NeighbourList, pair_rows
 
 
@@ -94,14 +94,116 @@ def push_apart(x, radius, pair_row, nbr_j, nbr_image, n_pairs, shift, walls, hei
 
 
 @kernel
-def largest_move(x, x_then):
-    """Largest distance any particle moved since x_then."""
-    worst = 0.0
+def fast_movers(x, x_built, limit):
+    """The particles (ascending) that moved at least `limit` since x_built."""
+    out = np.empty(x.shape[0], dtype=np.int64)
+    count = 0
+    limit2 = limit * limit
     for i in range(x.shape[0]):
-        d2 = (x[i, 0] - x_then[i, 0]) ** 2 + (x[i, 1] - x_then[i, 1]) ** 2 + (x[i, 2] - x_then[i, 2]) ** 2
-        if d2 > worst:
-            worst = d2
-    return math.sqrt(worst)
+        d2 = (x[i, 0] - x_built[i, 0]) ** 2 + (x[i, 1] - x_built[i, 1]) ** 2 + (x[i, 2] - x_built[i, 2]) ** 2
+        out[count] = i
+        count += d2 >= limit2
+    return out[:count]
+
+
+@inline
+def _listed(a, b, code, rows, nbr_start, nbr_j, nbr_image):
+    """Whether the half list holds pair (a, b) at image `code` (of x_a - x_b)."""
+    if a > b:
+        a, b, code = b, a, 26 - code      # the mirrored image
+    if a >= rows:
+        return False
+    for k in range(nbr_start[a], nbr_start[a + 1]):
+        if nbr_j[k] == b and nbr_image[k] == code:
+            return True
+    return False
+
+
+@inline
+def _grid_cell(p, origin, extent, count):
+    """cell_index's cell along one axis."""
+    return min(max(int(np.floor((p - origin) / extent * count)), 0), count - 1)
+
+
+@kernel
+def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncell, origin, extent, box, periodic,
+                  margin, nbr_start, nbr_j, nbr_image, extra_row, extra_j, extra_image):
+    """The pairs with a particle of `fast` (is_fast flags them) whose gap is below
+    `margin` now and that the half list (nbr_*, rows `rows`) lacks, into extra_*
+    (row, partner, image code); returns their count (beyond the capacity: grow and
+    call again), or -1 where a pair is more than one image apart (rebuild instead).
+    Partners that are not fast moved less than `margin` since the list's build, so
+    they are searched in the 27 cells (of the build's grid: grid_start, grid_members)
+    around the fast particle's present cell (the cells are at least the list's reach
+    plus its skin wide, and every wrapping axis has three or more); pairs of two fast
+    particles are tested directly."""
+    capacity = extra_row.shape[0]
+    count = 0
+    nx, ny, nz = ncell[0], ncell[1], ncell[2]
+    for a in range(fast.shape[0]):
+        f = fast[a]
+        here = np.empty(3)
+        for axis in range(3):
+            here[axis] = x[f, axis]
+            if periodic[axis]:
+                here[axis] -= np.floor(here[axis] / box[axis]) * box[axis]
+        cx = _grid_cell(here[0], origin[0], extent[0], nx)
+        cy = _grid_cell(here[1], origin[1], extent[1], ny)
+        cz = _grid_cell(here[2], origin[2], extent[2], nz)
+        for dz in range(-1, 2):
+            kz = cz + dz
+            if kz < 0 or kz >= nz:
+                if not periodic[2]:
+                    continue
+                kz %= nz
+            for dy in range(-1, 2):
+                ky = cy + dy
+                if ky < 0 or ky >= ny:
+                    if not periodic[1]:
+                        continue
+                    ky %= ny
+                for dx in range(-1, 2):
+                    kx = cx + dx
+                    if kx < 0 or kx >= nx:
+                        if not periodic[0]:
+                            continue
+                        kx %= nx
+                    c = (kz * ny + ky) * nx + kx
+                    for k in range(grid_start[c], grid_start[c + 1]):
+                        j = grid_members[k]
+                        if is_fast[j]:
+                            continue
+                        count = _add_near_pair(f, j, x, radius, box, periodic, margin, rows, nbr_start, nbr_j,
+                                               nbr_image, extra_row, extra_j, extra_image, count, capacity)
+                        if count < 0:
+                            return -1
+        for b in range(a + 1, fast.shape[0]):
+            count = _add_near_pair(f, fast[b], x, radius, box, periodic, margin, rows, nbr_start, nbr_j,
+                                   nbr_image, extra_row, extra_j, extra_image, count, capacity)
+            if count < 0:
+                return -1
+    return count
+
+
+@inline
+def _add_near_pair(i, j, x, radius, box, periodic, margin, rows, nbr_start, nbr_j, nbr_image,
+                   extra_row, extra_j, extra_image, count, capacity):
+    """escaper_pairs' test of one pair: appended if near and not listed; -1: too far an image."""
+    dx, dy, dz, kx, ky, kz = minimum_image(x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], x[i, 2] - x[j, 2],
+                                           box, periodic, 0.0)
+    reach = radius[i] + radius[j] + margin
+    if dx * dx + dy * dy + dz * dz >= reach * reach:
+        return count
+    if abs(kx) > 1.0 or abs(ky) > 1.0 or abs(kz) > 1.0:
+        return -1
+    code = int(kx + 1.0) + 3 * int(ky + 1.0) + 9 * int(kz + 1.0)
+    if _listed(i, j, code, rows, nbr_start, nbr_j, nbr_image):
+        return count
+    if count < capacity:
+        extra_row[count] = i
+        extra_j[count] = j
+        extra_image[count] = code
+    return count + 1
 
 
 def wrap_into_box(x, box, periodic):
@@ -121,10 +223,20 @@ JAMMED_RELAX = 1.3          # the same near random close packing, where 1.8 dive
 STAGE_TOLERANCE = 0.1       # overlaps left at the inflation stages (only the last one is held to the tolerance)
 
 
+FAST_SHARE = 0.005          # moved particles an extra list may cover (of the rows, or FAST_FEWEST) ...
+FAST_FEWEST = 64
+EXTRA_BUDGET = 0.01         # ... and all extra lists since the build, summed (of the rows): an extra list
+                            # costs ~20 us per particle (27 cells' misses), a rebuild ~0.27 us per row
+
+
 class OverlapSweeps:
     """Gauss-Seidel removal of overlaps (push_apart) over a list kept valid as the
-    particles move and grow: rebuilt only once moves and growth since the last build
-    could bring a pair within reach that it does not hold, and a converged sweep is
+    particles move and grow. The list (skin PACKING_SKIN) holds every pair that two
+    particles can close while each moves less than half of the skin left by the
+    growth; the few that moved further (fast_movers: after the first stage one to seven
+    of 165,000 at each of the rebuilds they forced) get their missing pairs in an extra
+    list, made again before every sweep (escaper_pairs), and the whole list is rebuilt
+    only once more than FAST_SHARE of the rows moved that far. A converged sweep is
     confirmed without moving (the running measure misses overlaps made after a pair's
     visit). The first `rows` particles get list rows, in cell order; the others only
     take part as partners (fixed[i]: does not move). x, radius and fixed are permuted
@@ -136,19 +248,35 @@ class OverlapSweeps:
         self.box, self.periodic, self.walls, self.height = box, np.asarray(periodic, dtype=bool), walls, height
         self.d_max = 2.0 * float(radius.max())
         self.nlist = NeighbourList(Frame(np.zeros(3), box, self.periodic.astype(np.int64)), 1.05 * self.d_max,
-                                   PACKING_SKIN * self.d_max)
+                                   PACKING_SKIN * self.d_max, keep_grid=True)
         self.shift = np.empty((27, 3))
         image_shifts(box, 0.0, self.shift)
         self.index = np.arange(len(radius))
         self.x_built, self.scale_built, self.scale, self.scaled = None, 0.0, None, None
         self.pair_row = None          # the row of each listed pair (set with the list)
+        # the extra list is searched in the 27 cells around a particle: each cell one image
+        self.extra_possible = bool(np.all((self.nlist.ncell >= 3) | ~self.periodic))
+        self.extra = (np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int8))
+        self.n_extra = 0
+        self.is_fast = np.zeros(len(radius), dtype=np.bool_)
+        self.rebuilds = self.extra_lists = 0     # how the list was kept valid (diagnostics)
+        self.extra_since_build = 0               # particles the extra lists since the build covered, summed
 
     def _ensure_list(self, scale):
         if self.scale != scale:
             self.scale, self.scaled = scale, self.radius * scale
-        if self.x_built is not None and (2.0 * largest_move(self.x, self.x_built)
-                                         + (scale - self.scale_built) * self.d_max < self.nlist.skin):
-            return
+        self.n_extra = 0
+        if self.x_built is not None:
+            limit = 0.5 * (self.nlist.skin - (scale - self.scale_built) * self.d_max)
+            if limit > 0.0:
+                fast = fast_movers(self.x, self.x_built, limit)
+                if not len(fast):
+                    return
+                self.extra_since_build += len(fast)
+                if (self.extra_possible and len(fast) <= max(FAST_FEWEST, FAST_SHARE * self.rows)
+                        and self.extra_since_build <= max(FAST_FEWEST, EXTRA_BUDGET * self.rows)
+                        and self._extra_pairs(fast, limit)):
+                    return
         wrap_into_box(self.x, self.box, self.periodic)
         order = np.concatenate([self.nlist.sort_order(self.x, self.rows), np.arange(self.rows, len(self.radius))])
         self.x, self.radius, self.index = self.x[order], self.radius[order], self.index[order]
@@ -158,19 +286,53 @@ class OverlapSweeps:
         self.nlist.build(self.x, self.scaled, self.rows, self.box, 0.0)
         self.pair_row = pair_rows(self.nlist.start)
         self.x_built, self.scale_built = self.x.copy(), scale
+        self.rebuilds += 1
+        self.extra_since_build = 0
+
+    def _extra_pairs(self, fast, limit):
+        """The extra list for `fast` (escaper_pairs, margin `limit`); False: rebuild."""
+        nl = self.nlist
+        _, grid_start, grid_members = nl.grid
+        self.is_fast[fast] = True
+        try:
+            while True:
+                row, partner, image = self.extra
+                found = escaper_pairs(self.x, self.scaled, fast, self.is_fast, self.rows, grid_start, grid_members,
+                                      nl.ncell, nl.frame.origin, nl.frame.extent, self.box, nl.frame.periodic, limit,
+                                      nl.start, nl.partners, nl.images, row, partner, image)
+                if found <= len(row):
+                    break
+                size = 2 * found + 64
+                self.extra = (np.zeros(size, dtype=np.int32), np.zeros(size, dtype=np.int64),
+                              np.zeros(size, dtype=np.int8))
+        finally:
+            self.is_fast[fast] = False
+        if found < 0:
+            return False
+        self.n_extra = found
+        self.extra_lists += 1
+        return True
 
     def _push(self, relax):
-        return push_apart(self.x, self.scaled, self.pair_row, self.nlist.partners, self.nlist.images,
-                          self.nlist.n_pairs, self.shift, self.walls, self.height, relax, self.fixed, self.z_limits)
+        worst = push_apart(self.x, self.scaled, self.pair_row, self.nlist.partners, self.nlist.images,
+                           self.nlist.n_pairs, self.shift, self.walls, self.height, relax, self.fixed, self.z_limits)
+        if self.n_extra:
+            row, partner, image = self.extra
+            worst = max(worst, push_apart(self.x, self.scaled, row, partner, image, self.n_extra, self.shift,
+                                          self.walls, self.height, relax, self.fixed, self.z_limits))
+        return worst
 
-    def sweep(self, scale, count, tol, relax=RELAX):
+    def sweep(self, scale, count, tol, relax=RELAX, confirm=True):
         """Up to `count` sweeps with the radii times `scale`, until the largest overlap
-        (relative to the smaller diameter) is below `tol`; returns it."""
+        (relative to the smaller diameter) is below `tol`; returns it. confirm=False:
+        the running measure is taken as it is (a stage the next one goes on from)."""
         worst = np.inf
         for _ in range(count):
             self._ensure_list(scale)
             worst = self._push(relax)
             if worst < tol:
+                if not confirm:
+                    break
                 self._ensure_list(scale)
                 worst = self._push(0.0)
                 if worst < tol:
@@ -199,8 +361,8 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=20):
     sweep = sweeps.sweep
 
     scales = np.linspace(start_scale, 1.0, stages) if start_scale < 1.0 else np.array([1.0])
-    for scale in scales[:-1]:
-        sweep(scale, 500, max(tolerance, STAGE_TOLERANCE))
+    for scale in scales[:-1]:           # only the last stage's overlaps are held to a tolerance
+        sweep(scale, 500, max(tolerance, STAGE_TOLERANCE), confirm=False)
     worst = sweep(1.0, 2000, tolerance)
     if worst >= tolerance:
         # near jamming over-relaxation beyond JAMMED_RELAX diverges (an over-inflated bed is jammed)

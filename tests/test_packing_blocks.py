@@ -167,3 +167,49 @@ def test_a_lattice_is_built_per_slab_the_same_for_any_slabs(walls):
         for field in ("x", "v", "radius"):
             got = np.concatenate([getattr(p, field) for p in parts])
             assert np.array_equal(getattr(whole, field)[a], got[b]), field
+
+
+@pytest.mark.parametrize("walls", [False, True])
+def test_the_extra_list_holds_every_near_pair_of_the_particles_that_moved_far(walls):
+    """OverlapSweeps keeps its list valid by an extra list for the few particles that
+    moved beyond half the skin: with 30 of them moved 0.3-0.6 d and the others up to
+    0.2 d (below the limit, 0.25 d), the list and the extra list together hold every
+    pair of a fast particle within the limit's gap, every overlapping pair, and no pair
+    twice; against a tree search of all pairs."""
+    from pdem.packing import PACKING_SKIN, OverlapSweeps
+    rng = np.random.default_rng(3)
+    box = np.array([10.0, 10.0, 10.0])
+    n = int(PHI * box.prod() / (math.pi / 6.0))
+    x0, radius = random_packing(np.ones(n), box, walls, TOLERANCE, rng)
+    sweeps = OverlapSweeps(x0.copy(), radius.copy(), box, [True, not walls, True], walls, box[1])
+    sweeps._ensure_list(1.0)
+    limit = 0.5 * PACKING_SKIN * sweeps.d_max
+    fast = rng.choice(n, 30, replace=False)
+    step = rng.normal(size=(n, 3))
+    step /= np.linalg.norm(step, axis=1)[:, None]
+    length = rng.uniform(0.0, 0.8 * limit, n)
+    length[fast] = rng.uniform(1.2 * limit, 2.4 * limit, 30)
+    sweeps.x += step * length[:, None]
+    if walls:                        # the sweeps keep centres a radius off the walls
+        sweeps.x[:, 1] = np.clip(sweeps.x[:, 1], sweeps.radius, box[1] - sweeps.radius)
+    builds = sweeps.rebuilds
+    sweeps._ensure_list(1.0)
+    assert sweeps.rebuilds == builds and sweeps.n_extra > 0      # the extra list, not a rebuild
+    nl = sweeps.nlist
+    listed = [tuple(sorted((i, int(j)))) for i in range(n) for j in nl.partners[nl.start[i]:nl.start[i + 1]]]
+    row, partner, _ = sweeps.extra
+    extra = [tuple(sorted((int(i), int(j)))) for i, j in zip(row[:sweeps.n_extra], partner[:sweeps.n_extra])]
+    held = listed + extra
+    assert len(set(held)) == len(held)                            # no pair twice
+    x = sweeps.x.copy()
+    tree_box = box.copy()
+    if walls:
+        tree_box[1] = 4.0 * box[1]                                # no wrap in y
+        x[:, 1] += box[1]
+    pairs, d = _pairs(x, tree_box, 1.0 + limit)
+    gap = np.linalg.norm(d, axis=1) - 1.0
+    is_fast = np.linalg.norm(sweeps.x - sweeps.x_built, axis=1) >= limit
+    assert is_fast.sum() == 30
+    needed = {tuple(p) for p, g in zip(pairs.tolist(), gap) if g < 0.0 or (g < limit and is_fast[p].any())}
+    assert needed <= set(held)
+    assert needed - set(listed)                                   # which the list alone lacked
