@@ -24,8 +24,8 @@ exact unshadowed pair factor times the beam's transmittance:
   leaves (side-by-side blockers that together cover the beam hide it).
 - Neighbours go nearest surface first; each gets at most what the nearer ones left
   of i's emission, so a row sums to at most 1 by construction. A plane (walls) is a
-  neighbour at its gap that takes what the particles nearer than it do not of the
-  half of i's emission facing it (F = 1/2 unshadowed).
+  neighbour after all the particles (each lies inside it, so in front of it) that
+  takes what they do not of the half of i's emission facing it (F = 1/2 unshadowed).
 - Weak beams (longer cutoffs) need fewer lines for the same error in units of the
   touching pair's factor: far pairs get half or a quarter of the lines.
 - A pair's beam is the same from either end (its blockers are the particles within
@@ -44,7 +44,7 @@ import numpy as np
 from pdem.jit import inline, kernel
 
 from .exact import tabulated_view_factor_u
-from .view_factors import cap_fraction, due_plane, order_by_gap, row_neighbours, row_scratch
+from .view_factors import cap_fraction, order_by_gap, row_neighbours, row_scratch
 
 # lines: (Korobov generator g, shift, disc map), the best of jobs/bench/beam_lattices.py
 # (the lowest RMS error of the soft blocked fraction over 3,000 random blocker
@@ -270,29 +270,16 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
         m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
                            dists, gaps)
         order_by_gap(gaps, m, order, bucket_fill)
-        # the planes as neighbours, pending until the particles pass their gap; what
-        # the particles nearer than a plane send into its half-space, it does not get
-        wall_gap_lo, wall_gap_hi = x[i, 1] - radius[i], height - x[i, 1] - radius[i]
+        # the planes within the cutoff of the centre, after the particles: what they
+        # send into a plane's half-space, it does not get
         pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
         pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
         towards[0] = towards[1] = 0.0             # the particles' factors into each plane's half
         left = 1.0                                # of i's emission, what no nearer neighbour took
-        q = 0
-        while left > 0.0:
-            w = due_plane(pending_lo, pending_hi, wall_gap_lo, wall_gap_hi, gaps[order[q]] if q < m else 0.0, q < m)
-            if w >= 0:
-                f = min(max(0.0, 0.5 - towards[w]), left)
-                F_wall[i, w] = f
-                left -= f
-                if w == 0:
-                    pending_lo = False
-                else:
-                    pending_hi = False
-                continue
-            if q >= m:
+        for q in range(m):
+            if left <= 0.0:
                 break
             e = order[q]
-            q += 1
             dist = dists[e]
             if dist > cutoff or dist == 0.0:
                 continue
@@ -320,4 +307,9 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
                 out_ij[p] += weight[i] * f
             else:
                 out_ji[-1 - p] += weight[i] * f
+        for w in range(2):
+            if (pending_lo if w == 0 else pending_hi) and left > 0.0:
+                f = min(max(0.0, 0.5 - towards[w]), left)
+                F_wall[i, w] = f
+                left -= f
     return F_wall

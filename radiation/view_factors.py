@@ -342,18 +342,6 @@ def order_by_gap(gaps, m, order, fill):
 
 
 @inline
-def due_plane(pending_lo, pending_hi, gap_lo, gap_hi, next_gap, particles_left):
-    """The plane (0: y = 0, 1: y = height) whose turn comes before the next particle in
-    gap order (surface gap next_gap; particles_left false: none is left), or -1."""
-    w = 0 if pending_lo and (not pending_hi or gap_lo <= gap_hi) else 1
-    pending = pending_lo if w == 0 else pending_hi
-    gap = gap_lo if w == 0 else gap_hi
-    if pending and (not particles_left or gap <= next_gap):
-        return w
-    return -1
-
-
-@inline
 def row_scratch(n_owned, start, bstart):
     """The longest row (half-list row and transposed pairs) and the per-neighbour scratch
     of row_neighbours and order_by_gap for it."""
@@ -408,8 +396,9 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     trigonometry). exact: the pair factor from the exact two-sphere integral
     (radiation/exact.py, tabulated in `table`), else the fit of 5.21-5.24. walls[0],
     walls[1]: whether the planes y = 0 and y = height take part; a plane within the
-    cutoff of a centre is one more neighbour, its surface gap y - r, its cap the
-    hemisphere facing it (unshadowed F = 1/2, exact for a sphere and a plane). masks,
+    cutoff of a centre is one more neighbour, after all the particles (each lies inside
+    the planes, so in front of them), its cap the hemisphere facing it (unshadowed
+    F = 1/2, exact for a sphere and a plane). masks,
     counts, nearest: the cap masks of point_layout (empty: each cap is tested point by
     point, visible_share; the masks carry their counts, so `counts` is not read here). Adds weight[i] F_ij to out_ij[p] for i = rows[p] and
     weight[j] F_ji to out_ji[p] (the two may be one array: a pair's symmetric factor).
@@ -430,9 +419,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     for i in range(n_owned):
         m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
                            dists, gaps)
-        # the planes as neighbours, pending until the sorted particles pass their gap
-        # (flags, not infinite gaps: the kernels assume finite numbers)
-        wall_gap_lo, wall_gap_hi = x[i, 1] - radius[i], height - x[i, 1] - radius[i]
+        # the planes within the cutoff of the centre, taken after the particles
         pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
         pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
         if use_masks:
@@ -466,27 +453,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 key_cell[q] = cube_cell(direction[q, 0], direction[q, 1], direction[q, 2])
                 key_level[q] = mask_level(1.0 - 2.0 * f)
         o = 0                                     # the next particle in gap order
-        while untaken > 0 and left > 0.0:         # all points marked: the rest is hidden
-            w = -1
-            if pending_lo or pending_hi:
-                w = due_plane(pending_lo, pending_hi, wall_gap_lo, wall_gap_hi, gaps[order[o]] if o < m else 0.0, o < m)
-            if w >= 0:
-                if use_masks:
-                    visible, marked = masked_share(masks, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
-                else:
-                    visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, 0.0,
-                                                    2.0 * w - 1.0, 0.0, 0.0)
-                untaken -= marked
-                f = min(0.5 * visible, left)
-                F_wall[i, w] = f
-                left -= f
-                if w == 0:
-                    pending_lo = False
-                else:
-                    pending_hi = False
-                continue
-            if o >= m:
-                break
+        while untaken > 0 and left > 0.0 and o < m:     # all points marked: the rest is hidden
             q = o
             e = order[q]
             o += 1
@@ -517,6 +484,22 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 out_ij[near_pair[e]] += weight[i] * f
             else:
                 out_ji[-1 - near_pair[e]] += weight[i] * f
+        # the planes after every particle: a particle lies inside both, so in front of a
+        # plane along any line from i that reaches both (taken at its surface gap, a
+        # plane i touches took the whole half of its emission that its neighbours on the
+        # plane hide in part: 0.5 against 0.28-0.42 by ray tracing for spheres on a wall)
+        for w in range(2):
+            if not (pending_lo if w == 0 else pending_hi) or untaken == 0 or left <= 0.0:
+                continue
+            if use_masks:
+                visible, marked = masked_share(masks, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
+            else:
+                visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, 0.0,
+                                                2.0 * w - 1.0, 0.0, 0.0)
+            untaken -= marked
+            f = min(0.5 * visible, left)
+            F_wall[i, w] = f
+            left -= f
     return F_wall
 
 

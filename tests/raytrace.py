@@ -3,11 +3,13 @@ tests compare with, independent of the marking algorithm. Rays leave uniformly
 distributed surface points of sphere i in cosine-weighted directions; the first
 sphere each ray hits receives it."""
 import numpy as np
-def ray_trace(centers, radii, i, n_rays, seed=1):
-    """Fraction of cosine-distributed rays from sphere i whose first hit is each sphere."""
+def ray_trace(centers, radii, i, n_rays, seed=1, floor=None):
+    """Fraction of cosine-distributed rays from sphere i whose first hit is each sphere;
+    floor: a plane y = floor takes part too, and (fractions, the plane's) is returned."""
     rng = np.random.default_rng(seed)
     c = np.asarray(centers, float); r = np.asarray(radii, float)
     hits = np.zeros(len(r))
+    plane = 0
     chunk = 200000
     for start in range(0, n_rays, chunk):
         m = min(chunk, n_rays - start)
@@ -21,6 +23,10 @@ def ray_trace(centers, radii, i, n_rays, seed=1):
         t2 = np.cross(normal, t1)
         d = (rr * np.cos(th))[:, None] * t1 + (rr * np.sin(th))[:, None] * t2 + np.sqrt(1 - u1)[:, None] * normal
         best = np.full(m, np.inf); who = np.full(m, -1)
+        if floor is not None:            # the plane first: a sphere nearer along the ray takes the ray from it
+            down = d[:, 1] < 0.0
+            best[down] = (floor - origin[down, 1]) / d[down, 1]
+            who[down] = len(r)
         for j in range(len(r)):
             if j == i: continue
             oc = origin - c[j]
@@ -29,8 +35,9 @@ def ray_trace(centers, radii, i, n_rays, seed=1):
             t = -b - np.sqrt(np.maximum(disc, 0))
             ok = (disc > 0) & (t > 1e-12) & (t < best)
             best[ok] = t[ok]; who[ok] = j
-        hits += np.bincount(who[who >= 0], minlength=len(r))
-    return hits / n_rays
+        hits += np.bincount(who[who >= 0], minlength=len(r) + 1)[:len(r)]
+        plane += np.count_nonzero(who == len(r))
+    return hits / n_rays if floor is None else (hits / n_rays, plane / n_rays)
 
 
 def ray_trace_in_periodic_bed(x, radii, box, i, n_rays, cutoff=3.0, blockers=4.0):
