@@ -460,3 +460,42 @@ def test_the_step_from_kept_arguments_is_the_general_step(model):
     for name in ("boundary", "transferred", "q_trans_local"):
         assert getattr(kept.thermal, name) == getattr(general.thermal, name)
     assert np.array_equal(kept.thermal.flux_cond, general.thermal.flux_cond)
+
+
+@pytest.mark.parametrize("classes", [1, 2])
+def test_the_lumped_update_holds_its_regions_as_hold_regions_does(classes):
+    """advance_lumped holds its regions by per-particle codes made per layout, those of
+    the rows within half a skin of a region's edge (or of the periodic face y = 0 = H)
+    set again from their centres at every step: after moves of up to half a skin in y,
+    some across the edges and across y = 0, the same temperatures to the bit as the
+    update followed by hold_regions over the rows near the regions, the same heat to the
+    fluid, and the same energy the held rows took (to round-off: C/dt * dt)."""
+    from thermal.kernels import advance_lumped, hold_codes, hold_regions, lumped_factors, rows_near_regions
+    rng = np.random.default_rng(7)
+    n, height, thickness, skin, dt = 4000, 10.0, 1.5, 0.2, 1e-3
+    x = rng.uniform(0.0, 1.0, (n, 3)) * [8.0, height, 8.0]
+    radius = np.full(n, 0.5) if classes == 1 else rng.choice([0.4, 0.6], n)
+    rho_c = np.full(n, 2.0e6)
+    rows = rows_near_regions(x, n, height, thickness + skin)
+    codes, band = hold_codes(x, rows, n, height, thickness, 0.5 * skin)
+    layout_codes = codes.copy()
+    x[:, 1] += rng.uniform(-0.49, 0.49, n) * skin          # between rebuilds: not wrapped
+    table = lumped_factors(n, radius, rho_c, np.full(n, 50.0), dt)
+    lumped, factor_class = (table[:1], np.zeros(0, dtype=np.int64)) if classes == 1 else (table, np.zeros(0, dtype=np.int64))
+    T0 = rng.uniform(290.0, 310.0, (1, n))
+    q0, g0 = rng.normal(0.0, 1e-3, n), rng.uniform(0.0, 1e-2, n)
+    runs = []
+    for held in (True, False):
+        T, q, g, surface = T0.copy(), q0.copy(), g0.copy(), np.zeros(n)
+        args = (codes, band, x) if held else (np.zeros(0, dtype=np.uint8), np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
+        transferred, raised = advance_lumped(T, n, 300.0, q, lumped, factor_class, surface, np.empty(0), g,
+                                             1.0 / (table[:1, 0] * dt), np.zeros(2), True, *args, height, thickness,
+                                             280.0, 320.0)
+        added = raised * dt if held else hold_regions(T, rows, x, radius, rho_c, height, thickness, 280.0, 320.0, surface)
+        runs.append((T, surface, transferred, added))
+    (T_a, s_a, tr_a, add_a), (T_b, s_b, tr_b, add_b) = runs
+    assert np.array_equal(T_a, T_b) and np.array_equal(s_a, s_b) and tr_a == tr_b
+    assert add_a == pytest.approx(add_b, rel=1e-12) and abs(add_a) > 0.0
+    assert np.count_nonzero(codes != layout_codes) > 10             # codes the band rows changed
+    crossed = (layout_codes == 1) & (codes == 2)                    # across y = 0 = H: bottom to top
+    assert crossed.any() and np.all(T_a[0, crossed] == 320.0)

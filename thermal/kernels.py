@@ -88,7 +88,6 @@ def lumped_factors(n_owned, radius, rho_c, alpha, dt):
     return surface
 
 
-_NO_ROWS, _NO_X, _NO_VALUES = np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0)   # advance_lumped: no held rows
 
 SHELL_BLOCK = 256      # particles per block of advance_shells: a block's shells (20 kB) stay in the first cache level
 
@@ -114,8 +113,8 @@ def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_clas
     shells = T.shape[0]
     if shells == 1:       # lumped: uniform temperature, lumped_factors per class, the ratios in its loop
         return advance_lumped(T, n_owned, T_f, q_ext, surface_factors, factor_class, T_surface, response,
-                              conductance, inverse_capacity, limits, consume, _NO_ROWS, _NO_X, _NO_VALUES, _NO_VALUES,
-                              1.0, 0.0, 0.0, 0.0)[0]
+                              conductance, inverse_capacity, limits, consume, np.zeros(0, dtype=np.uint8),
+                              np.zeros(0, dtype=np.int64), np.zeros((0, 3)), 1.0, 0.0, 0.0, 0.0)[0]
     want_response = response.shape[0] == n_owned
     if limits.shape[0] == 2:
         limits[0], limits[1] = coupling_ratios(conductance[:n_owned], inverse_surface_conductance,
@@ -230,9 +229,12 @@ def clear_block(q_ext, conductance, first, count):
         exchange[p] = 0.0
 
 
+HELD_BOTTOM, HELD_TOP = 1, 2      # hold_codes: a particle held at T_bottom, at T_top (0: free)
+
+
 @kernel
 def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, response, conductance,
-                   inverse_capacity, limits, consume, rows, x, radius, rho_c, height, thickness, T_bottom, T_top):
+                   inverse_capacity, limits, consume, codes, band, x, height, thickness, T_bottom, T_top):
     """advance_shells of the lumped model: T_new = (C/dt T + q_ext + alpha A T_f) /
     (C/dt + alpha A) per particle, `lumped` from lumped_factors, per class (one class:
     scalars, the loop reads nothing per particle but T, q_ext and G) or per particle;
@@ -240,29 +242,44 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
     node: the first is 0) from the same loop, and consume is as in advance_shells. One
     loop per block over slices of it (the ratios' pass, the clearing and the update apart
     cost 2.5x: each its own pass over memory, and the indexed loops were not vectorised).
-    rows, x, ... T_top: hold_regions' arguments (no rows: none held), its rows of each block held right after
-    the block's update, while its temperatures are in the first cache level (as a pass
-    of its own, the thermal step took 12 % longer; the same results to the bit).
-    Returns the heat to the fluid [W], summed per block, and the energy the held rows
-    took [J]."""
+    codes, band, x, ... T_top: the held regions (hold_codes; no codes: none held), the
+    codes of the `band` rows first set from their centres, then in the update a held
+    particle takes its region's temperature by a select (the held rows as an indexed
+    pass of gathers were a third of the step: 11 of 30 us for 1,607 of 10,976 rows).
+    Returns the heat to the fluid [W] and C/dt times what the held ones were raised
+    [W] (times dt: the energy they took), each summed per block; the heat to the fluid
+    of a held particle is that of its free value, the one its energy balance used."""
     want_response = response.shape[0] == n_owned
     want_limits = limits.shape[0] == 2
     one = lumped.shape[0] == 1
     classes = factor_class.shape[0] == n_owned
+    held = codes.shape[0] == n_owned
     cap, h_area, inverse = lumped[0, 0], lumped[0, 1], lumped[0, 2]
     inverse_one = inverse_capacity.shape[0] == 1
     transfer = np.empty(SHELL_BLOCK)
+    gain = np.zeros(SHELL_BLOCK)
     largest = np.zeros(SHELL_BLOCK)     # running maxima per lane (a maximum is exact in any order)
     source = h_area * T_f
     total = 0.0
     added = 0.0
-    held = 0             # the next of `rows`
+    if held:
+        set_hold_codes(codes, band, x, height, thickness)
     for first in range(0, n_owned, SHELL_BLOCK):
         count = min(SHELL_BLOCK, n_owned - first)
         stop = first + count
         temperature, heat, surface = T[0, first:stop], q_ext[first:stop], T_surface[first:stop]
         exchange = conductance[first:stop]
-        if one:
+        if one and held:
+            code = codes[first:stop]
+            for p in range(count):
+                t_free = (cap * temperature[p] + heat[p] + source) * inverse
+                target = T_bottom if code[p] == HELD_BOTTOM else T_top
+                t_new = t_free if code[p] == 0 else target
+                temperature[p] = t_new
+                surface[p] = t_new
+                transfer[p] = h_area * (t_free - T_f)
+                gain[p] = cap * (t_new - t_free)
+        elif one:
             for p in range(count):
                 t_new = (cap * temperature[p] + heat[p] + source) * inverse
                 temperature[p] = t_new
@@ -272,10 +289,14 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
             for p in range(count):
                 i = first + p
                 c = factor_class[i] if classes else i
-                t_new = (lumped[c, 0] * temperature[p] + heat[p] + lumped[c, 1] * T_f) * lumped[c, 2]
+                t_free = (lumped[c, 0] * temperature[p] + heat[p] + lumped[c, 1] * T_f) * lumped[c, 2]
+                t_new = t_free
+                if held and codes[i] != 0:
+                    t_new = T_bottom if codes[i] == HELD_BOTTOM else T_top
                 temperature[p] = t_new
                 surface[p] = t_new
-                transfer[p] = lumped[c, 1] * (t_new - T_f)
+                transfer[p] = lumped[c, 1] * (t_free - T_f)
+                gain[p] = lumped[c, 0] * (t_new - t_free)
         if want_limits:
             if inverse_one:         # one class: the largest G, times its inverse at the end
                 for p in range(count):
@@ -288,18 +309,49 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
                 i = first + p
                 response[i] = inverse if one else lumped[factor_class[i] if classes else i, 2]
         total += lane_sum(transfer, count)
+        if held or not one:
+            added += lane_sum(gain, count)
         if consume:
             clear_block(q_ext, conductance, first, count)
-        stop_row = held
-        while stop_row < rows.shape[0] and rows[stop_row] < stop:
-            stop_row += 1
-        added = hold_rows(T, rows, held, stop_row, x, radius, rho_c, height, thickness, T_bottom, T_top, T_surface,
-                          added)
-        held = stop_row
     if want_limits:
         limits[0] = 0.0
         limits[1] = largest.max() * (inverse_capacity[0] if inverse_one else 1.0)
     return total, added
+
+
+@inline
+def _held_code(y, height, thickness):
+    """HELD_BOTTOM, HELD_TOP or 0 for a centre at y (periodic in y)."""
+    y = y - height * math.floor(y * (1.0 / height))
+    return HELD_BOTTOM if y < thickness else (HELD_TOP if y >= height - thickness else 0)
+
+
+@kernel
+def set_hold_codes(codes, band, x, height, thickness):
+    """The held-region codes of the `band` rows from their centres now."""
+    for k in range(band.shape[0]):
+        i = band[k]
+        codes[i] = _held_code(x[i, 1], height, thickness)
+
+
+@kernel
+def hold_codes(x, rows, n_owned, height, thickness, slack):
+    """advance_lumped's held regions for a layout: the code of every owned particle
+    (HELD_BOTTOM, HELD_TOP, 0) from its centre, and the band: the rows of `rows`
+    (rows_near_regions) within `slack` of a region's edge or of the periodic face
+    y = 0 = H, whose code a move of less than `slack` can change (their codes are set
+    again at every step; the others hold until the next layout)."""
+    codes = np.zeros(n_owned, dtype=np.uint8)
+    band = np.empty(rows.shape[0], dtype=np.int64)
+    count = 0
+    for k in range(rows.shape[0]):
+        i = rows[k]
+        y = x[i, 1] - height * math.floor(x[i, 1] * (1.0 / height))
+        codes[i] = _held_code(y, height, thickness)
+        edge = min(abs(y - thickness), abs(y - (height - thickness)), y, height - y)
+        band[count] = i
+        count += edge < slack
+    return codes, band[:count]
 
 
 @kernel
@@ -349,25 +401,16 @@ def rows_near_regions(x, n_owned, height, reach):
 def hold_regions(T, rows, x, radius, rho_c, height, thickness, T_bottom, T_top, T_surface):
     """Particles (of `rows`, see rows_near_regions) whose centre lies within `thickness`
     of y = 0 or y = H are held at T_bottom or T_top in every shell (T shells-major);
-    returns the energy that took [J]."""
-    return hold_rows(T, rows, 0, rows.shape[0], x, radius, rho_c, height, thickness, T_bottom, T_top, T_surface, 0.0)
-
-
-@inline
-def hold_rows(T, rows, first, stop, x, radius, rho_c, height, thickness, T_bottom, T_top, T_surface, added):
-    """hold_regions over rows[first:stop], adding to `added` (the sum runs on over the
-    rows, whether in one call or in several)."""
+    returns the energy that took [J]. (The lumped model holds inside its update:
+    advance_lumped, hold_codes.)"""
     shells = T.shape[0]
-    per_height = 1.0 / height
-    for row in range(first, stop):
+    added = 0.0
+    for row in range(rows.shape[0]):
         i = rows[row]
-        y = x[i, 1] - height * math.floor(x[i, 1] * per_height)
-        if y < thickness:
-            target = T_bottom
-        elif y >= height - thickness:
-            target = T_top
-        else:
+        code = _held_code(x[i, 1], height, thickness)
+        if code == 0:
             continue
+        target = T_bottom if code == HELD_BOTTOM else T_top
         change = 0.0
         for k in range(shells):           # shell k's volume in units of (R / shells)^3 4 pi / 3
             change += ((k + 1.0) ** 3 - k ** 3) * (target - T[k, i])

@@ -10,13 +10,13 @@ from pdem.box import image_shifts
 from pdem.errors import RunError
 from pdem.models import Declared, Model
 
-from .kernels import (advance_lumped, advance_shells, contact_heat, hold_regions, lumped_factors, rows_near_regions, shell_energy,
+from .kernels import (advance_lumped, advance_shells, contact_heat, hold_codes, hold_regions, lumped_factors, rows_near_regions, shell_energy,
                       shell_factors, volume_mean, wall_heat)
 from .setup import nusselt
 
 _NONE = np.empty(0)     # an optional array of the kernels, not given
-# advance_lumped's held rows when there are none
-_NO_HELD = (np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0), 1.0, 0.0, 0.0, 0.0)
+# advance_lumped's held regions when there are none
+_NO_HELD = (np.zeros(0, dtype=np.uint8), np.zeros(0, dtype=np.int64), np.zeros((0, 3)), 1.0, 0.0, 0.0, 0.0)
 _NO_SHELL_TABLE = np.empty((0, 1, 4))     # lumped: no shells to eliminate
 
 
@@ -106,6 +106,9 @@ class ThermalModel(Model):
         if self.th.region:     # the rows that can reach a held region before the next rebuild
             self.region_rows = rows_near_regions(sim.state.x, sim.state.n_owned, self.height,
                                                  self.th.region + sim.nlist.skin)
+            if self.shells == 1:   # no centre moves half a skin in y between rebuilds (the flow streams along x)
+                self.hold = hold_codes(sim.state.x, self.region_rows, sim.state.n_owned, self.height,
+                                       self.th.region, 0.5 * sim.nlist.skin)
 
     def after_step(self, sim):
         if sim.step_count % self.interval == 0:
@@ -277,23 +280,28 @@ class ThermalModel(Model):
         self._close_step(sim, n, transferred, from_walls, added)
 
     def _held_rows(self, st, rho_c):
-        """hold_regions' arguments but for the temperatures, or None without held regions."""
+        """The held regions' arguments of the model's kernel (lumped: advance_lumped's,
+        else hold_regions' but for the temperatures), or None without held regions."""
         if not self.th.region:
             return None
+        if self.shells == 1:
+            return (*self.hold, st.x, self.height, self.th.region, self.th.bottom, self.th.top)
         return (self.region_rows, st.x, st.radius, rho_c, self.height, self.th.region, self.th.bottom, self.th.top)
 
     def _advance_and_hold(self, n, q, factors, surface, conductance, inverse_surface_conductance, inverse_capacity,
                           limits, held):
         """The shells' implicit step (consuming q and the conductances), then the held
         regions (`held`: _held_rows); returns (heat to the fluid [W], energy the held rows
-        took [J]). The lumped model holds each block's rows right after the block's update,
-        in one kernel (advance_lumped: as a pass of its own the step took 12 % longer);
-        the shells' update is too large a block for that, so hold_regions follows it."""
+        took [J]). The lumped model holds inside its update (advance_lumped, by the codes of
+        hold_codes: as a pass of its own the step took 12 % longer, as indexed rows in its
+        blocks a third of it); the shells' update is too large a block for that, so
+        hold_regions follows it."""
         if self.shells == 1:
             table, lumped, factor_class = factors
-            rows = held if held is not None else _NO_HELD
-            return advance_lumped(self.T_shells, n, self.th.fluid, q, lumped, factor_class, surface, _NONE, conductance,
-                                  inverse_capacity, limits, True, *rows)
+            transferred, raised = advance_lumped(self.T_shells, n, self.th.fluid, q, lumped, factor_class, surface,
+                                                 _NONE, conductance, inverse_capacity, limits, True,
+                                                 *(held if held is not None else _NO_HELD))
+            return transferred, raised * self.dt
         transferred = advance_shells(self.T_shells, n, self.th.fluid, q, *factors, surface, _NONE, conductance,
                                      inverse_surface_conductance, inverse_capacity, limits, True)
         added = hold_regions(self.T_shells, *held, surface) if held is not None else 0.0
