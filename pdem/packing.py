@@ -120,9 +120,12 @@ def _listed(a, b, code, rows, nbr_start, nbr_j, nbr_image):
 
 
 @inline
-def _grid_cell(p, origin, extent, count):
-    """cell_index's cell along one axis."""
-    return min(max(int(np.floor((p - origin) / extent * count)), 0), count - 1)
+def _grid_cell(p, axis, origin, extent, box, periodic, count):
+    """cell_index's cell along `axis` of coordinate p, wrapped into the box first where
+    the axis wraps (positions are wrapped only at the list's builds)."""
+    if periodic[axis]:
+        p -= np.floor(p / box[axis]) * box[axis]
+    return min(max(int(np.floor((p - origin[axis]) / extent[axis] * count)), 0), count - 1)
 
 
 @kernel
@@ -142,14 +145,9 @@ def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncel
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
     for a in range(fast.shape[0]):
         f = fast[a]
-        here = np.empty(3)
-        for axis in range(3):
-            here[axis] = x[f, axis]
-            if periodic[axis]:
-                here[axis] -= np.floor(here[axis] / box[axis]) * box[axis]
-        cx = _grid_cell(here[0], origin[0], extent[0], nx)
-        cy = _grid_cell(here[1], origin[1], extent[1], ny)
-        cz = _grid_cell(here[2], origin[2], extent[2], nz)
+        cx = _grid_cell(x[f, 0], 0, origin, extent, box, periodic, nx)     # of the centre wrapped into the box
+        cy = _grid_cell(x[f, 1], 1, origin, extent, box, periodic, ny)
+        cz = _grid_cell(x[f, 2], 2, origin, extent, box, periodic, nz)
         for dz in range(-1, 2):
             kz = cz + dz
             if kz < 0 or kz >= nz:
