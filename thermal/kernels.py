@@ -309,7 +309,7 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
                 i = first + p
                 response[i] = inverse if one else lumped[factor_class[i] if classes else i, 2]
         total += lane_sum(transfer, count)
-        if held or not one:
+        if held:
             added += lane_sum(gain, count)
         if consume:
             clear_block(q_ext, conductance, first, count)
