@@ -94,6 +94,24 @@ def push_apart(x, radius, pair_row, nbr_j, nbr_image, n_pairs, shift, walls, hei
 
 
 @kernel
+def push_off_walls(x, radius, rows, height, move, fixed):
+    """Keeps the centres of the first `rows` particles (but the fixed) a radius off the
+    planes y = 0 and y = height (move=False: only measures); returns the largest overlap
+    with a plane found, relative to the diameter (as the tolerance counts it). push_apart
+    keeps off the planes only the particles it moves, at the radii of the stage: one
+    clamped in an early stage and not moved since sat up to 0.12 d inside its plane at
+    full size (measured at 60,000, monodisperse and 0.5-1.5 d)."""
+    any_fixed = fixed.shape[0] == x.shape[0]
+    worst = 0.0
+    for i in range(rows):
+        r = radius[i]
+        worst = max(worst, max(r - x[i, 1], x[i, 1] + r - height) / (2.0 * r))
+        if move and not (any_fixed and fixed[i]):
+            x[i, 1] = min(max(x[i, 1], r), height - r)
+    return worst
+
+
+@kernel
 def fast_movers(x, x_built, limit):
     """The particles (ascending) that moved at least `limit` since x_built."""
     out = np.empty(x.shape[0], dtype=np.int64)
@@ -318,6 +336,8 @@ class OverlapSweeps:
             row, partner, image = self.extra
             worst = max(worst, push_apart(self.x, self.scaled, row, partner, image, self.n_extra, self.shift,
                                           self.walls, self.height, relax, self.fixed, self.z_limits))
+        if self.walls:            # the planes are held to the tolerance like the pairs
+            worst = max(worst, push_off_walls(self.x, self.scaled, self.rows, self.height, relax > 0.0, self.fixed))
         return worst
 
     def sweep(self, scale, count, tol, relax=RELAX, confirm=True):

@@ -213,3 +213,25 @@ def test_the_extra_list_holds_every_near_pair_of_the_particles_that_moved_far(wa
     needed = {tuple(p) for p, g in zip(pairs.tolist(), gap) if g < 0.0 or (g < limit and is_fast[p].any())}
     assert needed <= set(held)
     assert needed - set(listed)                                   # which the list alone lacked
+
+
+@pytest.mark.parametrize("sizes", ["monodisperse", "uniform"])
+def test_no_overlap_with_the_walls_beyond_the_tolerance(sizes):
+    """Between walls the planes are held to the tolerance like the pairs (relative to the
+    diameter). The sweeps kept off the planes only the particles they moved, at the
+    radii of the stage: 0.11-0.12 d inside a plane at full size before."""
+    rng = np.random.default_rng(2)
+    d = np.ones(N) if sizes == "monodisperse" else rng.uniform(0.5, 1.5, N)
+    box = np.array([SIDE, SIDE, HEIGHT]) * (1.0 if sizes == "monodisperse" else np.cbrt(np.mean(d ** 3)))
+    x, r, ids = blocked_packing(d, box, True, TOLERANCE, 4)
+    assert np.array_equal(np.sort(ids), np.arange(N))
+    assert len(block_faces(box[2], d.max())) - 1 >= (2 if sizes == "monodisperse" else 1)
+    wall = np.maximum(r - x[:, 1], x[:, 1] + r - box[1]) / (2.0 * r)
+    assert wall.max() <= TOLERANCE
+    lifted = x.copy()
+    lifted[:, 1] += box[1]                       # no wrap in y: a box three heights tall
+    tree_box = box * [1.0, 3.0, 1.0]
+    pairs, dvec = _pairs(lifted, tree_box, 2.0 * r.max())
+    overlap = (r[pairs[:, 0]] + r[pairs[:, 1]] - np.linalg.norm(dvec, axis=1)) / (
+        2.0 * np.minimum(r[pairs[:, 0]], r[pairs[:, 1]]))
+    assert overlap.max() <= TOLERANCE
