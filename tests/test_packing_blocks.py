@@ -235,3 +235,15 @@ def test_no_overlap_with_the_walls_beyond_the_tolerance(sizes):
     overlap = (r[pairs[:, 0]] + r[pairs[:, 1]] - np.linalg.norm(dvec, axis=1)) / (
         2.0 * np.minimum(r[pairs[:, 0]], r[pairs[:, 1]]))
     assert overlap.max() <= TOLERANCE
+
+
+def test_the_same_particles_for_any_slabs_between_walls():
+    """The planes' sweeps are per block too: between walls the slabs' particles are the
+    whole packing's, bit for bit."""
+    whole = blocked_packing(np.ones(N), BOX, True, TOLERANCE, 5)
+    half = 0.5 * HEIGHT
+    parts = [blocked_packing(np.ones(N), BOX, True, TOLERANCE, 5, z) for z in ((0.0, half), (half, HEIGHT))]
+    got_ids = np.concatenate([p[2] for p in parts])
+    got_x = np.concatenate([p[0] for p in parts])
+    a, b = np.argsort(whole[2]), np.argsort(got_ids)
+    assert np.array_equal(whole[2][a], got_ids[b]) and np.array_equal(whole[0][a], got_x[b])
