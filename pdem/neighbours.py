@@ -12,7 +12,7 @@ the halo along the slab axis, which then does not wrap (ghosts are the images).
 import numpy as np
 
 from .box import minimum_image
-from .jit import kernel
+from .jit import inline, kernel
 
 
 class Frame:
@@ -28,14 +28,20 @@ class Frame:
         return cls(np.zeros(3), box.lengths, box.periodic)
 
 
+@inline
+def axis_cell(p, origin, extent, count):
+    """The cell along one axis of coordinate p (clamped into the grid)."""
+    return min(max(int(np.floor((p - origin) / extent * count)), 0), count - 1)
+
+
 @kernel
 def cell_index(x, n, origin, extent, ncell):
     """Linear cell index of the first n particles, x fastest: (cz * ny + cy) * nx + cx."""
     out = np.empty(n, dtype=np.int64)
     for i in range(n):
-        c0 = min(max(int(np.floor((x[i, 0] - origin[0]) / extent[0] * ncell[0])), 0), ncell[0] - 1)
-        c1 = min(max(int(np.floor((x[i, 1] - origin[1]) / extent[1] * ncell[1])), 0), ncell[1] - 1)
-        c2 = min(max(int(np.floor((x[i, 2] - origin[2]) / extent[2] * ncell[2])), 0), ncell[2] - 1)
+        c0 = axis_cell(x[i, 0], origin[0], extent[0], ncell[0])
+        c1 = axis_cell(x[i, 1], origin[1], extent[1], ncell[1])
+        c2 = axis_cell(x[i, 2], origin[2], extent[2], ncell[2])
         out[i] = (c2 * ncell[1] + c1) * ncell[0] + c0
     return out
 

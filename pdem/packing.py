@@ -8,7 +8,7 @@ import numpy as np
 from .errors import SceneError
 from .jit import inline, kernel
 from .box import image_shifts, minimum_image
-from .neighbours import Frame, NeighbourList, pair_rows
+from .neighbours import Frame, NeighbourList, axis_cell, pair_rows
 
 
 def draw_diameters(p, n, rng):
@@ -139,11 +139,20 @@ def _listed(a, b, code, rows, nbr_start, nbr_j, nbr_image):
 
 @inline
 def _grid_cell(p, axis, origin, extent, box, periodic, count):
-    """cell_index's cell along `axis` of coordinate p, wrapped into the box first where
-    the axis wraps (positions are wrapped only at the list's builds)."""
+    """axis_cell of coordinate p, wrapped into the box first where the axis wraps
+    (positions are wrapped only at the list's builds)."""
     if periodic[axis]:
         p -= np.floor(p / box[axis]) * box[axis]
-    return min(max(int(np.floor((p - origin[axis]) / extent[axis] * count)), 0), count - 1)
+    return axis_cell(p, origin[axis], extent[axis], count)
+
+
+@inline
+def _stencil_cell(c, count, wraps):
+    """Cell c of an axis of `count` cells, across the face where it wraps; -1 beyond a
+    face that does not."""
+    if 0 <= c < count:
+        return c
+    return c % count if wraps else -1
 
 
 @kernel
@@ -167,23 +176,17 @@ def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncel
         cy = _grid_cell(x[f, 1], 1, origin, extent, box, periodic, ny)
         cz = _grid_cell(x[f, 2], 2, origin, extent, box, periodic, nz)
         for dz in range(-1, 2):
-            kz = cz + dz
-            if kz < 0 or kz >= nz:
-                if not periodic[2]:
-                    continue
-                kz %= nz
+            kz = _stencil_cell(cz + dz, nz, periodic[2])
+            if kz < 0:
+                continue
             for dy in range(-1, 2):
-                ky = cy + dy
-                if ky < 0 or ky >= ny:
-                    if not periodic[1]:
-                        continue
-                    ky %= ny
+                ky = _stencil_cell(cy + dy, ny, periodic[1])
+                if ky < 0:
+                    continue
                 for dx in range(-1, 2):
-                    kx = cx + dx
-                    if kx < 0 or kx >= nx:
-                        if not periodic[0]:
-                            continue
-                        kx %= nx
+                    kx = _stencil_cell(cx + dx, nx, periodic[0])
+                    if kx < 0:
+                        continue
                     c = (kz * ny + ky) * nx + kx
                     for k in range(grid_start[c], grid_start[c + 1]):
                         j = grid_members[k]

@@ -347,7 +347,7 @@ def hold_codes(x, rows, n_owned, height, thickness, slack):
     for k in range(rows.shape[0]):
         i = rows[k]
         y = x[i, 1] - height * math.floor(x[i, 1] * (1.0 / height))
-        codes[i] = _held_code(y, height, thickness)
+        codes[i] = _held_code(x[i, 1], height, thickness)
         edge = min(abs(y - thickness), abs(y - (height - thickness)), y, height - y)
         band[count] = i
         count += edge < slack
@@ -404,6 +404,9 @@ def hold_regions(T, rows, x, radius, rho_c, height, thickness, T_bottom, T_top, 
     returns the energy that took [J]. (The lumped model holds inside its update:
     advance_lumped, hold_codes.)"""
     shells = T.shape[0]
+    volume = np.empty(shells)                 # shell volumes in units of (R / shells)^3 4 pi / 3
+    for k in range(shells):
+        volume[k] = (k + 1.0) ** 3 - k ** 3
     added = 0.0
     for row in range(rows.shape[0]):
         i = rows[row]
@@ -412,8 +415,8 @@ def hold_regions(T, rows, x, radius, rho_c, height, thickness, T_bottom, T_top, 
             continue
         target = T_bottom if code == HELD_BOTTOM else T_top
         change = 0.0
-        for k in range(shells):           # shell k's volume in units of (R / shells)^3 4 pi / 3
-            change += ((k + 1.0) ** 3 - k ** 3) * (target - T[k, i])
+        for k in range(shells):
+            change += volume[k] * (target - T[k, i])
             T[k, i] = target
         added += rho_c[i] * (4.0 / 3.0) * math.pi * (radius[i] / shells) ** 3 * change
         T_surface[i] = target
