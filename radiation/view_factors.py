@@ -153,22 +153,40 @@ def masked_share(masks, nearest, free_bits, ux, uy, uz, cos_star):
 
 @inline
 def masked_share_at(masks, nearest, free_bits, cell, level):
-    """masked_share of the cap in table cell `cell` at half-angle step `level`."""
+    """masked_share of the cap in table cell `cell` at half-angle step `level`. One exit:
+    with several, numba keeps a reference count on each array argument per call (an
+    atomic add and subtract each, which also stall the loads behind them)."""
     words = free_bits.shape[0]
     inside = int(masks[cell, level, words])       # the count, on the mask's own cache line
+    share, taken = 0.0, 0
     if inside == 0:                  # narrower than the point spacing: its nearest point decides
         p = nearest[cell]
         bit = np.uint64(1) << np.uint64(p & 63)
         if free_bits[p >> 6] & bit:
             free_bits[p >> 6] &= ~bit
-            return 1.0, 1
-        return 0.0, 0
-    free = 0
-    for w in range(words):           # no branch: whether a word holds free points inside is a coin toss
-        hit = masks[cell, level, w] & free_bits[w]
-        free += popcount(hit)
-        free_bits[w] ^= hit
-    return free / inside, free
+            share, taken = 1.0, 1
+    else:
+        for w in range(words):       # no branch: whether a word holds free points inside is a coin toss
+            hit = masks[cell, level, w] & free_bits[w]
+            taken += popcount(hit)
+            free_bits[w] ^= hit
+        share = taken / inside
+    return share, taken
+
+
+def _huge_page_copy(array):
+    """A copy in 2 MB pages where the system grants them (Linux, transparent huge pages
+    on madvise): the mask table is ~18 MB read at random, one read per neighbour, and in
+    4 kB pages nearly every read also missed the TLB."""
+    import mmap
+    size = array.nbytes
+    if not hasattr(mmap, "MADV_HUGEPAGE") or size < (2 << 20):
+        return array
+    buffer = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    buffer.madvise(mmap.MADV_HUGEPAGE)
+    copy = np.frombuffer(buffer, dtype=array.dtype, count=array.size).reshape(array.shape)
+    copy[...] = array
+    return copy
 
 
 def point_layout(points):
@@ -177,6 +195,7 @@ def point_layout(points):
     ring_start, ring_theta = point_rings(points)
     if len(points) <= MASK_POINTS:
         masks, counts, nearest = cap_masks(points)
+        masks = _huge_page_copy(masks)
     else:
         masks, counts, nearest = (np.zeros((0, 0, 0), dtype=np.uint64), np.zeros((0, 0), dtype=np.int64),
                                   np.zeros(0, dtype=np.int64))
@@ -434,24 +453,30 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
         order_by_gap(gaps, m, order, bucket_fill)
         # every neighbour's pair factor, direction and mask entry before the walk, so the
         # walk can start the read of the mask a few neighbours ahead (each is a miss in the table)
+        # (three loops, each with a short body: the pair factor's chain of latencies, the
+        # table's lookup, then a division and a square root, overlaps across neighbours)
         for q in range(m):
             e = order[q]
             dist = dists[e]
             pair_f[q] = -1.0
             if dist > cutoff or dist == 0.0:
                 continue
-            j, c = near_j[e], near_code[e]
+            j = near_j[e]
             if exact:
                 f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
             else:
                 f = cap_fraction(dist, radius[i], radius[j])[0]
             pair_f[q] = f
-            inv = 1.0 / dist
+        for q in range(m):
+            e = order[q]
+            j, c = near_j[e], near_code[e]
+            inv = 1.0 / dists[e] if dists[e] > 0.0 else 0.0
             for k in range(3):
                 direction[q, k] = (x[j, k] + shift[c, k] - x[i, k]) * inv
-            if use_masks:
+        if use_masks:
+            for q in range(m):
                 key_cell[q] = cube_cell(direction[q, 0], direction[q, 1], direction[q, 2])
-                key_level[q] = mask_level(1.0 - 2.0 * f)
+                key_level[q] = mask_level(1.0 - 2.0 * pair_f[q])
         o = 0                                     # the next particle in gap order
         while untaken > 0 and left > 0.0 and o < m:     # all points marked: the rest is hidden
             q = o
@@ -471,7 +496,24 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                         prefetch_item(out_ij, pair)
                     else:
                         prefetch_item(out_ji, -1 - pair)
-                visible, marked = masked_share_at(masks, nearest, free_bits, key_cell[q], key_level[q])
+                # masked_share_at written out: called, it costs an atomic reference count
+                # on each of its array arguments per neighbour (numba keeps them through its branches)
+                cell, level = key_cell[q], key_level[q]
+                inside = int(masks[cell, level, words])
+                marked = 0
+                if inside == 0:           # narrower than the point spacing: its nearest point decides
+                    p = nearest[cell]
+                    bit = np.uint64(1) << np.uint64(p & 63)
+                    if free_bits[p >> 6] & bit:
+                        free_bits[p >> 6] &= ~bit
+                        marked = 1
+                    visible = float(marked)
+                else:
+                    for w in range(words):
+                        hit = masks[cell, level, w] & free_bits[w]
+                        marked += popcount(hit)
+                        free_bits[w] ^= hit
+                    visible = marked / inside
             else:
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[q, 0],
                                                 direction[q, 1], direction[q, 2], 1.0 - 2.0 * f)
