@@ -123,7 +123,24 @@ def tabulated_view_factor_u(distance, r_i, r_j, u, table):
         g2 = _catmull_rom(table[i + 1, j0], table[i + 1, j1], table[i + 1, j2], table[i + 1, j3], y)
         g3 = _catmull_rom(table[i3, j0], table[i3, j1], table[i3, j2], table[i3, j3], y)
     g = _catmull_rom(g0, g1, g2, g3, x)
-    return g * q * q * t * t / (4.0 * (1.0 + q) ** 2)
+    half = 0.5 * r_j / distance        # F_far = q^2 t^2 / (4 (1 + q)^2) = (r_j / 2D)^2
+    return g * half * half
+
+
+EQUAL_COLUMN = (TABLE_U - 1) // 2      # u = 0: equal spheres, on a node (tabulated_view_factor_u's y == 0)
+
+
+@inline
+def tabulated_view_factor_equal(distance, r, column):
+    """tabulated_view_factor_u of two spheres of radius r, from `column` = the table's
+    contiguous column EQUAL_COLUMN: the same value, without branches (a loop of it is
+    vectorised)."""
+    distance = max(distance, r + r)
+    fw = math.sqrt(max(1.0 - (r + r) / distance, 0.0)) * (TABLE_W - 1)
+    i = min(max(int(fw), 0), TABLE_W - 2)
+    g = _catmull_rom(column[max(i - 1, 0)], column[i], column[i + 1], column[min(i + 2, TABLE_W - 1)], fw - i)
+    half = 0.5 * r / distance
+    return g * half * half
 
 
 @inline

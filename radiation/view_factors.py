@@ -19,7 +19,7 @@ import scipy.sparse
 from pdem.jit import inline, kernel, popcount, prefetch, prefetch_item
 from pdem.neighbours import Frame, NeighbourList
 
-from .exact import tabulated_view_factor_u, table as exact_table
+from .exact import EQUAL_COLUMN, tabulated_view_factor_equal, tabulated_view_factor_u, table as exact_table
 
 CORRECTION_A = 0.03407
 CORRECTION_B = -1.965
@@ -430,6 +430,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     free = np.empty(1 + 2 * points.shape[0], dtype=np.int64)
     margin = 1.5 * math.sqrt(4.0 * math.pi / points.shape[0])      # beyond any direction's nearest point
     log_r = np.log(radius)
+    equal = exact and radius.shape[0] > 0 and radius.min() == radius.max()
+    column = np.ascontiguousarray(table[:, EQUAL_COLUMN])
     longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
     pair_f = np.empty(longest)                         # in gap order: the pair factor, -1 beyond the cutoff
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
@@ -455,18 +457,24 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
         # walk can start the read of the mask a few neighbours ahead (each is a miss in the table)
         # (three loops, each with a short body: the pair factor's chain of latencies, the
         # table's lookup, then a division and a square root, overlaps across neighbours)
-        for q in range(m):
-            e = order[q]
-            dist = dists[e]
-            pair_f[q] = -1.0
-            if dist > cutoff or dist == 0.0:
-                continue
-            j = near_j[e]
-            if exact:
-                f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
-            else:
-                f = cap_fraction(dist, radius[i], radius[j])[0]
-            pair_f[q] = f
+        if equal:                         # one radius: the table's column, vectorised
+            for q in range(m):
+                dist = dists[order[q]]
+                f = tabulated_view_factor_equal(dist, radius[i], column)
+                pair_f[q] = f if dist <= cutoff and dist > 0.0 else -1.0
+        else:
+            for q in range(m):
+                e = order[q]
+                dist = dists[e]
+                pair_f[q] = -1.0
+                if dist > cutoff or dist == 0.0:
+                    continue
+                j = near_j[e]
+                if exact:
+                    f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
+                else:
+                    f = cap_fraction(dist, radius[i], radius[j])[0]
+                pair_f[q] = f
         for q in range(m):
             e = order[q]
             j, c = near_j[e], near_code[e]

@@ -86,3 +86,17 @@ def test_the_table_matches_the_quadrature():
         distance = (1.0 + q) * (1.0 + rng.exponential(2.0))
         worst = max(worst, abs(tabulated_view_factor(distance, 1.0, q, grid) / exact_view_factor(distance, 1.0, q) - 1))
     assert worst < 1e-6
+
+
+def test_the_equal_spheres_column_gives_the_tables_values():
+    """row_view_factors takes equal spheres' factors from the table's column u = 0 in a
+    branch-free loop: the same values as the general lookup, at contact, overlapping,
+    between the nodes and beyond the table's far end, for two radii."""
+    from numba import njit
+    from radiation.exact import EQUAL_COLUMN, table, tabulated_view_factor_equal, tabulated_view_factor_u
+    general = njit(lambda d, r, t: tabulated_view_factor_u(d, r, r, 0.0, t))
+    equal = njit(lambda d, r, c: tabulated_view_factor_equal(d, r, c))
+    column = np.ascontiguousarray(table()[:, EQUAL_COLUMN])
+    for r in (0.5, 1.7):
+        for d in np.concatenate([[1.5 * r, 2 * r], 2 * r * (1 + np.geomspace(1e-9, 30, 400))]):
+            assert equal(d, r, column) == pytest.approx(general(d, r, table()), rel=1e-15, abs=0.0), (r, d)
