@@ -105,7 +105,6 @@ def tabulated_view_factor_u(distance, r_i, r_j, u, table):
     distance = max(distance, r_i + r_j)
     if abs(u) >= 0.98 * U_MAX:
         return exact_view_factor(distance, r_i, r_j)
-    q = r_j / r_i
     t = (r_i + r_j) / distance
     fw = math.sqrt(max(1.0 - t, 0.0)) * (TABLE_W - 1)
     fu = (u + U_MAX) / (2.0 * U_MAX) * (TABLE_U - 1)
