@@ -153,31 +153,30 @@ def masked_share(masks, nearest, free_bits, ux, uy, uz, cos_star):
 
 @inline
 def masked_share_at(masks, nearest, free_bits, cell, level):
-    """masked_share of the cap in table cell `cell` at half-angle step `level`. One exit:
-    with several, numba keeps a reference count on each array argument per call (an
-    atomic add and subtract each, which also stall the loads behind them)."""
+    """masked_share of the cap in table cell `cell` at half-angle step `level` (the planes'
+    test; row_view_factors' walk has it written out: called per neighbour, numba kept a
+    reference count on each array argument, an atomic add and subtract per call)."""
     words = free_bits.shape[0]
     inside = int(masks[cell, level, words])       # the count, on the mask's own cache line
-    share, taken = 0.0, 0
     if inside == 0:                  # narrower than the point spacing: its nearest point decides
         p = nearest[cell]
         bit = np.uint64(1) << np.uint64(p & 63)
         if free_bits[p >> 6] & bit:
             free_bits[p >> 6] &= ~bit
-            share, taken = 1.0, 1
-    else:
-        for w in range(words):       # no branch: whether a word holds free points inside is a coin toss
-            hit = masks[cell, level, w] & free_bits[w]
-            taken += popcount(hit)
-            free_bits[w] ^= hit
-        share = taken / inside
-    return share, taken
+            return 1.0, 1
+        return 0.0, 0
+    free = 0
+    for w in range(words):           # no branch: whether a word holds free points inside is a coin toss
+        hit = masks[cell, level, w] & free_bits[w]
+        free += popcount(hit)
+        free_bits[w] ^= hit
+    return free / inside, free
 
 
 def _huge_page_copy(array):
     """A copy in 2 MB pages where the system grants them (Linux, transparent huge pages
-    on madvise): the mask table is ~18 MB read at random, one read per neighbour, and in
-    4 kB pages nearly every read also missed the TLB."""
+    on madvise): the mask table is ~18 MB read at random, one read per neighbour, which in
+    4 kB pages also misses the TLB (6 % of the update at N_p = 400)."""
     import mmap
     size = array.nbytes
     if not hasattr(mmap, "MADV_HUGEPAGE") or size < (2 << 20):
@@ -454,9 +453,9 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
         left = 1.0                                # of i's emission, what no nearer neighbour took
         order_by_gap(gaps, m, order, bucket_fill)
         # every neighbour's pair factor, direction and mask entry before the walk, so the
-        # walk can start the read of the mask a few neighbours ahead (each is a miss in the table)
-        # (three loops, each with a short body: the pair factor's chain of latencies, the
-        # table's lookup, then a division and a square root, overlaps across neighbours)
+        # walk can start the read of the mask a few neighbours ahead (each is a miss in the
+        # table); three loops with short bodies, so the pair factor's chain of latencies
+        # (the table's lookup, a division, a square root) overlaps across neighbours
         if equal:                         # one radius: the table's column, vectorised
             for q in range(m):
                 dist = dists[order[q]]
