@@ -43,8 +43,7 @@ import numpy as np
 
 from pdem.jit import inline, kernel
 
-from .exact import tabulated_view_factor_u
-from .view_factors import cap_fraction, order_by_gap, row_neighbours, row_scratch
+from .view_factors import order_by_gap, row_neighbours, row_scratch, unshadowed_factor
 
 # lines: (Korobov generator g, shift, disc map), the best of jobs/bench/beam_lattices.py
 # (the lowest RMS error of the soft blocked fraction over 3,000 random blocker
@@ -284,10 +283,7 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
             if dist > cutoff or dist == 0.0:
                 continue
             j = near_j[e]
-            if exact:
-                f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
-            else:
-                f = cap_fraction(dist, radius[i], radius[j])[0]
+            f = unshadowed_factor(dist, radius[i], radius[j], log_r[j] - log_r[i], exact, table)
             p = near_pair[e]
             f = min(f * transmitted[p if p >= 0 else -1 - p], left)
             left -= f

@@ -52,6 +52,15 @@ def cap_fraction(distance, r_i, r_j):
     return 0.5 * (1.0 - math.cos(phi_star)), phi_star
 
 
+@inline
+def unshadowed_factor(distance, r_i, r_j, u, exact, table):
+    """The pair factor F_ij before shadowing: the exact two-sphere value from `table`
+    (u = ln(r_j / r_i)) or the dissertation's fit (5.21-5.24)."""
+    if exact:
+        return tabulated_view_factor_u(distance, r_i, r_j, u, table)
+    return cap_fraction(distance, r_i, r_j)[0]
+
+
 def point_rings(points):
     """Ring layout of equal-area points (rings of one polar angle, the k-th point of
     a ring of m at azimuth 2 pi k / m): ring starts and (polar angle, its cosine, its
@@ -469,11 +478,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 if dist > cutoff or dist == 0.0:
                     continue
                 j = near_j[e]
-                if exact:
-                    f = tabulated_view_factor_u(dist, radius[i], radius[j], log_r[j] - log_r[i], table)
-                else:
-                    f = cap_fraction(dist, radius[i], radius[j])[0]
-                pair_f[q] = f
+                pair_f[q] = unshadowed_factor(dist, radius[i], radius[j], log_r[j] - log_r[i], exact, table)
         for q in range(m):
             e = order[q]
             j, c = near_j[e], near_code[e]
