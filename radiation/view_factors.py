@@ -347,6 +347,14 @@ def order_by_gap(gaps, m, order, fill):
     for e in range(1, m):
         lo = min(lo, gaps[e])
         hi = max(hi, gaps[e])
+    order_by_gap_within(gaps, m, lo, hi, order, fill)
+
+
+@inline
+def order_by_gap_within(gaps, m, lo, hi, order, fill):
+    """order_by_gap with the gaps' least and largest, lo and hi, given."""
+    if m == 0:
+        return
     scale = (m - 1) / (hi - lo) if hi > lo else 0.0
     for b in range(m + 1):
         fill[b] = 0
@@ -386,11 +394,8 @@ def row_scratch(n_owned, start, bstart):
 
 
 @inline
-def row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair, dists,
-                   gaps):
-    """The neighbours of owned i from its half-list row and the transposed pairs that
-    name it: partner, image code, pair (negative, -1 - p, where i is the partner),
-    centre distance and surface gap; returns their count."""
+def row_partners(i, start, rows, cols, codes, bstart, bpair, near_j, near_code, near_pair):
+    """row_neighbours' partners, image codes and pairs alone; returns their count."""
     m = 0
     for p in range(start[i], start[i + 1]):
         near_j[m], near_code[m], near_pair[m] = cols[p], codes[p], p
@@ -399,6 +404,16 @@ def row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift,
         p = bpair[q]
         near_j[m], near_code[m], near_pair[m] = rows[p], 26 - codes[p], -1 - p    # the opposite image
         m += 1
+    return m
+
+
+@inline
+def row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair, dists,
+                   gaps):
+    """The neighbours of owned i from its half-list row and the transposed pairs that
+    name it: partner, image code, pair (negative, -1 - p, where i is the partner),
+    centre distance and surface gap; returns their count."""
+    m = row_partners(i, start, rows, cols, codes, bstart, bpair, near_j, near_code, near_pair)
     for e in range(m):
         j, c = near_j[e], near_code[e]
         dx = x[j, 0] + shift[c, 0] - x[i, 0]
@@ -441,13 +456,12 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     equal = exact and radius.shape[0] > 0 and radius.min() == radius.max()
     column = np.ascontiguousarray(table[:, EQUAL_COLUMN])
     longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
-    pair_f = np.empty(longest)                         # in gap order: the pair factor, -1 beyond the cutoff
+    pair_f = np.empty(longest)                         # per neighbour: the pair factor, -1 beyond the cutoff
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
     key_cell = np.zeros(longest, dtype=np.int64)
     key_level = np.zeros(longest, dtype=np.int64)
     for i in range(n_owned):
-        m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
-                           dists, gaps)
+        m = row_partners(i, start, rows, cols, codes, bstart, bpair, near_j, near_code, near_pair)
         # the planes within the cutoff of the centre, taken after the particles
         pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
         pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
@@ -460,47 +474,55 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
             _reset_free(taken, free)
         untaken = points.shape[0]
         left = 1.0                                # of i's emission, what no nearer neighbour took
-        order_by_gap(gaps, m, order, bucket_fill)
-        # every neighbour's pair factor, direction and mask entry before the walk, so the
-        # walk can start the read of the mask a few neighbours ahead (each is a miss in the
-        # table); three loops with short bodies, so the pair factor's chain of latencies
-        # (the table's lookup, a division, a square root) overlaps across neighbours
-        if equal:                         # one radius: the table's column, vectorised
-            for q in range(m):
-                dist = dists[order[q]]
-                f = tabulated_view_factor_equal(dist, radius[i], column)
-                pair_f[q] = f if dist <= cutoff and dist > 0.0 else -1.0
-        else:
-            for q in range(m):
-                e = order[q]
+        # every neighbour's distance, gap, direction, pair factor and mask entry before the
+        # walk, in the partners' order (no gathers through the sort: loops LLVM vectorises),
+        # so the walk can start the read of the mask a few neighbours ahead (each is a miss
+        # in the table)
+        lo, hi = math.inf, -math.inf
+        for e in range(m):
+            j, c = near_j[e], near_code[e]
+            dx = x[j, 0] + shift[c, 0] - x[i, 0]
+            dy = x[j, 1] + shift[c, 1] - x[i, 1]
+            dz = x[j, 2] + shift[c, 2] - x[i, 2]
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dists[e] = dist
+            gap = dist - radius[i] - radius[j]
+            gaps[e] = gap
+            lo, hi = min(lo, gap), max(hi, gap)
+            inv = 1.0 / dist if dist > 0.0 else 0.0
+            direction[e, 0], direction[e, 1], direction[e, 2] = dx * inv, dy * inv, dz * inv
+        order_by_gap_within(gaps, m, lo, hi, order, bucket_fill)
+        if equal:                         # one radius: the table's column
+            for e in range(m):
                 dist = dists[e]
-                pair_f[q] = -1.0
+                f = tabulated_view_factor_equal(dist, radius[i], column)
+                pair_f[e] = f if dist <= cutoff and dist > 0.0 else -1.0
+        else:
+            for e in range(m):
+                dist = dists[e]
+                pair_f[e] = -1.0
                 if dist > cutoff or dist == 0.0:
                     continue
                 j = near_j[e]
-                pair_f[q] = unshadowed_factor(dist, radius[i], radius[j], log_r[j] - log_r[i], exact, table)
-        for q in range(m):
-            e = order[q]
-            j, c = near_j[e], near_code[e]
-            inv = 1.0 / dists[e] if dists[e] > 0.0 else 0.0
-            for k in range(3):
-                direction[q, k] = (x[j, k] + shift[c, k] - x[i, k]) * inv
+                pair_f[e] = unshadowed_factor(dist, radius[i], radius[j], log_r[j] - log_r[i], exact, table)
         if use_masks:
-            for q in range(m):
-                key_cell[q] = cube_cell(direction[q, 0], direction[q, 1], direction[q, 2])
-                key_level[q] = mask_level(1.0 - 2.0 * pair_f[q])
+            for e in range(m):
+                key_cell[e] = cube_cell(direction[e, 0], direction[e, 1], direction[e, 2])
+                key_level[e] = mask_level(1.0 - 2.0 * pair_f[e])
         o = 0                                     # the next particle in gap order
         while untaken > 0 and left > 0.0 and o < m:     # all points marked: the rest is hidden
             q = o
             e = order[q]
             o += 1
-            f = pair_f[q]
+            f = pair_f[e]
             if f < 0.0:                           # beyond the cutoff
                 continue
             if use_masks:
                 ahead = q + MASK_AHEAD
-                if ahead < m and pair_f[ahead] >= 0.0:
-                    prefetch(masks, key_cell[ahead], key_level[ahead])
+                if ahead < m:
+                    a = order[ahead]
+                    if pair_f[a] >= 0.0:
+                        prefetch(masks, key_cell[a], key_level[a])
                 further = q + 2 * MASK_AHEAD
                 if further < m:                      # and its entry, added to if it is seen
                     pair = near_pair[order[further]]
@@ -510,7 +532,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                         prefetch_item(out_ji, -1 - pair)
                 # masked_share_at written out: called, it costs an atomic reference count
                 # on each of its array arguments per neighbour (numba keeps them through its branches)
-                cell, level = key_cell[q], key_level[q]
+                cell, level = key_cell[e], key_level[e]
                 inside = int(masks[cell, level, words])
                 marked = 0
                 if inside == 0:           # narrower than the point spacing: its nearest point decides
@@ -527,8 +549,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                         free_bits[w] ^= hit
                     visible = marked / inside
             else:
-                visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[q, 0],
-                                                direction[q, 1], direction[q, 2], 1.0 - 2.0 * f)
+                visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[e, 0],
+                                                direction[e, 1], direction[e, 2], 1.0 - 2.0 * f)
             untaken -= marked
             f = min(f * visible, left)
             if f == 0.0:          # hidden (most of the far ones): no read of its entry, a miss for the pairs seen from j
