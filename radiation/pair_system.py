@@ -67,39 +67,72 @@ def pair_weight_sums(pair_i, pair_j, weight, n_owned, out):
     out[row] += own
 
 
+@kernel
+def system_product(diag, p, gathered, q, n):
+    """q = diag p - W p on the owned rows (gathered: W p) and its dot product with p."""
+    pq = 0.0
+    for i in range(n):
+        q[i] = diag[i] * p[i] - gathered[i]
+        pq += p[i] * q[i]
+    return pq
+
+
+@kernel
+def cg_update(x, r, work, q, diag, alpha, n):
+    """x += alpha work, r -= alpha q on the owned rows in one pass; returns (r . z,
+    r . r) with z = r / diag (the preconditioned residual, not stored)."""
+    rz, rr = 0.0, 0.0
+    for i in range(n):
+        x[i] += alpha * work[i]
+        r[i] -= alpha * q[i]
+        rz += r[i] * r[i] / diag[i]
+        rr += r[i] * r[i]
+    return rz, rr
+
+
+@kernel
+def cg_direction(work, r, diag, beta, n):
+    """work = r / diag + beta work on the owned rows."""
+    for i in range(n):
+        work[i] = r[i] / diag[i] + beta * work[i]
+
+
 def solve_pair_system(domain, pairs, diag, rhs, n_total, x0, tolerance, what, max_iterations=1000):
     """x (owned then ghosts, ghosts refreshed) with diag x - W x = rhs on the owned
     rows, to a residual below `tolerance` times that of x = 0 (preconditioned CG).
-    pairs: (pair_i, pair_j, w). Raises RunError naming `what` if it does not converge."""
+    pairs: (pair_i, pair_j, w). Raises RunError naming `what` if it does not converge.
+    An iteration is one product (gather_pairs), three passes over the owned rows
+    (system_product, cg_update, cg_direction: no temporaries) and two reductions, the
+    residual's two norms in one: at 500,000 rows per rank the numpy expressions and a
+    third reduction had cost 40 % as much as the products."""
     pair_i, pair_j, w = pairs
     n = len(diag)
     x = np.zeros(n_total)
     x[:n] = x0
-    work = np.empty(n_total)
+    work = np.zeros(n_total)
     gathered = np.empty(n_total)
+    q = np.empty(n)
 
-    def apply(p):
+    def product(p):
+        """q = (diag - W) p; returns p . q over this rank's rows."""
         domain.update_ghost_values(p)
         gather_pairs(pair_i, pair_j, w, p, n, gathered)
-        return diag * p[:n] - gathered[:n]
+        return system_product(diag, p, gathered, q, n)
 
-    r = rhs - apply(x)
-    scale = math.sqrt(domain.sum(float(rhs @ rhs)))
+    product(x)
+    r = rhs - q
+    rhs_norm2, rz, rr = domain.sum(np.array([float(rhs @ rhs), float(r @ (r / diag)), float(r @ r)]))
+    scale = math.sqrt(rhs_norm2)
     if scale == 0.0:
         scale = 1.0
-    z = r / diag
-    rz = domain.sum(float(r @ z))
-    work[:n] = z
+    cg_direction(work, r, diag, 0.0, n)
     for iteration in range(max_iterations + 1):
-        if math.sqrt(domain.sum(float(r @ r))) <= tolerance * scale:
+        if math.sqrt(rr) <= tolerance * scale:
             domain.update_ghost_values(x)
             return x, iteration
-        q = apply(work)
-        alpha = rz / domain.sum(float(work[:n] @ q))
-        x[:n] += alpha * work[:n]
-        r -= alpha * q
-        z = r / diag
-        rz, rz_old = domain.sum(float(r @ z)), rz
-        work[:n] = z + (rz / rz_old) * work[:n]
+        alpha = rz / domain.sum(product(work))
+        rz_old = rz
+        rz, rr = domain.sum(np.array(cg_update(x, r, work, q, diag, alpha, n)))
+        cg_direction(work, r, diag, rz / rz_old, n)
     raise RunError(f"{what} did not converge to {tolerance:g} in {max_iterations} iterations; "
                    "raise radiation.radiosity_tolerance", collective=True)     # reduced residuals: alike on every rank
