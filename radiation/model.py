@@ -74,6 +74,24 @@ def _remap_pairs(lo, hi, af, sorted_ids, order, n_owned, x, radius, skin, box, p
 
 
 @kernel
+def kept_by_row(rows, keep, n_rows):
+    """The indices of the pairs with keep set, by row (rows in [0, n_rows)) and in their
+    order within a row: a counting sort (int32: the pairs' own index type)."""
+    start = np.zeros(n_rows + 1, dtype=np.int64)
+    for k in range(rows.shape[0]):
+        if keep[k]:
+            start[rows[k] + 1] += 1
+    for i in range(n_rows):
+        start[i + 1] += start[i]
+    order = np.empty(start[n_rows], dtype=np.int32)
+    for k in range(rows.shape[0]):
+        if keep[k]:
+            order[start[rows[k]]] = k
+            start[rows[k]] += 1
+    return order
+
+
+@kernel
 def chord_conductances(pair_i, pair_j, AF, theta):
     """s_ij = sigma AF (Theta_i + Theta_j)(Theta_i^2 + Theta_j^2) per pair, in one pass
     (the numpy expression held six pair-sized temporaries at the run's memory peak)."""
@@ -261,9 +279,13 @@ class RadiationModel(Model):
         keep = af > 0.0
         if not self.periodic:        # no exchange across the box faces (5.5): images and shifted ghosts out
             keep &= (codes == 13) & np.all((st.x[cols] >= 0) & (st.x[cols] < box.lengths), axis=1)
-        # int32 indices and int8 image codes: what a pair costs while it is kept
-        self.pairs = (rows[keep].astype(np.int32, copy=False), cols[keep].astype(np.int32, copy=False), af[keep],
-                      codes[keep].astype(np.int8, copy=False))
+        # by row (the pair sums keep a row's own sum in a register; the pairs carried over a
+        # rebuild come in id-pair order), int32 indices and int8 image codes: what a pair
+        # costs while it is kept
+        order = kept_by_row(rows, keep, n)
+        self.pairs = (rows[order].astype(np.int32, copy=False), cols[order].astype(np.int32, copy=False), af[order],
+                      codes[order].astype(np.int8, copy=False))
+        del order
         seen = np.empty(n)
         pair_weight_sums(self.pairs[0], self.pairs[1], self.pairs[2], n, seen)
         if self.walls:
