@@ -20,7 +20,7 @@ from pdem.box import image_shifts, minimum_image
 from pdem.jit import kernel
 from pdem.neighbours import NeighbourList
 from pdem.errors import RunError
-from pdem.ids import split_pair_key, unordered_pair_key
+from pdem.ids import split_pair_key, unordered_pair_keys_of
 from pdem.models import Declared, Model
 from thermal.kernels import branch_share_in_region
 
@@ -74,21 +74,39 @@ def _remap_pairs(lo, hi, af, sorted_ids, order, n_owned, x, radius, skin, box, p
 
 
 @kernel
-def kept_by_row(rows, keep, n_rows):
-    """The indices of the pairs with keep set, by row (rows in [0, n_rows)) and in their
-    order within a row: a counting sort (int32: the pairs' own index type)."""
+def kept_by_row(rows, cols, values, codes, keep, n_rows):
+    """The pairs with keep set, by row (rows in [0, n_rows)) and in their order within a
+    row (a counting sort: the pairs carried over a rebuild come in id-pair order), as
+    int32 rows and partners, values and int8 image codes: what a pair costs while it
+    is kept. One pass, where numpy's boolean and fancy indexing took ~0.7 s on 13
+    million pairs."""
     start = np.zeros(n_rows + 1, dtype=np.int64)
     for k in range(rows.shape[0]):
         if keep[k]:
             start[rows[k] + 1] += 1
     for i in range(n_rows):
         start[i + 1] += start[i]
-    order = np.empty(start[n_rows], dtype=np.int32)
+    count = start[n_rows]
+    out_rows = np.empty(count, dtype=np.int32)
+    out_cols = np.empty(count, dtype=np.int32)
+    out_values = np.empty(count)
+    out_codes = np.empty(count, dtype=np.int8)
     for k in range(rows.shape[0]):
         if keep[k]:
-            order[start[rows[k]]] = k
+            slot = start[rows[k]]
             start[rows[k]] += 1
-    return order
+            out_rows[slot], out_cols[slot], out_values[slot], out_codes[slot] = rows[k], cols[k], values[k], codes[k]
+    return out_rows, out_cols, out_values, out_codes
+
+
+@kernel
+def taken_in_order(keys, values, order):
+    """(keys[order], values[order]) in one pass."""
+    out_keys = np.empty(order.shape[0], dtype=np.int64)
+    out_values = np.empty(order.shape[0])
+    for k in range(order.shape[0]):
+        out_keys[k], out_values[k] = keys[order[k]], values[order[k]]
+    return out_keys, out_values
 
 
 @kernel
@@ -246,7 +264,7 @@ class RadiationModel(Model):
         del rows, cols, codes, af
         keys = self._keys(st.ids, self.pairs[0], self.pairs[1])
         order = np.argsort(keys)
-        self.stored = (keys[order], self.pairs[2][order])          # by id pair, to outlive rebuilds
+        self.stored = taken_in_order(keys, self.pairs[2], order)   # by id pair, to outlive rebuilds
         # a box under two cutoffs (one id pair, several images): recompute at every rebuild
         # instead; decided alike on every rank, since a fresh computation exchanges values
         unusable = bool(np.any(np.diff(self.stored[0]) == 0))
@@ -271,7 +289,7 @@ class RadiationModel(Model):
 
     @staticmethod
     def _keys(ids, rows, cols):
-        return unordered_pair_key(ids[rows], ids[cols])
+        return unordered_pair_keys_of(ids, rows, cols)
 
     def _keep_pairs(self, sim, rows, cols, af, codes):
         st, box, domain = sim.state, sim.box, sim.domain
@@ -279,13 +297,9 @@ class RadiationModel(Model):
         keep = af > 0.0
         if not self.periodic:        # no exchange across the box faces (5.5): images and shifted ghosts out
             keep &= (codes == 13) & np.all((st.x[cols] >= 0) & (st.x[cols] < box.lengths), axis=1)
-        # by row (the pair sums keep a row's own sum in a register; the pairs carried over a
-        # rebuild come in id-pair order), int32 indices and int8 image codes: what a pair
-        # costs while it is kept
-        order = kept_by_row(rows, keep, n)
-        self.pairs = (rows[order].astype(np.int32, copy=False), cols[order].astype(np.int32, copy=False), af[order],
-                      codes[order].astype(np.int8, copy=False))
-        del order
+        # by row: the pair sums keep a row's own sum in a register
+        self.pairs = kept_by_row(rows, cols, af, codes, keep, n)
+        del keep
         seen = np.empty(n)
         pair_weight_sums(self.pairs[0], self.pairs[1], self.pairs[2], n, seen)
         if self.walls:

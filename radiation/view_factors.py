@@ -579,9 +579,15 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     return F_wall
 
 
+@kernel
 def half_pair_rows(start):
-    """The row of every half pair (int32: what a pair costs)."""
-    return np.repeat(np.arange(len(start) - 1, dtype=np.int32), np.diff(start))
+    """The row of every half pair (int32: what a pair costs; np.repeat took 0.3 s on 13
+    million pairs)."""
+    rows = np.empty(start[start.shape[0] - 1], dtype=np.int32)
+    for i in range(start.shape[0] - 1):
+        for p in range(start[i], start[i + 1]):
+            rows[p] = i
+    return rows
 
 
 def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None, solid_angle="exact",
