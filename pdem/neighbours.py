@@ -255,6 +255,7 @@ class NeighbourList:
         self.partners = np.zeros(0, dtype=index_type)
         self.images = np.zeros(0, dtype=np.int8)   # image code of partner j (box.image_shifts)
         self.builds = 0
+        self.found_last, self.rows_last = 0, 0     # the room the last build needed, for its rows
 
     def set_frame(self, frame):
         self.frame = frame
@@ -276,8 +277,13 @@ class NeighbourList:
         start, members = cell_members(cells, int(np.prod(self.ncell)))
         if len(self.start) != n_owned + 1:
             self.start = np.zeros(n_owned + 1, dtype=np.int64)
-        if len(self.partners) < 8 * n_owned:
-            self._allocate(8 * n_owned + 16)
+        # room for what the last build found (a list freed between uses, drop_pairs, is
+        # built once instead of twice: the radiation list's first pass at 8 per row overflowed)
+        wanted = 8 * n_owned + 16
+        if len(self.partners) == 0:
+            wanted = max(wanted, int(self.found_last * (n_owned + 1) / (self.rows_last + 1)))
+        if len(self.partners) < wanted:
+            self._allocate(wanted)
         csx = f.extent[0] / self.ncell[0]
         while True:
             found = build_half_list(x, radius, self.skin, n_owned, cells, start, members, self.ncell,
@@ -285,6 +291,7 @@ class NeighbourList:
             if found <= len(self.partners):
                 break
             self._allocate(int(1.3 * found) + 16)
+        self.found_last, self.rows_last = int(1.3 * found) + 16, n_owned
         self.builds += 1
         if self.keep_grid:
             self.grid = (cells, start, members)
