@@ -132,8 +132,7 @@ EQUAL_COLUMN = (TABLE_U - 1) // 2      # u = 0: equal spheres, on a node (tabula
 @inline
 def tabulated_view_factor_equal(distance, r, column):
     """tabulated_view_factor_u of two spheres of radius r, from `column` = the table's
-    contiguous column EQUAL_COLUMN: the same value, without branches (a loop of it is
-    vectorised)."""
+    contiguous column EQUAL_COLUMN: the same value, without branches."""
     distance = max(distance, r + r)
     fw = math.sqrt(max(1.0 - (r + r) / distance, 0.0)) * (TABLE_W - 1)
     i = min(max(int(fw), 0), TABLE_W - 2)

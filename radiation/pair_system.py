@@ -45,26 +45,12 @@ def gather_pairs(pair_i, pair_j, weight, values, n_owned, out):
     out[row] += own
 
 
-@kernel
 def pair_weight_sums(pair_i, pair_j, weight, n_owned, out):
-    """out_i = sum_j w_ij for every owned i (out: the owned rows; the row's own sum
-    kept in a register, as in gather_pairs)."""
-    out[:] = 0.0
-    m = pair_i.shape[0]
-    if m == 0:
-        return
-    row = pair_i[0]
-    own = 0.0
-    for k in range(m):
-        i, j = pair_i[k], pair_j[k]
-        if i != row:
-            out[row] += own
-            own = 0.0
-            row = i
-        own += weight[k]
-        if j < n_owned:
-            out[j] += weight[k]
-    out[row] += own
+    """out_i = sum_j w_ij for every owned i (out: the owned rows): gather_pairs of ones."""
+    n_total = max(n_owned, int(pair_j.max()) + 1) if len(pair_j) else n_owned
+    full = np.empty(n_total)
+    gather_pairs(pair_i, pair_j, weight, np.ones(n_total), n_owned, full)
+    out[:] = full[:n_owned]
 
 
 @kernel

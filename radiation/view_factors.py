@@ -475,9 +475,10 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
         untaken = points.shape[0]
         left = 1.0                                # of i's emission, what no nearer neighbour took
         # every neighbour's distance, gap, direction, pair factor and mask entry before the
-        # walk, in the partners' order (no gathers through the sort: loops LLVM vectorises),
-        # so the walk can start the read of the mask a few neighbours ahead (each is a miss
-        # in the table)
+        # walk, in the partners' order: one pass over the positions (each read once) and no
+        # reads through the sort's order (0.95 against doing them in gap order; LLVM keeps
+        # these loops scalar either way), so the walk can start the read of the mask a few
+        # neighbours ahead (each is a miss in the table)
         lo, hi = math.inf, -math.inf
         for e in range(m):
             j, c = near_j[e], near_code[e]
