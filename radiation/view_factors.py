@@ -388,7 +388,7 @@ def row_scratch(n_owned, start, bstart):
     near_j = np.empty(longest, dtype=np.int64)
     near_code = np.empty(longest, dtype=np.int64)
     near_pair = np.empty(longest, dtype=np.int64)     # the pair, negative (-1 - p) where i is its partner
-    order = np.empty(longest, dtype=np.int64)
+    order = np.empty(longest, dtype=np.uint64)        # unsigned: an index numba reads without a wraparound test
     bucket_fill = np.empty(longest + 1, dtype=np.int64)
     return longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill
 
@@ -458,8 +458,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
     pair_f = np.empty(longest)                         # per neighbour: the pair factor, -1 beyond the cutoff
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
-    key_cell = np.zeros(longest, dtype=np.int64)
-    key_level = np.zeros(longest, dtype=np.int64)
+    key_cell = np.zeros(longest, dtype=np.uint64)      # unsigned, as `order` (the two: 0.94 paired)
+    key_level = np.zeros(longest, dtype=np.uint64)
     for i in range(n_owned):
         m = row_partners(i, start, rows, cols, codes, bstart, bpair, near_j, near_code, near_pair)
         # the planes within the cutoff of the centre, taken after the particles
