@@ -22,7 +22,7 @@ from pdem.neighbours import NeighbourList
 from pdem.errors import RunError
 from pdem.ids import split_pair_key, unordered_pair_keys_of
 from pdem.models import Declared, Model
-from thermal.kernels import branch_share_in_region
+from thermal.kernels import region_weight
 
 from .exact import table as exact_table
 
@@ -124,17 +124,16 @@ def chord_conductances(pair_i, pair_j, AF, theta):
 def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo, b_hi, q, flux):
     """Q = AF (J_j - J_i) into i for every pair, owned ends updated, and the flux sum
     of (5.47) over region B. As in gather_pairs, a row's own heat and the flux are
-    summed in registers (through memory, each pair waited for the last one's store);
-    what depends on i alone is taken once per row, and a branch wholly inside B has
-    weight 1 without branch_share_in_region's images (the same value: 22 -> 13 ms on
-    2.6 million pairs, most of it the flux)."""
+    summed in registers (through memory, each pair waited for the last one's store),
+    and what depends on i alone is taken once per row (22 -> 14 ms on 2.6 million
+    pairs with region_weight's common case, most of it the flux)."""
     m = pair_i.shape[0]
     if m == 0:
         return
     row = -1
     own = 0.0
     fx, fy, fz = 0.0, 0.0, 0.0
-    x_i, y_i, z_i, y_wrapped, J_i = 0.0, 0.0, 0.0, 0.0, 0.0
+    x_i, y_i, z_i, J_i = 0.0, 0.0, 0.0, 0.0
     for k in range(m):
         i, j = pair_i[k], pair_j[k]
         if i != row:
@@ -143,7 +142,6 @@ def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo,
             own = 0.0
             row = i
             x_i, y_i, z_i, J_i = x[i, 0], x[i, 1], x[i, 2], J[i]
-            y_wrapped = y_i - height * math.floor(y_i / height)
         heat = AF[k] * (J[j] - J_i)
         own += heat
         owned = j < n_owned
@@ -153,11 +151,7 @@ def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo,
         dx = x_i - x[j, 0] - shift[c, 0]
         dy = y_i - x[j, 1] - shift[c, 1]
         dz = z_i - x[j, 2] - shift[c, 2]
-        if min(y_wrapped, y_wrapped - dy) >= b_lo and max(y_wrapped, y_wrapped - dy) < b_hi:
-            w = 1.0
-        else:           # y_wrapped is its own wrap: the same weight as from y_i
-            w = branch_share_in_region(y_wrapped, dy, height, b_lo, b_hi)
-        w *= 1.0 if owned else 0.5
+        w = region_weight(y_i, dy, height, b_lo, b_hi) * (1.0 if owned else 0.5)
         fx += w * heat * dx
         fy += w * heat * dy
         fz += w * heat * dz
