@@ -20,10 +20,11 @@ def inline(fn):
     return njit(inline="always", **JIT)(fn)
 
 
-# Two machine instructions numba does not expose, as LLVM intrinsics inlined into the
+# Machine instructions numba does not expose, as LLVM intrinsics inlined into the
 # kernels that call them: a population count (one instruction on x86-64 and ARM, where
-# the bit-twiddling version took a dozen) and a prefetch (a hint: it cannot fault or
-# change a result, and it starts a read that would otherwise miss when it is needed).
+# the bit-twiddling version took a dozen), a prefetch (a hint: it cannot fault or
+# change a result, and it starts a read that would otherwise miss when it is needed),
+# and the claim of a 64-byte line of bits as vector operations.
 
 @intrinsic
 def popcount(typingctx, word):
@@ -67,3 +68,41 @@ def prefetch_item(typingctx, array, i):
     if not (isinstance(array, types.Array) and isinstance(i, types.Integer)):
         return None
     return types.void(array, i), _prefetch_codegen
+
+
+LINE_WORDS = 8      # 64-bit words in a 64-byte cache line
+
+
+@intrinsic
+def claim_bits(typingctx, lines, row, free_bits):
+    """hit = lines[row, :8] & free_bits[:8]; free_bits[:8] ^= hit; returns the number of
+    bits in hit. One cache line of bits (lines: 2-D C-contiguous uint64 with at least
+    LINE_WORDS columns; free_bits: contiguous uint64 with at least LINE_WORDS words;
+    the caller guarantees both) as <8 x i64> operations: an AND, a vector popcount and
+    its sum, an XOR (AVX-512: five instructions where the words one by one took ~35,
+    and the free words stay out of the scalar registers a long loop runs short of;
+    elsewhere LLVM splits them into what the target has: the same result)."""
+    if not (isinstance(lines, types.Array) and lines.ndim == 2 and lines.layout == "C"
+            and lines.dtype == types.uint64 and isinstance(row, types.Integer)
+            and isinstance(free_bits, types.Array) and free_bits.dtype == types.uint64
+            and free_bits.layout in "CA"):
+        return None
+
+    def codegen(context, builder, signature, args):
+        lines_type, row_type, free_type = signature.args
+        lines_view = context.make_array(lines_type)(context, builder, args[0])
+        free_view = context.make_array(free_type)(context, builder, args[2])
+        index = [context.cast(builder, args[1], row_type, types.intp), context.get_constant(types.intp, 0)]
+        line_pointer = cgutils.get_item_pointer(context, builder, lines_type, lines_view, index, wraparound=False)
+        vector = ir.VectorType(ir.IntType(64), LINE_WORDS)
+        pointer = ir.PointerType(vector)
+        free_pointer = builder.bitcast(free_view.data, pointer)
+        line = builder.load(builder.bitcast(line_pointer, pointer), align=8)
+        free = builder.load(free_pointer, align=8)
+        hit = builder.and_(line, free)
+        builder.store(builder.xor(free, hit), free_pointer, align=8)
+        count = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vector, [vector]), "llvm.ctpop.v8i64")
+        total = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(64), [vector]),
+                                               "llvm.vector.reduce.add.v8i64")
+        return builder.call(total, [builder.call(count, [hit])])
+    return types.int64(lines, row, free_bits), codegen

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import scipy.sparse
 
-from pdem.jit import inline, kernel, popcount, prefetch, prefetch_item
+from pdem.jit import LINE_WORDS, claim_bits, inline, kernel, popcount, prefetch_item
 from pdem.neighbours import Frame, NeighbourList
 
 from .exact import EQUAL_COLUMN, tabulated_view_factor_equal, tabulated_view_factor_u, table as exact_table
@@ -79,7 +79,8 @@ def point_rings(points):
 # testing and marking a cap is an AND and a popcount per 64 points. A cap's direction
 # moves by at most half a cell (~1 deg) and its half-angle by half a level (~1 deg):
 # well inside the point spacing (10 deg at N_p = 400). Unshadowed caps are unaffected
-# (all their points are free, so the share is 1 whatever the mask holds).
+# (all their points are free, so the share is 1 whatever the mask holds). A cap narrower
+# than the point spacing holds the point nearest its cell's centre, which decides it.
 CUBE, LEVELS, MASK_POINTS = 31, 48, 640
 MASK_AHEAD = 4     # neighbours ahead whose mask read starts early (each read misses in the table)
 
@@ -104,14 +105,16 @@ def cube_cell(ux, uy, uz):
 
 @kernel
 def cap_masks(points):
-    """(masks (cells, LEVELS + 1, words + 1) uint64, counts (cells, LEVELS + 1), nearest
-    point of each cell's centre). The last word of a mask repeats its count, so a test
-    reads one 64-byte line (at N_p <= 448) instead of the mask and the count apart: the
-    table is 16 MB and each neighbour's lookup is a miss."""
+    """The cap masks as rows of a table (cells * (LEVELS + 1), words + 1) uint64, the
+    cap of cell `cell` and level `level` in row mask_key's cell * (LEVELS + 1) + level;
+    the last word of a row is its count of points, so a test reads one 64-byte line
+    (the table is 18 MB and each neighbour's lookup is a miss). Up to 7 words (N_p <=
+    448) the rows are padded to LINE_WORDS: claim_bits takes the whole line at once."""
     n = points.shape[0]
     words = (n + 63) // 64
+    width = LINE_WORDS if words < LINE_WORDS else words + 1
     cells = 6 * CUBE * CUBE
-    masks = np.zeros((cells, LEVELS + 1, words + 1), dtype=np.uint64)
+    masks = np.zeros((cells, LEVELS + 1, width), dtype=np.uint64)
     counts = np.zeros((cells, LEVELS + 1), dtype=np.int64)
     nearest = np.zeros(cells, dtype=np.int64)
     cosines = np.empty(LEVELS + 1)
@@ -143,8 +146,12 @@ def cap_masks(points):
                             counts[cell, level] += 1
     for cell in range(cells):
         for level in range(LEVELS + 1):
-            masks[cell, level, words] = np.uint64(counts[cell, level])
-    return masks, counts, nearest
+            if counts[cell, level] == 0:       # narrower than the point spacing: its nearest point decides
+                p = nearest[cell]
+                masks[cell, level, p >> 6] |= np.uint64(1) << np.uint64(p & 63)
+                counts[cell, level] = 1
+            masks[cell, level, width - 1] = np.uint64(counts[cell, level])
+    return masks.reshape((cells * (LEVELS + 1), width))
 
 
 @inline
@@ -154,31 +161,29 @@ def mask_level(cos_star):
 
 
 @inline
-def masked_share(masks, nearest, free_bits, ux, uy, uz, cos_star):
-    """visible_share by the cap masks: (share of the cap's points still free, points
-    newly taken); the free bits of the points inside are cleared."""
-    return masked_share_at(masks, nearest, free_bits, cube_cell(ux, uy, uz), mask_level(cos_star))
+def mask_key(ux, uy, uz, cos_star):
+    """The row of cap_masks' table that holds the cap about direction u of cos(half-angle)
+    cos_star."""
+    return cube_cell(ux, uy, uz) * (LEVELS + 1) + mask_level(cos_star)
 
 
 @inline
-def masked_share_at(masks, nearest, free_bits, cell, level):
-    """masked_share of the cap in table cell `cell` at half-angle step `level` (the planes'
-    test; row_view_factors' walk has it written out: called per neighbour, numba kept a
-    reference count on each array argument, an atomic add and subtract per call)."""
-    words = free_bits.shape[0]
-    inside = int(masks[cell, level, words])       # the count, on the mask's own cache line
-    if inside == 0:                  # narrower than the point spacing: its nearest point decides
-        p = nearest[cell]
-        bit = np.uint64(1) << np.uint64(p & 63)
-        if free_bits[p >> 6] & bit:
-            free_bits[p >> 6] &= ~bit
-            return 1.0, 1
-        return 0.0, 0
-    free = 0
-    for w in range(words):           # no branch: whether a word holds free points inside is a coin toss
-        hit = masks[cell, level, w] & free_bits[w]
-        free += popcount(hit)
-        free_bits[w] ^= hit
+def masked_share(masks, free_bits, key):
+    """visible_share by the cap masks, of the cap in row `key` of the table: (share of the
+    cap's points still free, points newly taken); the free bits of the points inside are
+    cleared (free_bits: at least LINE_WORDS words, those past the points' zero). The
+    planes' test; row_view_factors' walk has it written out: called per neighbour, numba
+    kept a reference count on each array argument, an atomic add and subtract per call."""
+    width = masks.shape[1]
+    inside = int(masks[key, width - 1])           # the count, on the mask's own cache line
+    if width == LINE_WORDS:
+        free = claim_bits(masks, key, free_bits)
+    else:
+        free = 0
+        for w in range(width - 1):   # no branch: whether a word holds free points inside is a coin toss
+            hit = masks[key, w] & free_bits[w]
+            free += popcount(hit)
+            free_bits[w] ^= hit
     return free / inside, free
 
 
@@ -202,12 +207,10 @@ def point_layout(points):
     large N_p) and the cap masks (N_p <= MASK_POINTS; empty beyond)."""
     ring_start, ring_theta = point_rings(points)
     if len(points) <= MASK_POINTS:
-        masks, counts, nearest = cap_masks(points)
-        masks = _huge_page_copy(masks)
+        masks = _huge_page_copy(cap_masks(points))
     else:
-        masks, counts, nearest = (np.zeros((0, 0, 0), dtype=np.uint64), np.zeros((0, 0), dtype=np.int64),
-                                  np.zeros(0, dtype=np.int64))
-    return ring_start, ring_theta, masks, counts, nearest
+        masks = np.zeros((0, LINE_WORDS), dtype=np.uint64)
+    return ring_start, ring_theta, masks
 
 
 @inline
@@ -426,7 +429,7 @@ def row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift,
 
 @kernel
 def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
-                     points, ring_start, ring_theta, masks, counts, nearest, cutoff, walls, height, exact, table):
+                     points, ring_start, ring_theta, masks, cutoff, walls, height, exact, table):
     """The view factors of every owned particle i to its neighbours: those of its half
     list row (pairs p in start[i]:start[i+1], partner cols[p] at image codes[p]) and
     those whose rows list i (transpose_pairs; seen from i at the opposite image).
@@ -440,14 +443,15 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     walls[1]: whether the planes y = 0 and y = height take part; a plane within the
     cutoff of a centre is one more neighbour, after all the particles (each lies inside
     the planes, so in front of them), its cap the hemisphere facing it (unshadowed
-    F = 1/2, exact for a sphere and a plane). masks,
-    counts, nearest: the cap masks of point_layout (empty: each cap is tested point by
-    point, visible_share; the masks carry their counts, so `counts` is not read here). Adds weight[i] F_ij to out_ij[p] for i = rows[p] and
+    F = 1/2, exact for a sphere and a plane). masks: the
+    cap masks of point_layout (empty: each cap is tested point by point, visible_share).
+    Adds weight[i] F_ij to out_ij[p] for i = rows[p] and
     weight[j] F_ji to out_ji[p] (the two may be one array: a pair's symmetric factor).
     Returns the view factors to the two planes (n_owned, 2)."""
     use_masks = masks.shape[0] > 0
+    whole_line = masks.shape[1] == LINE_WORDS       # the points' bits and their count in one line: claim_bits
     words = (points.shape[0] + 63) // 64
-    free_bits = np.zeros(words, dtype=np.uint64)
+    free_bits = np.zeros(max(words, LINE_WORDS), dtype=np.uint64)       # zero past the points
     F_wall = np.zeros((n_owned, 2))
     taken = np.zeros(points.shape[0], dtype=np.bool_)
     free = np.empty(1 + 2 * points.shape[0], dtype=np.int64)
@@ -458,8 +462,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
     pair_f = np.empty(longest)                         # per neighbour: the pair factor, -1 beyond the cutoff
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
-    key_cell = np.zeros(longest, dtype=np.uint64)      # unsigned, as `order` (the two: 0.94 paired)
-    key_level = np.zeros(longest, dtype=np.uint64)
+    key = np.zeros(longest, dtype=np.uint64)           # the mask's row; unsigned, as `order` (the two: 0.94 paired)
     for i in range(n_owned):
         m = row_partners(i, start, rows, cols, codes, bstart, bpair, near_j, near_code, near_pair)
         # the planes within the cutoff of the centre, taken after the particles
@@ -508,8 +511,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 pair_f[e] = unshadowed_factor(dist, radius[i], radius[j], log_r[j] - log_r[i], exact, table)
         if use_masks:
             for e in range(m):
-                key_cell[e] = cube_cell(direction[e, 0], direction[e, 1], direction[e, 2])
-                key_level[e] = mask_level(1.0 - 2.0 * pair_f[e])
+                key[e] = mask_key(direction[e, 0], direction[e, 1], direction[e, 2], 1.0 - 2.0 * pair_f[e])
         o = 0                                     # the next particle in gap order
         while untaken > 0 and left > 0.0 and o < m:     # all points marked: the rest is hidden
             q = o
@@ -523,7 +525,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                 if ahead < m:
                     a = order[ahead]
                     if pair_f[a] >= 0.0:
-                        prefetch(masks, key_cell[a], key_level[a])
+                        prefetch_item(masks, key[a])
                 further = q + 2 * MASK_AHEAD
                 if further < m:                      # and its entry, added to if it is seen
                     pair = near_pair[order[further]]
@@ -531,24 +533,20 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
                         prefetch_item(out_ij, pair)
                     else:
                         prefetch_item(out_ji, -1 - pair)
-                # masked_share_at written out: called, it costs an atomic reference count
+                # masked_share written out: called, it costs an atomic reference count
                 # on each of its array arguments per neighbour (numba keeps them through its branches)
-                cell, level = key_cell[e], key_level[e]
-                inside = int(masks[cell, level, words])
-                marked = 0
-                if inside == 0:           # narrower than the point spacing: its nearest point decides
-                    p = nearest[cell]
-                    bit = np.uint64(1) << np.uint64(p & 63)
-                    if free_bits[p >> 6] & bit:
-                        free_bits[p >> 6] &= ~bit
-                        marked = 1
-                    visible = float(marked)
+                row = key[e]
+                if whole_line:            # the words as one vector (0.93 against a loop over them, paired)
+                    marked = claim_bits(masks, row, free_bits)
+                    inside = int(masks[row, LINE_WORDS - 1])
                 else:
+                    inside = int(masks[row, words])
+                    marked = 0
                     for w in range(words):
-                        hit = masks[cell, level, w] & free_bits[w]
+                        hit = masks[row, w] & free_bits[w]
                         marked += popcount(hit)
                         free_bits[w] ^= hit
-                    visible = marked / inside
+                visible = marked / inside
             else:
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[e, 0],
                                                 direction[e, 1], direction[e, 2], 1.0 - 2.0 * f)
@@ -569,7 +567,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
             if not (pending_lo if w == 0 else pending_hi) or untaken == 0 or left <= 0.0:
                 continue
             if use_masks:
-                visible, marked = masked_share(masks, nearest, free_bits, 0.0, 2.0 * w - 1.0, 0.0, 0.0)
+                visible, marked = masked_share(masks, free_bits, mask_key(0.0, 2.0 * w - 1.0, 0.0, 0.0))
             else:
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, 0.0,
                                                 2.0 * w - 1.0, 0.0, 0.0)

@@ -103,11 +103,9 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     each neighbour gets at most what the nearer ones left. Without that budget a
     dense polydisperse bed reached 1.03 (the ratio of a cap's free points to its
     points overshoots where few points fall inside)."""
-    from radiation.view_factors import (half_pair_rows, row_view_factors, equal_area_points, point_layout,
-                                        transpose_pairs)
+    from radiation.view_factors import row_view_factors, point_layout
     from radiation.beams import beam_pattern, beam_view_factors
     from radiation.exact import table
-    from pdem.neighbours import Frame, NeighbourList
     scene = scene_from({"particles": {"volume_fraction": 0.6, "density": 1.0, "seed": 3, "size_distribution": "uniform",
                                       "min_diameter": 0.5, "max_diameter": 2.0},
                         "box": {"boundary": "walls", "size_in_diameters": [6, 6, 6]},
@@ -116,15 +114,9 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     x, r = np.ascontiguousarray(state.x), np.ascontiguousarray(state.radius)
     n, L = len(r), np.array(scene.derived.box)
     cutoff = 3.0 * 2.0 * r.max()
-    frame = Frame(x.min(axis=0) - cutoff, x.max(axis=0) - x.min(axis=0) + 2 * cutoff, np.zeros(3, dtype=np.int64))
-    nlist = NeighbourList(frame, 2.0 * r.max(), cutoff - 2.0 * r.min())
-    order = nlist.sort_order(x, n)
-    x, r = np.ascontiguousarray(x[order]), np.ascontiguousarray(r[order])
-    nlist.build(x, r, n, np.ones(3), 0.0)
-    start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
-    rows = half_pair_rows(start)
+    x, r, start, rows, cols, codes, transposed = _rows_of_pairs(x, r, cutoff)
     F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-    pairs = (n, start, rows, cols, codes, *transpose_pairs(n, start, cols), np.ones(n), F_ij, F_ji, np.zeros((27, 3)))
+    pairs = (n, start, rows, cols, codes, *transposed, np.ones(n), F_ij, F_ji, np.zeros((27, 3)))
     if shadowing == "points":
         points = equal_area_points(400)
         F_wall = row_view_factors(x, r, *pairs, points, *point_layout(points), cutoff, np.ones(2, dtype=np.int64), L[1],
@@ -146,6 +138,78 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     error = F_wall[near_wall, 0] - _wall_view_by_rays(x[:n], r, L, cutoff, tuple(near_wall))
     assert len(near_wall) >= 20
     assert np.abs(error).mean() < 0.07 and np.abs(error).max() < 0.2
+
+
+def _rows_of_pairs(x, r, cutoff):
+    """What row_view_factors takes of a bed without periodic images: the particles in cell
+    order, the half list's rows within the cutoff and their transpose."""
+    from radiation.view_factors import half_pair_rows, transpose_pairs
+    from pdem.neighbours import Frame, NeighbourList
+    n = len(r)
+    frame = Frame(x.min(axis=0) - cutoff, x.max(axis=0) - x.min(axis=0) + 2 * cutoff, np.zeros(3, dtype=np.int64))
+    nlist = NeighbourList(frame, 2.0 * r.max(), cutoff - 2.0 * r.min())
+    order = nlist.sort_order(x, n)
+    x, r = np.ascontiguousarray(x[order]), np.ascontiguousarray(r[order])
+    nlist.build(x, r, n, np.ones(3), 0.0)
+    start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
+    return x, r, start, half_pair_rows(start), cols, codes, transpose_pairs(n, start, cols)
+
+
+def test_claim_bits_takes_a_lines_free_bits_and_counts_them():
+    """pdem.jit.claim_bits (the cap masks' test as vector operations) against numpy."""
+    from numba import njit
+    from pdem.jit import LINE_WORDS, claim_bits
+
+    @njit
+    def claim(lines, row, free_bits):
+        return claim_bits(lines, row, free_bits)
+
+    rng = np.random.default_rng(5)
+    lines = rng.integers(0, 2 ** 63, size=(9, LINE_WORDS), dtype=np.uint64) * np.uint64(2) + np.uint64(1)
+    free = rng.integers(0, 2 ** 63, size=LINE_WORDS + 3, dtype=np.uint64)
+    for row in (0, 4, 8):
+        before = free.copy()
+        hit = lines[row] & before[:LINE_WORDS]
+        count = claim(lines, row, free)
+        assert count == sum(bin(int(word)).count("1") for word in hit)
+        assert np.array_equal(free[:LINE_WORDS], before[:LINE_WORDS] ^ hit)
+        assert np.array_equal(free[LINE_WORDS:], before[LINE_WORDS:])       # nothing past the line
+
+
+@pytest.mark.parametrize("surface_points,mean,largest", [(60, 0.035, 0.6), (400, 0.022, 0.2), (600, 0.02, 0.17)])
+def test_cap_masks_shadow_as_the_points_themselves(surface_points, mean, largest):
+    """The cap masks (one 64-byte line per cap up to N_p = 448, taken by claim_bits; more
+    words beyond) against testing each cap's points one by one (visible_share), on the same
+    points in a dense bed: they differ only where the masks' binning (a cap's direction
+    within half a cell, its half-angle within half a level, ~1 deg) moves a point across a
+    cap's edge: measured mean 2.3, 1.5, 1.3 %, largest 45, 14, 11 % of the touching pair's
+    factor at N_p = 60, 400, 600 (limits 1.5x those). A lost free-bit update or count
+    would shadow nothing or too much."""
+    from radiation.view_factors import LINE_WORDS, point_layout, row_view_factors
+    from radiation.exact import exact_view_factor, table
+    scene = scene_from({"particles": {"volume_fraction": 0.55, "diameter": 1.0, "density": 1.0, "seed": 4},
+                        "box": {"boundary": "periodic", "size_in_diameters": [9, 9, 9]},
+                        "contact": {"stiffness": 1e4}})
+    state = initial_state(scene, Box(scene.derived.box, "periodic"))
+    x, r = np.ascontiguousarray(state.x), np.ascontiguousarray(state.radius)     # its images left out
+    n, cutoff = len(r), 3.0
+    x, r, start, rows, cols, codes, transposed = _rows_of_pairs(x, r, cutoff)
+    points = equal_area_points(surface_points)
+    ring_start, ring_theta, masks = point_layout(points)
+    assert (masks.shape[1] == LINE_WORDS) == (surface_points <= 448)
+    factors = []
+    for table_of_caps in (masks, np.zeros((0, LINE_WORDS), dtype=np.uint64)):
+        F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
+        row_view_factors(x, r, n, start, rows, cols, codes, *transposed, np.ones(n), F_ij, F_ji, np.zeros((27, 3)),
+                         points, ring_start, ring_theta, table_of_caps, cutoff, np.zeros(2, dtype=np.int64), 0.0,
+                         True, table())
+        factors.append(np.concatenate([F_ij, F_ji]))
+    masked, scanned = factors
+    touching = exact_view_factor(1.0, 0.5, 0.5)
+    seen = (masked > 0) | (scanned > 0)
+    assert seen.sum() > 10 * n                      # every row sees its near neighbours
+    difference = np.abs(masked - scanned)[seen] / touching
+    assert difference.mean() < mean and difference.max() < largest
 
 
 _WALL_RAYS = {}
