@@ -210,7 +210,7 @@ def beam_transmittance(pattern, lo, rays, trans, wx, wy, w2, inv_w2, near, block
 
 
 @kernel
-def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
+def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart, transposed, weight, out_ij, out_ji, shift,
                       pattern, rays, cutoff, walls, height, exact, table):
     """row_view_factors (radiation/view_factors.py: the same pairs, arguments and
     outputs; ids: the particles' ids, which end of a pair its beam starts from) with
@@ -234,7 +234,7 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
     transmitted = np.ones(start[n_owned])              # per half pair within the cutoff
     # the beams, once per pair: each half pair in its row
     for i in range(n_owned):
-        m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
+        m = row_neighbours(i, x, radius, start, cols, codes, bstart, transposed, shift, near_j, near_code, near_pair,
                            dists, gaps)
         for e in range(m):
             j, c = near_j[e], near_code[e]
@@ -266,7 +266,7 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
     # neighbours gathered again: a row needs the beams of its transposed pairs, traced
     # in other rows above)
     for i in range(n_owned):
-        m = row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair,
+        m = row_neighbours(i, x, radius, start, cols, codes, bstart, transposed, shift, near_j, near_code, near_pair,
                            dists, gaps)
         order_by_gap(gaps, m, order, bucket_fill)
         # the planes within the cutoff of the centre, after the particles: what they

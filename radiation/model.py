@@ -237,19 +237,19 @@ class RadiationModel(Model):
         self.pairs = self.stored = self.linearised = None   # replaced below: not held beside the new ones
         start, cols, codes = self._pair_list(sim)
         rows = half_pair_rows(start)
-        bstart, bpair = transpose_pairs(n, start, cols)
+        bstart, transposed = transpose_pairs(n, start, rows, cols, codes)
         shift = np.empty((27, 3))
         image_shifts(box.lengths, sim.pair_offset, shift)
         area = 4.0 * math.pi * st.radius ** 2
         af = np.zeros(len(cols))
-        pairs = (n, start, rows, cols, codes, bstart, bpair, 0.5 * area, af, af, shift)
+        pairs = (n, start, rows, cols, codes, bstart, transposed, 0.5 * area, af, af, shift)
         if self.shadowing == "beams":
             F_wall = beam_view_factors(st.x, st.radius, st.ids, *pairs, self.beam_lines, self.beam_rays, self.cutoff, self.wall_flags,
                                        self.height, self.exact, self.table)
         else:
             F_wall = row_view_factors(st.x, st.radius, *pairs, *self.points, self.cutoff, self.wall_flags, self.height, self.exact,
                                       self.table)
-        del bstart, bpair, pairs         # the transpose is freed here, before the pairs are kept
+        del bstart, transposed, pairs         # the transpose is freed here, before the pairs are kept
         self.wall_af = area[:n, None] * F_wall
         ghost = np.nonzero(cols >= n)[0]
         if len(ghost):       # the ghost's half, A_j F_ji / 2, was computed on j's own rank

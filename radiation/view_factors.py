@@ -318,11 +318,13 @@ def visible_share(points, ring_start, ring_theta, taken, free, margin, ux, uy, u
 
 
 @kernel
-def transpose_pairs(n_owned, start, cols):
-    """The half pairs p (rows i, partners cols[p] = j, CSR by `start`) seen from their
-    other end: bpair[bstart[j]:bstart[j+1]] are the pairs whose partner is owned j.
-    With the half list this is every row's whole neighbourhood without duplicating it
-    (the update's peak memory is its pair arrays)."""
+def transpose_pairs(n_owned, start, rows, cols, codes):
+    """The half pairs p (rows i = rows[p], partners cols[p] = j at image codes[p], CSR by
+    `start`) seen from their other end: transposed[bstart[j]:bstart[j+1]] are the pairs
+    whose partner is owned j, each as (p, rows[p], 26 - codes[p], the image of i seen
+    from j). With the half list this is every row's whole neighbourhood without
+    duplicating it (the update's peak memory is its pair arrays); the row and the image
+    beside the pair because read through p they were scattered reads (0.93 paired)."""
     bstart = np.zeros(n_owned + 1, dtype=np.int64)
     for p in range(start[n_owned]):
         if cols[p] < n_owned:
@@ -330,13 +332,15 @@ def transpose_pairs(n_owned, start, cols):
     for j in range(n_owned):
         bstart[j + 1] += bstart[j]
     fill = bstart[:-1].copy()
-    bpair = np.empty(bstart[n_owned], dtype=np.int32)
+    transposed = np.empty((bstart[n_owned], 3), dtype=np.int32)
     for p in range(start[n_owned]):
         j = cols[p]
         if j < n_owned:
-            bpair[fill[j]] = p
+            transposed[fill[j], 0] = p
+            transposed[fill[j], 1] = rows[p]
+            transposed[fill[j], 2] = 26 - codes[p]
             fill[j] += 1
-    return bstart, bpair
+    return bstart, transposed
 
 
 @inline
@@ -397,26 +401,25 @@ def row_scratch(n_owned, start, bstart):
 
 
 @inline
-def row_partners(i, start, rows, cols, codes, bstart, bpair, near_j, near_code, near_pair):
+def row_partners(i, start, cols, codes, bstart, transposed, near_j, near_code, near_pair):
     """row_neighbours' partners, image codes and pairs alone; returns their count."""
     m = 0
     for p in range(start[i], start[i + 1]):
         near_j[m], near_code[m], near_pair[m] = cols[p], codes[p], p
         m += 1
     for q in range(bstart[i], bstart[i + 1]):
-        p = bpair[q]
-        near_j[m], near_code[m], near_pair[m] = rows[p], 26 - codes[p], -1 - p    # the opposite image
+        near_j[m], near_code[m], near_pair[m] = transposed[q, 1], transposed[q, 2], -1 - transposed[q, 0]
         m += 1
     return m
 
 
 @inline
-def row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift, near_j, near_code, near_pair, dists,
+def row_neighbours(i, x, radius, start, cols, codes, bstart, transposed, shift, near_j, near_code, near_pair, dists,
                    gaps):
     """The neighbours of owned i from its half-list row and the transposed pairs that
     name it: partner, image code, pair (negative, -1 - p, where i is the partner),
     centre distance and surface gap; returns their count."""
-    m = row_partners(i, start, rows, cols, codes, bstart, bpair, near_j, near_code, near_pair)
+    m = row_partners(i, start, cols, codes, bstart, transposed, near_j, near_code, near_pair)
     for e in range(m):
         j, c = near_j[e], near_code[e]
         dx = x[j, 0] + shift[c, 0] - x[i, 0]
@@ -428,7 +431,7 @@ def row_neighbours(i, x, radius, start, rows, cols, codes, bstart, bpair, shift,
 
 
 @kernel
-def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair, weight, out_ij, out_ji, shift,
+def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, transposed, weight, out_ij, out_ji, shift,
                      points, ring_start, ring_theta, masks, cutoff, walls, height, exact, table):
     """The view factors of every owned particle i to its neighbours: those of its half
     list row (pairs p in start[i]:start[i+1], partner cols[p] at image codes[p]) and
@@ -464,7 +467,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, bpair
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
     key = np.zeros(longest, dtype=np.uint64)           # the mask's row; unsigned, as `order` (the two: 0.94 paired)
     for i in range(n_owned):
-        m = row_partners(i, start, rows, cols, codes, bstart, bpair, near_j, near_code, near_pair)
+        m = row_partners(i, start, cols, codes, bstart, transposed, near_j, near_code, near_pair)
         # the planes within the cutoff of the centre, taken after the particles
         pending_lo = walls[0] != 0 and x[i, 1] <= cutoff
         pending_hi = walls[1] != 0 and height - x[i, 1] <= cutoff
@@ -630,9 +633,9 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
     nlist.build(x, radius, n, np.ones(3), 0.0)
     start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
     rows = half_pair_rows(start)
-    bstart, bpair = transpose_pairs(n, start, cols)
+    bstart, transposed = transpose_pairs(n, start, rows, cols, codes)
     F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-    pairs = (n, start, rows, cols, codes, bstart, bpair, np.ones(len(radius)), F_ij, F_ji, np.zeros((27, 3)))
+    pairs = (n, start, rows, cols, codes, bstart, transposed, np.ones(len(radius)), F_ij, F_ji, np.zeros((27, 3)))
     if shadowing == "beams":
         from .beams import beam_pattern, beam_view_factors     # here: beams.py imports this module
         pattern = beam_pattern(beam_rays)

@@ -152,7 +152,8 @@ def _rows_of_pairs(x, r, cutoff):
     x, r = np.ascontiguousarray(x[order]), np.ascontiguousarray(r[order])
     nlist.build(x, r, n, np.ones(3), 0.0)
     start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
-    return x, r, start, half_pair_rows(start), cols, codes, transpose_pairs(n, start, cols)
+    rows = half_pair_rows(start)
+    return x, r, start, rows, cols, codes, transpose_pairs(n, start, rows, cols, codes)
 
 
 def test_claim_bits_takes_a_lines_free_bits_and_counts_them():
