@@ -82,7 +82,7 @@ def point_rings(points):
 # (all their points are free, so the share is 1 whatever the mask holds). A cap narrower
 # than the point spacing holds the point nearest its cell's centre, which decides it.
 CUBE, LEVELS, MASK_POINTS = 31, 48, 640
-MASK_AHEAD = 4     # neighbours ahead whose mask read starts early (each read misses in the table)
+MASK_AHEAD = 6     # neighbours ahead whose mask read starts early (each read misses in the table; 4: 0.98)
 
 
 @kernel
@@ -106,7 +106,7 @@ def cube_cell(ux, uy, uz):
 @kernel
 def cap_masks(points):
     """The cap masks as rows of a table (cells * (LEVELS + 1), words + 1) uint64, the
-    cap of cell `cell` and level `level` in row mask_key's cell * (LEVELS + 1) + level;
+    cap of cell `cell` and level `level` in row mask_key's level * cells + cell;
     the last word of a row is its count of points, so a test reads one 64-byte line
     (the table is 18 MB and each neighbour's lookup is a miss). Up to 7 words (N_p <=
     448) the rows are padded to LINE_WORDS: claim_bits takes the whole line at once."""
@@ -151,7 +151,9 @@ def cap_masks(points):
                 masks[cell, level, p >> 6] |= np.uint64(1) << np.uint64(p & 63)
                 counts[cell, level] = 1
             masks[cell, level, width - 1] = np.uint64(counts[cell, level])
-    return masks.reshape((cells * (LEVELS + 1), width))
+    # level-major: the few levels of the far neighbours (most of a row: levels 5-8 hold 78 %
+    # of the pairs within 3 d at phi 0.55) lie together, 1.5 MB of the table (0.965 paired)
+    return np.ascontiguousarray(masks.transpose(1, 0, 2)).reshape(((LEVELS + 1) * cells, width))
 
 
 @inline
@@ -164,7 +166,7 @@ def mask_level(cos_star):
 def mask_key(ux, uy, uz, cos_star):
     """The row of cap_masks' table that holds the cap about direction u of cos(half-angle)
     cos_star."""
-    return cube_cell(ux, uy, uz) * (LEVELS + 1) + mask_level(cos_star)
+    return mask_level(cos_star) * (6 * CUBE * CUBE) + cube_cell(ux, uy, uz)
 
 
 @inline
