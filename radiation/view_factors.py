@@ -432,6 +432,41 @@ def row_neighbours(i, x, radius, start, cols, codes, bstart, transposed, shift, 
     return m
 
 
+EQUAL_LEVEL_BINS = 4096      # distance bins of equal_level_table over [2 r, cutoff]
+
+
+@kernel
+def equal_level_table(r, cutoff, column):
+    """The mask level of equal spheres of radius r against their centre distance, per bin
+    of EQUAL_LEVEL_BINS over [2 r, cutoff]: the level where it is the same at both edges
+    of the bin, -1 where a level's edge lies within it (there equal_level computes it).
+    The level is that of the pair factor, mask_level(1 - 2 F), which falls with distance."""
+    levels = np.full(EQUAL_LEVEL_BINS, -1, dtype=np.int8)
+    touch = r + r
+    width = (cutoff - touch) / EQUAL_LEVEL_BINS
+    if not width > 0.0:
+        return levels, 0.0
+    below = mask_level(1.0 - 2.0 * tabulated_view_factor_equal(touch, r, column))
+    for b in range(EQUAL_LEVEL_BINS):
+        above = mask_level(1.0 - 2.0 * tabulated_view_factor_equal(touch + (b + 1) * width, r, column))
+        if above == below:
+            levels[b] = below
+        below = above
+    return levels, 1.0 / width
+
+
+@inline
+def equal_level(distance, r, column, levels, per_bin):
+    """mask_level(1 - 2 F) of equal spheres at centre distance `distance` (within the
+    cutoff) from equal_level_table's bins (levels, per_bin = bins per unit distance), the
+    pair factor F computed only in the bins that hold a level's edge."""
+    touch = r + r
+    level = levels[min(int((max(distance, touch) - touch) * per_bin), EQUAL_LEVEL_BINS - 1)]
+    if level < 0:
+        return mask_level(1.0 - 2.0 * tabulated_view_factor_equal(distance, r, column))
+    return level
+
+
 @kernel
 def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, transposed, weight, out_ij, out_ji, shift,
                      points, ring_start, ring_theta, masks, cutoff, walls, height, exact, table):
@@ -450,6 +485,11 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
     the planes, so in front of them), its cap the hemisphere facing it (unshadowed
     F = 1/2, exact for a sphere and a plane). masks: the
     cap masks of point_layout (empty: each cap is tested point by point, visible_share).
+    The walk marks the caps' points; the neighbours that kept free points get their
+    factors after it, in the same order (off the walk's chain). Equal spheres with masks:
+    a cap's level comes from equal_level_table (the level is all the walk needs of a
+    hidden neighbour), so only the seen ones' pair factors are computed, after the walk:
+    the same factors, for half of the neighbours (0.935 paired).
     Adds weight[i] F_ij to out_ij[p] for i = rows[p] and
     weight[j] F_ji to out_ji[p] (the two may be one array: a pair's symmetric factor).
     Returns the view factors to the two planes (n_owned, 2)."""
@@ -464,10 +504,15 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
     log_r = np.log(radius)
     equal = exact and radius.shape[0] > 0 and radius.min() == radius.max()
     column = np.ascontiguousarray(table[:, EQUAL_COLUMN])
+    deferred = equal and use_masks                  # the pair factors after the walk
+    cells = 6 * CUBE * CUBE
+    levels, per_bin = equal_level_table(radius[0] if deferred else 0.5, cutoff, column)
     longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
     pair_f = np.empty(longest)                         # per neighbour: the pair factor, -1 beyond the cutoff
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
     key = np.zeros(longest, dtype=np.uint64)           # the mask's row; unsigned, as `order` (the two: 0.94 paired)
+    seen = np.zeros(longest, dtype=np.int64)           # the neighbours that kept free points
+    seen_share = np.zeros(longest)                     # and the share of their caps' points they kept
     for i in range(n_owned):
         m = row_partners(i, start, cols, codes, bstart, transposed, near_j, near_code, near_pair)
         # the planes within the cutoff of the centre, taken after the particles
@@ -501,7 +546,13 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
             inv = 1.0 / dist if dist > 0.0 else 0.0
             direction[e, 0], direction[e, 1], direction[e, 2] = dx * inv, dy * inv, dz * inv
         order_by_gap_within(gaps, m, lo, hi, order, bucket_fill)
-        if equal:                         # one radius: the table's column
+        if deferred:                      # a level per neighbour, no pair factor yet (0: within the cutoff)
+            for e in range(m):
+                dist = dists[e]
+                pair_f[e] = 0.0 if dist <= cutoff and dist > 0.0 else -1.0
+                key[e] = (equal_level(dist, radius[i], column, levels, per_bin) * cells
+                          + cube_cell(direction[e, 0], direction[e, 1], direction[e, 2]))
+        elif equal:                         # one radius: the table's column
             for e in range(m):
                 dist = dists[e]
                 f = tabulated_view_factor_equal(dist, radius[i], column)
@@ -514,11 +565,12 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
                     continue
                 j = near_j[e]
                 pair_f[e] = unshadowed_factor(dist, radius[i], radius[j], log_r[j] - log_r[i], exact, table)
-        if use_masks:
+        if use_masks and not deferred:
             for e in range(m):
                 key[e] = mask_key(direction[e, 0], direction[e, 1], direction[e, 2], 1.0 - 2.0 * pair_f[e])
         o = 0                                     # the next particle in gap order
-        while untaken > 0 and left > 0.0 and o < m:     # all points marked: the rest is hidden
+        n_seen = 0
+        while untaken > 0 and o < m:      # all points marked: the rest is hidden
             q = o
             e = order[q]
             o += 1
@@ -556,8 +608,18 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[e, 0],
                                                 direction[e, 1], direction[e, 2], 1.0 - 2.0 * f)
             untaken -= marked
-            f = min(f * visible, left)
-            if f == 0.0:          # hidden (most of the far ones): no read of its entry, a miss for the pairs seen from j
+            if visible > 0.0:     # the hidden ones (most of the far ones) end here
+                seen[n_seen] = e
+                seen_share[n_seen] = visible
+                n_seen += 1
+        # the seen neighbours in gap order, each at most what the nearer ones left (the walk
+        # ran on to the last free point: those after the one that took the rest get 0, as
+        # if it had stopped there)
+        for s in range(n_seen):
+            e = seen[s]
+            f = tabulated_view_factor_equal(dists[e], radius[i], column) if deferred else pair_f[e]
+            f = min(f * seen_share[s], left)
+            if f == 0.0:
                 continue
             left -= f
             if near_pair[e] >= 0:

@@ -213,6 +213,36 @@ def test_cap_masks_shadow_as_the_points_themselves(surface_points, mean, largest
     assert difference.mean() < mean and difference.max() < largest
 
 
+@pytest.mark.parametrize("r,cutoff", [(0.5, 3.0), (0.5e-3, 5e-3), (2.0, 12.0)])
+def test_equal_spheres_levels_by_distance_bins_are_the_levels_of_their_pair_factors(r, cutoff):
+    """equal_level (row_view_factors' level of an equal sphere's cap, from distance bins)
+    against mask_level of the pair factor itself, at 200,000 distances and on both sides
+    of every level's edge: the same level everywhere (a bin that holds an edge computes it)."""
+    from numba import njit
+    from radiation.exact import EQUAL_COLUMN, table, tabulated_view_factor_equal
+    from radiation.view_factors import equal_level, equal_level_table, mask_level
+
+    @njit
+    def both(distances, r, cutoff, column):
+        levels, per_bin = equal_level_table(r, cutoff, column)
+        binned, direct = np.empty(len(distances), np.int64), np.empty(len(distances), np.int64)
+        for k in range(len(distances)):
+            binned[k] = equal_level(distances[k], r, column, levels, per_bin)
+            direct[k] = mask_level(1.0 - 2.0 * tabulated_view_factor_equal(distances[k], r, column))
+        return binned, direct
+
+    column = np.ascontiguousarray(table()[:, EQUAL_COLUMN])
+    distances = np.concatenate([np.linspace(0.5 * r, cutoff, 200_000),
+                                np.random.default_rng(1).uniform(1.5 * r, cutoff, 200_000)])
+    binned, direct = both(distances, r, cutoff, column)
+    edges = np.nonzero(np.diff(direct[:200_000]))[0]
+    assert len(edges) >= 10                          # the levels change along the way
+    near = np.concatenate([np.nextafter(distances[edges], -np.inf), distances[edges], distances[edges + 1],
+                           np.nextafter(distances[edges + 1], np.inf)])
+    binned_near, direct_near = both(near, r, cutoff, column)
+    assert np.array_equal(binned, direct) and np.array_equal(binned_near, direct_near)
+
+
 _WALL_RAYS = {}
 
 
