@@ -221,7 +221,8 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
     F_wall = np.zeros((n_owned, 2))
     level_size = beam_levels(rays)
     log_r = np.log(radius)
-    longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
+    longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill, bucket = row_scratch(n_owned, start,
+                                                                                               bstart)
     rel = np.empty((3, longest))                       # relative position, squared distance, radius
     rel_dist2 = np.empty(longest)
     rel_rad = np.empty(longest)
@@ -268,7 +269,7 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
     for i in range(n_owned):
         m = row_neighbours(i, x, radius, start, cols, codes, bstart, transposed, shift, near_j, near_code, near_pair,
                            dists, gaps)
-        order_by_gap(gaps, m, order, bucket_fill)
+        order_by_gap(gaps, m, 2.0 * radius[i], order, bucket_fill, bucket)
         # the planes within the cutoff of the centre, after the particles: what they
         # send into a plane's half-space, it does not get
         pending_lo = walls[0] != 0 and x[i, 1] <= cutoff

@@ -346,33 +346,45 @@ def transpose_pairs(n_owned, start, rows, cols, codes):
 
 
 @inline
-def order_by_gap(gaps, m, order, fill):
+def order_by_gap(gaps, m, contact, order, fill, bucket):
     """order[:m] = the indices of gaps[:m] smallest first, ties by index: a counting
-    sort into m buckets over the range, then insertion sort (the nearly sorted array
-    has few inversions). A third of np.argsort's time on rows of ~120 neighbours."""
+    sort into m buckets, then insertion sort (the nearly sorted array has few
+    inversions). A third of np.argsort's time on rows of ~120 neighbours. contact: about
+    the centre distance at a zero gap (r_i + r_j), which spreads the buckets; fill, bucket:
+    scratch of m + 1 and m entries (two arrays: in one, LLVM had to keep the buckets'
+    stores and the counts' in order, 1.04x as long)."""
     if m == 0:
         return
     lo, hi = gaps[0], gaps[0]
     for e in range(1, m):
         lo = min(lo, gaps[e])
         hi = max(hi, gaps[e])
-    order_by_gap_within(gaps, m, lo, hi, order, fill)
+    order_by_gap_within(gaps, m, lo, hi, contact, order, fill, bucket)
 
 
 @inline
-def order_by_gap_within(gaps, m, lo, hi, order, fill):
-    """order_by_gap with the gaps' least and largest, lo and hi, given."""
+def order_by_gap_within(gaps, m, lo, hi, contact, order, fill, bucket):
+    """order_by_gap with the gaps' least and largest, lo and hi, given. The buckets are
+    even in the cube of about the centre distance: neighbours fill space, so their count
+    grows as that cube, and the buckets hold one each (even in the gap, the far ones
+    crowded into the last buckets: 1.05x as long with the insertion sort's inversions)."""
     if m == 0:
         return
-    scale = (m - 1) / (hi - lo) if hi > lo else 0.0
+    base = max(contact + lo, 0.25 * (hi - lo))      # > 0: about the nearest neighbour's distance
+    bottom = base * base * base
+    top = (hi - lo + base) ** 3
+    scale = (m - 1) / (top - bottom) if top > bottom else 0.0
     for b in range(m + 1):
         fill[b] = 0
     for e in range(m):
-        fill[int((gaps[e] - lo) * scale) + 1] += 1
+        u = gaps[e] - lo + base
+        b = min(int((u * u * u - bottom) * scale), m - 1)
+        bucket[e] = b
+        fill[b + 1] += 1
     for b in range(m):
         fill[b + 1] += fill[b]
     for e in range(m):
-        b = int((gaps[e] - lo) * scale)
+        b = bucket[e]
         order[fill[b]] = e
         fill[b] += 1
     for a in range(1, m):
@@ -399,7 +411,8 @@ def row_scratch(n_owned, start, bstart):
     near_pair = np.empty(longest, dtype=np.int64)     # the pair, negative (-1 - p) where i is its partner
     order = np.empty(longest, dtype=np.uint64)        # unsigned: an index numba reads without a wraparound test
     bucket_fill = np.empty(longest + 1, dtype=np.int64)
-    return longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill
+    bucket = np.empty(longest, dtype=np.int64)
+    return longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill, bucket
 
 
 @inline
@@ -507,7 +520,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
     deferred = equal and use_masks                  # the pair factors after the walk
     cells = 6 * CUBE * CUBE
     levels, per_bin = equal_level_table(radius[0] if deferred else 0.5, cutoff, column)
-    longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill = row_scratch(n_owned, start, bstart)
+    longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill, bucket = row_scratch(n_owned, start,
+                                                                                               bstart)
     pair_f = np.empty(longest)                         # per neighbour: the pair factor, -1 beyond the cutoff
     direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
     key = np.zeros(longest, dtype=np.uint64)           # the mask's row; unsigned, as `order` (the two: 0.94 paired)
@@ -545,7 +559,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
             lo, hi = min(lo, gap), max(hi, gap)
             inv = 1.0 / dist if dist > 0.0 else 0.0
             direction[e, 0], direction[e, 1], direction[e, 2] = dx * inv, dy * inv, dz * inv
-        order_by_gap_within(gaps, m, lo, hi, order, bucket_fill)
+        order_by_gap_within(gaps, m, lo, hi, 2.0 * radius[i], order, bucket_fill, bucket)
         if deferred:                      # a level per neighbour, no pair factor yet (0: within the cutoff)
             for e in range(m):
                 dist = dists[e]

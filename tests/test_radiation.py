@@ -243,6 +243,29 @@ def test_equal_spheres_levels_by_distance_bins_are_the_levels_of_their_pair_fact
     assert np.array_equal(binned, direct) and np.array_equal(binned_near, direct_near)
 
 
+def test_order_by_gap_is_a_stable_argsort():
+    """The rows' counting sort (buckets even in the cube of the distance) and its insertion
+    sort against numpy's stable argsort: overlaps, ties, one neighbour, all at one gap,
+    gaps spread as in a bed and as a few far outliers."""
+    from numba import njit
+    from radiation.view_factors import order_by_gap
+
+    @njit
+    def order_of(gaps, contact):
+        order = np.zeros(len(gaps), dtype=np.uint64)
+        order_by_gap(gaps, len(gaps), contact, order, np.zeros(len(gaps) + 1, dtype=np.int64),
+                     np.zeros(len(gaps), dtype=np.int64))
+        return order
+
+    rng = np.random.default_rng(2)
+    beds = [np.cbrt(rng.uniform(1.0, 27.0, 120)) - 1.0, np.round(rng.uniform(-0.2, 2.0, 200), 2),
+            np.array([0.3]), np.full(17, 0.5), np.concatenate([rng.uniform(-0.9, 0.1, 50), [40.0, 90.0]]),
+            rng.uniform(-1e-3, 1e-3, 64)]
+    for gaps in beds:
+        for contact in (1.0, 0.01, 30.0):
+            assert np.array_equal(order_of(gaps, contact), np.argsort(gaps, kind="stable"))
+
+
 _WALL_RAYS = {}
 
 
