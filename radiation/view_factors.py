@@ -617,14 +617,15 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
                         hit = masks[row, w] & free_bits[w]
                         marked += popcount(hit)
                         free_bits[w] ^= hit
-                visible = marked / inside
+                visible, of = float(marked), float(inside)     # divided only if seen (0.96 paired)
             else:
                 visible, marked = visible_share(points, ring_start, ring_theta, taken, free, margin, direction[e, 0],
                                                 direction[e, 1], direction[e, 2], 1.0 - 2.0 * f)
+                of = 1.0
             untaken -= marked
             if visible > 0.0:     # the hidden ones (most of the far ones) end here
                 seen[n_seen] = e
-                seen_share[n_seen] = visible
+                seen_share[n_seen] = visible / of
                 n_seen += 1
         # the seen neighbours in gap order, each at most what the nearer ones left (the walk
         # ran on to the last free point: those after the one that took the rest get 0, as
