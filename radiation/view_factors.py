@@ -82,6 +82,7 @@ def point_rings(points):
 # (all their points are free, so the share is 1 whatever the mask holds). A cap narrower
 # than the point spacing holds the point nearest its cell's centre, which decides it.
 CUBE, LEVELS, MASK_POINTS = 31, 48, 640
+CELLS = 6 * CUBE * CUBE     # directions on the cube map
 MASK_AHEAD = 6     # neighbours ahead whose mask read starts early (each read misses in the table; 4: 0.98)
 
 
@@ -105,15 +106,15 @@ def cube_cell(ux, uy, uz):
 
 @kernel
 def cap_masks(points):
-    """The cap masks as rows of a table (cells * (LEVELS + 1), words + 1) uint64, the
-    cap of cell `cell` and level `level` in row mask_key's level * cells + cell;
+    """The cap masks as rows of a table ((LEVELS + 1) * CELLS, width) uint64, the cap of
+    cell `cell` and level `level` in row mask_key's level * CELLS + cell;
     the last word of a row is its count of points, so a test reads one 64-byte line
     (the table is 18 MB and each neighbour's lookup is a miss). Up to 7 words (N_p <=
     448) the rows are padded to LINE_WORDS: claim_bits takes the whole line at once."""
     n = points.shape[0]
     words = (n + 63) // 64
     width = LINE_WORDS if words < LINE_WORDS else words + 1
-    cells = 6 * CUBE * CUBE
+    cells = CELLS
     masks = np.zeros((cells, LEVELS + 1, width), dtype=np.uint64)
     counts = np.zeros((cells, LEVELS + 1), dtype=np.int64)
     nearest = np.zeros(cells, dtype=np.int64)
@@ -166,7 +167,7 @@ def mask_level(cos_star):
 def mask_key(ux, uy, uz, cos_star):
     """The row of cap_masks' table that holds the cap about direction u of cos(half-angle)
     cos_star."""
-    return mask_level(cos_star) * (6 * CUBE * CUBE) + cube_cell(ux, uy, uz)
+    return mask_level(cos_star) * CELLS + cube_cell(ux, uy, uz)
 
 
 @inline
@@ -518,8 +519,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
     equal = exact and radius.shape[0] > 0 and radius.min() == radius.max()
     column = np.ascontiguousarray(table[:, EQUAL_COLUMN])
     deferred = equal and use_masks                  # the pair factors after the walk
-    cells = 6 * CUBE * CUBE
-    levels, per_bin = equal_level_table(radius[0] if deferred else 0.5, cutoff, column)
+    levels, per_bin = equal_level_table(radius[0] if deferred else 0.5, cutoff if deferred else 0.0, column)
     longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill, bucket = row_scratch(n_owned, start,
                                                                                                bstart)
     pair_f = np.empty(longest)                         # per neighbour: the pair factor, -1 beyond the cutoff
@@ -564,7 +564,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
             for e in range(m):
                 dist = dists[e]
                 pair_f[e] = 0.0 if dist <= cutoff and dist > 0.0 else -1.0
-                key[e] = (equal_level(dist, radius[i], column, levels, per_bin) * cells
+                key[e] = (equal_level(dist, radius[i], column, levels, per_bin) * CELLS
                           + cube_cell(direction[e, 0], direction[e, 1], direction[e, 2]))
         elif equal:                         # one radius: the table's column
             for e in range(m):
