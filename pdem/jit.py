@@ -54,15 +54,6 @@ def _prefetch_codegen(context, builder, signature, args):
 
 
 @intrinsic
-def prefetch(typingctx, array, i, j):
-    """Start reading the cache line of array[i, j, 0] (a 3-D C-contiguous array)."""
-    if not (isinstance(array, types.Array) and array.ndim == 3 and isinstance(i, types.Integer)
-            and isinstance(j, types.Integer)):
-        return None
-    return types.void(array, i, j), _prefetch_codegen
-
-
-@intrinsic
 def prefetch_item(typingctx, array, i):
     """Start reading the cache line of array[i] (of its row i, at its start)."""
     if not (isinstance(array, types.Array) and isinstance(i, types.Integer)):
