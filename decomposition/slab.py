@@ -8,6 +8,8 @@ box length across the periodic ends, so locally the slab axis never wraps. The
 ghost lists are fixed at each neighbour rebuild (like LAMMPS' borders); between
 rebuilds only positions, velocities and spins of the ghosts travel.
 """
+import weakref
+
 import numpy as np
 from mpi4py import MPI
 
@@ -22,25 +24,39 @@ _SCATTER_TAG = 16          # the pieces of a start-state file the root parsed
 _GHOST_TAG = 17            # point-to-point tags of the non-blocking ghost update (one per direction)
 
 
-@kernel
-def pack_ghosts(x, v, omega, index, axis, shift, out):
-    for k in range(index.shape[0]):
-        i = index[k]
-        for c in range(3):
-            out[k, c] = x[i, c]
-            out[k, 3 + c] = v[i, c]
-            out[k, 6 + c] = omega[i, c]
-        out[k, axis] += shift
+def _free_requests(requests):
+    """Free persistent requests (MPI warns at finalize about any left) and forget them."""
+    for request in requests:
+        if request:
+            request.Free()
+    requests.clear()
 
 
 @kernel
-def unpack_ghosts(buf, first, x, v, omega):
-    for k in range(buf.shape[0]):
-        i = first + k
-        for c in range(3):
-            x[i, c] = buf[k, c]
-            v[i, c] = buf[k, 3 + c]
-            omega[i, c] = buf[k, 6 + c]
+def pack_ghosts(x, v, omega, index, lo, hi, shift, axis, out):
+    """Rows lo[s]:hi[s] of the ghosts' send buffer (every direction in one buffer, one
+    call per step): x, v, omega of particle index[k], shifted across a periodic end."""
+    for s in range(lo.shape[0]):
+        for k in range(lo[s], hi[s]):
+            i = index[k]
+            for c in range(3):
+                out[k, c] = x[i, c]
+                out[k, 3 + c] = v[i, c]
+                out[k, 6 + c] = omega[i, c]
+            out[k, axis] += shift[s]
+
+
+@kernel
+def unpack_ghosts(buf, lo, hi, first, x, v, omega):
+    """Rows lo[s]:hi[s] of the receive buffer into ghost first + k (the buffer holds the
+    ghosts in their order, every direction)."""
+    for s in range(lo.shape[0]):
+        for k in range(lo[s], hi[s]):
+            i = first + k
+            for c in range(3):
+                x[i, c] = buf[k, c]
+                v[i, c] = buf[k, 3 + c]
+                omega[i, c] = buf[k, 6 + c]
 
 
 class SlabDomain:
@@ -65,7 +81,10 @@ class SlabDomain:
         self._neighbours()
         self._update_frame()
         self._send = []
-        self._pending, self._arriving = [], []
+        self._updates = {}            # deep: (persistent requests, pack and unpack segments)
+        self._pending = None
+        self._persistent = []         # every live persistent request: freed at the next rebuild,
+        weakref.finalize(self, _free_requests, self._persistent)   # or when the domain goes / at exit
         self._one, self._one_out = np.zeros(1), np.zeros(1)
 
     # ----- geometry
@@ -255,19 +274,48 @@ class SlabDomain:
             received = self.comm.sendrecv((fields, near), dest=dest, source=source)
             self.bytes_sent += len(index) * 13 * 8
             plans.append((dest, source, index, shift, near, received))
-        self._send = []
         ghosts = [p[5][0] for p in plans if p[5] is not None]
-        start = n
-        for dest, source, index, shift, near, received in plans:
-            count = 0 if received is None else len(received[0]["radius"])
+        self._free_updates()
+        counts = [0 if p[5] is None else len(p[5][0]["radius"]) for p in plans]
+        sent = np.cumsum([0] + [len(p[2]) for p in plans])
+        got = np.cumsum([0] + counts)
+        # one send and one receive buffer for every direction, fixed until the next rebuild
+        send_all = np.empty((int(sent[-1]), _GHOST_FIELDS))
+        recv_all = np.empty((int(got[-1]), _GHOST_FIELDS))
+        self._send = []
+        for k, (dest, source, index, shift, near, received) in enumerate(plans):
             received_near = 0 if received is None else received[1]
             self._send.append((dest, source, np.ascontiguousarray(index, dtype=np.int64), shift,
-                               np.empty((len(index), _GHOST_FIELDS)), start, np.empty((count, _GHOST_FIELDS)),
+                               send_all[sent[k]:sent[k + 1]], n + int(got[k]), recv_all[got[k]:got[k + 1]],
                                near, received_near))
-            start += count
+        self._ghost_index = np.ascontiguousarray(np.concatenate([p[2] for p in self._send]), dtype=np.int64)
+        self._ghost_shift = np.array([p[3] for p in self._send], dtype=np.float64)
+        self._send_all, self._recv_all = send_all, recv_all
+        for deep in (False, True):
+            send_hi = sent[1:] if deep else sent[:-1] + np.array([p[7] for p in self._send], dtype=np.int64)
+            recv_hi = got[1:] if deep else got[:-1] + np.array([p[8] for p in self._send], dtype=np.int64)
+            requests = []
+            # persistent requests (MPI_Send_init / MPI_Recv_init) on the fixed buffers: a step
+            # starts and waits for them in two calls; a tag per direction, as on two ranks both
+            # directions join the same pair of ranks
+            for tag, (dest, source, *_rest) in enumerate(self._send):
+                requests.append(self.comm.Recv_init(recv_all[got[tag]:recv_hi[tag]], source=source,
+                                                    tag=_GHOST_TAG + tag))
+                requests.append(self.comm.Send_init(send_all[sent[tag]:send_hi[tag]], dest=dest,
+                                                    tag=_GHOST_TAG + tag))
+            self._persistent.extend(requests)
+            self._updates[deep] = (requests, np.ascontiguousarray(sent[:-1], dtype=np.int64),
+                                   np.ascontiguousarray(send_hi, dtype=np.int64),
+                                   np.ascontiguousarray(got[:-1], dtype=np.int64),
+                                   np.ascontiguousarray(recv_hi, dtype=np.int64),
+                                   int((send_hi - sent[:-1]).sum()) * _GHOST_FIELDS * 8)
         if ghosts:
             state.append_ghosts({name: np.concatenate([g[name] for g in ghosts]) for name in ParticleState.FIELDS})
         self.n_ghosts = len(state.radius) - n
+
+    def _free_updates(self):
+        _free_requests(self._persistent)
+        self._updates = {}
 
     def update_ghosts(self, state, deep=False):
         """Positions, velocities and spins of the ghosts within the contact halo, once
@@ -276,29 +324,27 @@ class SlabDomain:
         self.finish_ghost_update(state)
 
     def begin_ghost_update(self, state, deep=False):
-        """update_ghosts in two halves: post the messages (both directions, non-blocking)
+        """update_ghosts in two halves: start the messages (both directions, non-blocking)
         so that the forces of the rows without a ghost partner are computed while they
         travel; finish_ghost_update waits and unpacks."""
-        self._pending, self._arriving = [], []
-        for tag, (dest, source, index, shift, send, first, recv, near, received_near) in enumerate(self._send):
-            if not deep:
-                index, send, recv = index[:near], send[:near], recv[:received_near]
-            pack_ghosts(state.x, state.v, state.omega, index, self.axis, shift, send)
-            # a tag per direction: on two ranks both directions join the same pair of ranks
-            self._pending.append(self.comm.Irecv(recv, source=source, tag=_GHOST_TAG + tag))
-            self._pending.append(self.comm.Isend(send, dest=dest, tag=_GHOST_TAG + tag))
-            self._arriving.append((recv, first))
-            self.bytes_sent += send.nbytes
+        if not self._updates:
+            return
+        self._pending = self._updates[deep]
+        requests, send_lo, send_hi, _, _, nbytes = self._pending
+        pack_ghosts(state.x, state.v, state.omega, self._ghost_index, send_lo, send_hi, self._ghost_shift,
+                    self.axis, self._send_all)
+        MPI.Prequest.Startall(requests)
+        self.bytes_sent += nbytes
 
     def finish_ghost_update(self, state):
         """Wait for the messages of begin_ghost_update and write the ghosts' x, v, omega
         (also before a rebuild: no request may outlive its buffers)."""
-        if not self._pending:
+        if self._pending is None:
             return
-        MPI.Request.Waitall(self._pending)
-        for recv, first in self._arriving:
-            unpack_ghosts(recv, first, state.x, state.v, state.omega)
-        self._pending, self._arriving = [], []
+        requests, _, _, recv_lo, recv_hi, _ = self._pending
+        self._pending = None
+        MPI.Request.Waitall(requests)
+        unpack_ghosts(self._recv_all, recv_lo, recv_hi, state.n_owned, state.x, state.v, state.omega)
 
     def update_ghost_values(self, values):
         """One value per particle (e.g. surface temperatures) from owners to ghosts;
