@@ -5,6 +5,7 @@ Lees-Edwards, slabs along z), printed as one JSON object.
     python jobs/bench/scaling.py --n 50000 --ranks 1,2
     python jobs/bench/scaling.py --n 50000 --ranks 1,2,4,8,16 --weak     # a 16-core machine
     python jobs/bench/scaling.py --ranks 1,2 --data prep.data --lammps LMP --deck in.shear.lammps
+    python jobs/bench/scaling.py --n 50000 --ranks 1,2 --lammps LMP --deck in.shear.lammps   # the same 50k state
     python jobs/bench/scaling.py --n 50000 --ranks 1,2 --balance-interval 200   # slabs by measured time
 
 `runs` (strong scaling, fixed N) has per rank count: ranks, n_particles,
@@ -17,8 +18,18 @@ K concurrent one-rank runs of N/K particles each (on shared vCPUs two processes 
 not get twice the throughput of one), their timed steps started together, as all their
 particle-steps over the span until the last one ends (what K cores do together; the
 sum of each run's own rate, `capacity_sum_of_rates`, also counts the end of a run that
-finished early, which ran alone and faster). `weak_runs` keeps N/K fixed, stretching z.
-With --lammps the peers' LAMMPS deck runs on the same rank counts, interleaved.
+finished early, which ran alone and faster). Each rank count's run and its capacity
+alternate --repeat times (default 3): the row is the repetition of median efficiency,
+its rate and efficiency the medians, and `repeats` holds every figure's median, min,
+max and values (on shared vCPUs one pair of runs varies by +-15 %). `weak_runs` keeps
+N/K fixed, stretching z.
+
+With --lammps the peers' LAMMPS deck (`gran/hooke/history`, its own skin and 3-D
+decomposition) runs the same state (the packing written as a LAMMPS data file, or the
+--data file) on the same rank counts, and its capacity as K concurrent one-process runs
+of the N/K packing, alternating with pdem's: `lammps` has the same rows, so both
+codes' efficiency against their own capacity stand side by side (what the machine
+allows a per-step-synchronised code).
 """
 import argparse
 import json
@@ -68,6 +79,27 @@ def write_state(path, n, tiles=1):
     return d.box
 
 
+def write_lammps_data(path, h5_path, box):
+    """The same start state as a LAMMPS data file (atom_style sphere, density 6/pi as
+    the peers' deck: m = 1 for d = 1), for LAMMPS runs of the very state pdem runs."""
+    import h5py
+    with h5py.File(h5_path, "r") as f:
+        x = np.stack([f[k][:] for k in "xyz"], axis=1)
+        v = np.stack([f["v" + k][:] for k in "xyz"], axis=1)
+        d = 2.0 * f["radius"][:]
+    n = len(d)
+    ids = np.arange(1, n + 1)
+    with open(path, "w") as out:
+        out.write(f"pdem start state for LAMMPS\n\n{n} atoms\n1 atom types\n\n")
+        for name, length in zip("xyz", box):
+            out.write(f"0 {length!r} {name}lo {name}hi\n")
+        out.write("\nAtoms # sphere\n\n")
+        np.savetxt(out, np.column_stack([ids, np.ones(n), d, np.full(n, 6.0 / np.pi), x]),
+                   fmt=["%d", "%d", "%.17g", "%.17g", "%.17g", "%.17g", "%.17g"])
+        out.write("\nVelocities\n\n")
+        np.savetxt(out, np.column_stack([ids, v, np.zeros((n, 3))]), fmt=["%d"] + ["%.17g"] * 6)
+
+
 def pdem_worker(ranks, data, box, args, concurrent=1, together=None):
     """Throughput of `concurrent` simultaneous runs (one JSON row each); `together`: a
     fresh directory through which they start their timed steps at once."""
@@ -93,16 +125,46 @@ def pdem_worker(ranks, data, box, args, concurrent=1, together=None):
     return rows
 
 
-def lammps_run(lmp, lmp_mpiexec, deck, data, ranks, workdir):
-    log = os.path.join(workdir, f"log.lammps{ranks}")
-    command = [lmp, "-in", deck, "-var", "model", "hooke", "-var", "data", os.path.abspath(data),
-               "-log", log, "-screen", "none"]
-    if ranks > 1:
-        command = lmp_mpiexec.split() + ["-n", str(ranks)] + command
-    subprocess.run(command, check=True, cwd=workdir, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    seconds, steps, atoms = re.findall(r"Loop time of ([0-9.eE+-]+) on \d+ procs for (\d+) steps with (\d+) atoms",
-                                       open(log).read())[-1]
-    return int(atoms) * int(steps) / float(seconds)
+def lammps_run(lmp, lmp_mpiexec, deck, data, ranks, workdir, args, concurrent=1):
+    """Particle-steps per second of the peers' deck on `ranks` processes, or with
+    `concurrent` simultaneous one-process runs the sum of their rates (LAMMPS' capacity;
+    they start together, but unlike pdem's no mark aligns their timed loops)."""
+    procs = []
+    for c in range(concurrent):
+        log = os.path.join(workdir, f"log.lammps{ranks}.{c}")
+        command = [lmp, "-in", deck, "-var", "model", "hooke", "-var", "data", os.path.abspath(data),
+                   "-var", "nrun", str(args.steps), "-var", "nwarm", str(args.warmup), "-log", log, "-screen", "none"]
+        if ranks > 1:
+            command = lmp_mpiexec.split() + ["-n", str(ranks)] + command
+        procs.append((log, subprocess.Popen(command, cwd=workdir, env={**os.environ, "OMP_NUM_THREADS": "1"})))
+    rate = 0.0
+    for log, p in procs:
+        if p.wait():
+            sys.exit(f"scaling.py: LAMMPS failed, see {log}")
+        seconds, steps, atoms = re.findall(r"Loop time of ([0-9.eE+-]+) on \d+ procs for (\d+) steps with (\d+) atoms",
+                                           open(log).read())[-1]
+        rate += int(atoms) * int(steps) / float(seconds)
+    return rate
+
+
+def summarise(reps):
+    """One row for the repetitions of a rank count: the repetition of median efficiency
+    (or rate) with every field it measured, the median rate, and each figure's spread."""
+    key = "efficiency_vs_capacity" if reps[0].get("efficiency_vs_capacity") is not None else "particle_steps_per_second"
+    row = dict(sorted(reps, key=lambda r: r[key])[len(reps) // 2])
+    for name in ("particle_steps_per_second", "efficiency_vs_capacity", "step_sync_bound"):
+        if all(r.get(name) is not None for r in reps):
+            row[name] = float(np.median([r[name] for r in reps]))
+    row["repeats"] = {name: spread([r[name] for r in reps]) for name in
+                      ("particle_steps_per_second", "capacity_particle_steps_per_second", "efficiency_vs_capacity",
+                       "step_sync_bound") if all(r.get(name) is not None for r in reps)}
+    return row
+
+
+def spread(values):
+    """median, lowest and highest of the repetitions"""
+    return {"median": float(np.median(values)), "min": float(np.min(values)), "max": float(np.max(values)),
+            "each": [float(v) for v in values]}
 
 
 def main():
@@ -112,6 +174,8 @@ def main():
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--warmup", type=int, default=200)
     parser.add_argument("--weak", action="store_true", help="also weak scaling, n / max(ranks) particles per rank")
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="alternations of each rank count's run with its capacity (and LAMMPS'); medians reported")
     parser.add_argument("--no-capacity", action="store_true", help="skip the concurrent one-rank runs")
     parser.add_argument("--data", help="start state (e.g. the peers' prep.data) instead of a packing")
     parser.add_argument("--balance-interval", type=int, default=0,
@@ -133,25 +197,58 @@ def main():
             n = args.n
             data = os.path.join(work, f"state{n}.h5")
             box = write_state(data, n)
-        runs = []
+        lammps = None
+        if args.lammps:
+            if args.data and not args.data.endswith(".data"):
+                sys.exit("scaling.py: --lammps runs a LAMMPS data file (--data prep.data) or the built-in packing")
+            lammps_data = os.path.abspath(args.data) if args.data else os.path.join(work, f"state{n}.data")
+            if not args.data:
+                write_lammps_data(lammps_data, data, box)
+            lammps = (args.lammps, args.lammps_mpiexec or mpiexec(), os.path.abspath(args.deck))
+        runs, peers = [], []
         for k in ranks:
-            row = pdem_worker(k, data, box, args)[0]
-            if k == 1 or args.no_capacity:
-                capacity = row["particle_steps_per_second"] if k == 1 else None
-            else:
+            capacity_state = None
+            if k > 1 and not args.no_capacity:
                 part = os.path.join(work, f"state{n // k}.h5")
-                part_box = write_state(part, n // k)
-                together = tempfile.mkdtemp(dir=work)
-                parts = pdem_worker(1, part, part_box, args, concurrent=k, together=together)
-                # what the k cores do together: all the particle-steps over the span until
-                # the last run ends (their timed steps start at once); the sum of each run's
-                # own rate counted the end of a run that finished early and ran alone
-                capacity = (sum(r["n_particles"] * r["steps"] for r in parts)
-                            / max(r["wall_seconds"] for r in parts))
-                row["capacity_sum_of_rates"] = sum(r["particle_steps_per_second"] for r in parts)
-            row["capacity_particle_steps_per_second"] = capacity
-            row["efficiency_vs_capacity"] = row["particle_steps_per_second"] / capacity if capacity else None
-            runs.append(row)
+                capacity_state = (part, write_state(part, n // k))
+                if lammps:
+                    write_lammps_data(os.path.join(work, f"state{n // k}.data"), part, capacity_state[1])
+            reps, peer_reps = [], []
+            # the k-rank run and the capacity alternate, `repeat` times: the machine's load
+            # drifts within minutes, so each efficiency pairs runs made one after the other
+            for _ in range(args.repeat):
+                row = pdem_worker(k, data, box, args)[0]
+                if k == 1:
+                    capacity = row["particle_steps_per_second"]
+                elif capacity_state:
+                    together = tempfile.mkdtemp(dir=work)
+                    parts = pdem_worker(1, *capacity_state, args, concurrent=k, together=together)
+                    # what the k cores do together: all the particle-steps over the span until
+                    # the last run ends (their timed steps start at once); the sum of each run's
+                    # own rate counted the end of a run that finished early and ran alone
+                    capacity = (sum(r["n_particles"] * r["steps"] for r in parts)
+                                / max(r["wall_seconds"] for r in parts))
+                    row["capacity_sum_of_rates"] = sum(r["particle_steps_per_second"] for r in parts)
+                else:
+                    capacity = None
+                row["capacity_particle_steps_per_second"] = capacity
+                row["efficiency_vs_capacity"] = row["particle_steps_per_second"] / capacity if capacity else None
+                reps.append(row)
+                if lammps:
+                    rate = lammps_run(*lammps, lammps_data, k, work, args)
+                    if k == 1:
+                        peer_capacity = rate
+                    elif capacity_state:
+                        peer_capacity = lammps_run(*lammps, os.path.join(work, f"state{n // k}.data"), 1, work, args,
+                                                   concurrent=k)
+                    else:
+                        peer_capacity = None
+                    peer_reps.append({"ranks": k, "particle_steps_per_second": rate,
+                                      "capacity_particle_steps_per_second": peer_capacity,
+                                      "efficiency_vs_capacity": rate / peer_capacity if peer_capacity else None})
+            runs.append(summarise(reps))
+            if lammps:
+                peers.append(summarise(peer_reps))
         base = runs[0]["particle_steps_per_second"] if ranks[0] == 1 else None
         for row in runs:
             row["speedup"] = row["particle_steps_per_second"] / base if base else None
@@ -167,13 +264,13 @@ def main():
             for row in weak:
                 row["efficiency"] = (row["particle_steps_per_second"] / row["ranks"]) / weak[0]["particle_steps_per_second"]
             out["weak_runs"] = weak
-        if args.lammps:
-            lmp_mpiexec = args.lammps_mpiexec or mpiexec()
-            out["lammps"] = [{"ranks": k, "particle_steps_per_second":
-                              lammps_run(args.lammps, lmp_mpiexec, os.path.abspath(args.deck), data, k, work)}
-                             for k in ranks]
-            for row, peer in zip(runs, out["lammps"]):
+        if lammps:
+            out["lammps"] = peers
+            for row, peer in zip(runs, peers):
                 row["ratio_to_lammps"] = row["particle_steps_per_second"] / peer["particle_steps_per_second"]
+            base = peers[0]["particle_steps_per_second"] if ranks[0] == 1 else None
+            for peer in peers:
+                peer["speedup"] = peer["particle_steps_per_second"] / base if base else None
     json.dump(out, sys.stdout, indent=2)
     print()
 
