@@ -70,6 +70,9 @@ class SerialDomain:
         state.drop_ghosts()
         return state, fields, pair_tables
 
+    def order_for_ghosts(self, x, n, order):
+        return order
+
     def exchange_ghosts(self, state):
         pass
 

@@ -24,6 +24,12 @@ _SCATTER_TAG = 16          # the pieces of a start-state file the root parsed
 _GHOST_TAG = 17            # point-to-point tags of the non-blocking ghost update (one per direction)
 
 
+def _bounds(ranges):
+    """(starts, stops) as two int64 arrays of a list of (start, stop)."""
+    pairs = np.array(ranges, dtype=np.int64).reshape(-1, 2)
+    return np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+
+
 def _free_requests(requests):
     """Free persistent requests (MPI warns at finalize about any left) and forget them."""
     for request in requests:
@@ -253,65 +259,135 @@ class SlabDomain:
         return ParticleState.from_fields(particle), fields, pair_tables
 
     # ----- ghosts
+    def _depths(self, x, n):
+        """Distance of the first n (owned) centres from the lower and the upper face."""
+        c = x[:n, self.axis]
+        return c - self.bounds[self.rank], self.bounds[self.rank + 1] - c
+
+    def _faces_apart(self):
+        """Whether the ghosts' sources can lie at the two ends of the owned rows (no
+        particle is within the halo of both faces): then the ghost update sends and
+        receives the state's own rows, without packing."""
+        return self.bounds[self.rank + 1] - self.bounds[self.rank] >= 2.0 * self.halo
+
+    def order_for_ghosts(self, x, n, order):
+        """The owned particles' order for the next rebuild (`order`: the cell order of the
+        neighbour list), stably regrouped as [contact ghosts down | deeper ghosts down |
+        the rest | deeper ghosts up | contact ghosts up]: each face's sources become one
+        run of rows at an end, which the ghost update sends as they lie, and receives
+        into the ghosts' rows as they arrive. Within each group the cell order stays."""
+        if not self._faces_apart():
+            return order
+        down, up = self._depths(x[order], n)
+        group = np.full(n, 2, dtype=np.int8)
+        if self.down != MPI.PROC_NULL:
+            group[down < self.halo] = 1
+            group[down < self.contact_halo] = 0
+        if self.up != MPI.PROC_NULL:
+            group[up < self.halo] = 3
+            group[up < self.contact_halo] = 4
+        return order[np.argsort(group, kind="stable")]
+
     def exchange_ghosts(self, state):
         """Append ghost copies of the neighbours' particles within the halo."""
         n, a = state.n_owned, self.axis
-        c = state.x[:n, a]
-        lo, hi = self.bounds[self.rank], self.bounds[self.rank + 1]
+        depths = self._depths(state.x, n)
         plans = []
         for dest, source, depth, shift in (
-                (self.down, self.up, c - lo, self.length if self.rank == 0 else 0.0),
-                (self.up, self.down, hi - c, -self.length if self.rank == self.size - 1 else 0.0)):
+                (self.down, self.up, depths[0], self.length if self.rank == 0 else 0.0),
+                (self.up, self.down, depths[1], -self.length if self.rank == self.size - 1 else 0.0)):
             if dest != MPI.PROC_NULL:
                 index = np.nonzero(depth < self.halo)[0]
-                index = index[np.argsort(depth[index] >= self.contact_halo, kind="stable")]   # contact ghosts first
             else:
                 index = np.zeros(0, dtype=np.int64)
-            near = int(np.count_nonzero(depth[index] < self.contact_halo))
+            is_near = depth[index] < self.contact_halo
+            near = int(np.count_nonzero(is_near))
+            # the contact ghosts as one run at the start or the end of what is sent (the
+            # rows as order_for_ghosts laid them: a run at an end, near the face outermost)
+            if near and not (np.all(is_near[:near]) or np.all(is_near[len(index) - near:])):
+                order = np.argsort(~is_near, kind="stable")
+                index, is_near = index[order], is_near[order]
+            near_at_end = bool(near) and not is_near[0]
+            # a run of consecutive rows goes as it lies (the receiver adds the shift)
+            direct = bool(np.all(np.diff(index) == 1))
             fields = state.fields(index)
             fields["x"] = fields["x"].copy()
             fields["x"][:, a] += shift
-            received = self.comm.sendrecv((fields, near), dest=dest, source=source)
+            received = self.comm.sendrecv((fields, near, near_at_end, direct), dest=dest, source=source)
             self.bytes_sent += len(index) * 13 * 8
-            plans.append((dest, source, index, shift, near, received))
-        ghosts = [p[5][0] for p in plans if p[5] is not None]
+            plans.append((dest, source, index, shift, near, near_at_end, direct, received))
+        ghosts = [p[7][0] for p in plans if p[7] is not None]
         self._free_updates()
-        counts = [0 if p[5] is None else len(p[5][0]["radius"]) for p in plans]
-        sent = np.cumsum([0] + [len(p[2]) for p in plans])
-        got = np.cumsum([0] + counts)
-        # one send and one receive buffer for every direction, fixed until the next rebuild
-        send_all = np.empty((int(sent[-1]), _GHOST_FIELDS))
-        recv_all = np.empty((int(got[-1]), _GHOST_FIELDS))
-        self._send = []
-        for k, (dest, source, index, shift, near, received) in enumerate(plans):
-            received_near = 0 if received is None else received[1]
-            self._send.append((dest, source, np.ascontiguousarray(index, dtype=np.int64), shift,
-                               send_all[sent[k]:sent[k + 1]], n + int(got[k]), recv_all[got[k]:got[k + 1]],
-                               near, received_near))
-        self._ghost_index = np.ascontiguousarray(np.concatenate([p[2] for p in self._send]), dtype=np.int64)
-        self._ghost_shift = np.array([p[3] for p in self._send], dtype=np.float64)
-        self._send_all, self._recv_all = send_all, recv_all
-        for deep in (False, True):
-            send_hi = sent[1:] if deep else sent[:-1] + np.array([p[7] for p in self._send], dtype=np.int64)
-            recv_hi = got[1:] if deep else got[:-1] + np.array([p[8] for p in self._send], dtype=np.int64)
-            requests = []
-            # persistent requests (MPI_Send_init / MPI_Recv_init) on the fixed buffers: a step
-            # starts and waits for them in two calls; a tag per direction, as on two ranks both
-            # directions join the same pair of ranks
-            for tag, (dest, source, *_rest) in enumerate(self._send):
-                requests.append(self.comm.Recv_init(recv_all[got[tag]:recv_hi[tag]], source=source,
-                                                    tag=_GHOST_TAG + tag))
-                requests.append(self.comm.Send_init(send_all[sent[tag]:send_hi[tag]], dest=dest,
-                                                    tag=_GHOST_TAG + tag))
-            self._persistent.extend(requests)
-            self._updates[deep] = (requests, np.ascontiguousarray(sent[:-1], dtype=np.int64),
-                                   np.ascontiguousarray(send_hi, dtype=np.int64),
-                                   np.ascontiguousarray(got[:-1], dtype=np.int64),
-                                   np.ascontiguousarray(recv_hi, dtype=np.int64),
-                                   int((send_hi - sent[:-1]).sum()) * _GHOST_FIELDS * 8)
         if ghosts:
             state.append_ghosts({name: np.concatenate([g[name] for g in ghosts]) for name in ParticleState.FIELDS})
         self.n_ghosts = len(state.radius) - n
+        # every direction's sent rows, its contact ghosts' part, where its ghosts land and
+        # in which form each message travels: all fixed until the next rebuild
+        self._send, self._runs, self._direct_send, self._direct_recv = [], [], [], []
+        first = n
+        for dest, source, index, shift, near, near_at_end, direct, received in plans:
+            count = 0 if received is None else len(received[0]["radius"])
+            got_near, got_near_at_end, got_direct = (0, False, True) if received is None else received[1:]
+            self._send.append((dest, source, np.ascontiguousarray(index, dtype=np.int64), shift,
+                               None, first, np.empty((count, 0)), near, got_near))
+            self._runs.append(((len(index) - near, len(index)) if near_at_end else (0, near),
+                               (count - got_near, count) if got_near_at_end else (0, got_near)))
+            self._direct_send.append(direct)
+            self._direct_recv.append(got_direct)
+            first += count
+        self._make_updates(state)
+
+    def _make_updates(self, state):
+        """Persistent requests (MPI_Send_init / MPI_Recv_init) of the ghost update, for the
+        contact ghosts and for all of them: a step starts and waits for them in two calls.
+        A direction whose sent rows are one run (order_for_ghosts) sends x, v and omega as
+        they lie, three messages, received into the ghosts' own rows, where the receiver
+        adds the periodic shift; otherwise one message from a buffer packed in one call for
+        every such direction (the shift added in it), unpacked in one call. A tag per
+        direction and field: on two ranks both directions join the same pair of ranks."""
+        self._bound = (state.x, state.v, state.omega)
+        sent = np.cumsum([0] + [len(p[2]) for p in self._send])
+        got = np.cumsum([0] + [p[6].shape[0] for p in self._send])
+        self._ghost_index = np.ascontiguousarray(np.concatenate([p[2] for p in self._send]), dtype=np.int64)
+        self._ghost_shift = np.array([p[3] for p in self._send], dtype=np.float64)
+        self._send_all = np.empty((int(sent[-1]), _GHOST_FIELDS))
+        self._recv_all = np.empty((int(got[-1]), _GHOST_FIELDS))
+        for deep in (False, True):
+            requests, packed, unpacked, shifts, nbytes = [], [], [], [], 0
+            for tag, (dest, source, index, shift, _, first, recv, _, _) in enumerate(self._send):
+                send_run, recv_run = self._runs[tag]
+                lo, hi = (0, len(index)) if deep else send_run
+                r_lo, r_hi = (0, recv.shape[0]) if deep else recv_run
+                nbytes += (hi - lo) * _GHOST_FIELDS * 8
+                if self._direct_recv[tag]:
+                    into = slice(first + r_lo, first + r_hi)
+                    for f, array in enumerate(self._bound):
+                        requests.append(self.comm.Recv_init(array[into], source=source, tag=_GHOST_TAG + 3 * tag + f))
+                    if r_hi > r_lo and self._received_shift(source, tag):
+                        shifts.append((into, self._received_shift(source, tag)))
+                else:
+                    unpacked.append((got[tag] + r_lo, got[tag] + r_hi))
+                    requests.append(self.comm.Recv_init(self._recv_all[got[tag] + r_lo:got[tag] + r_hi],
+                                                        source=source, tag=_GHOST_TAG + 3 * tag))
+                if self._direct_send[tag]:
+                    start = int(index[lo]) if hi > lo else 0
+                    for f, array in enumerate(self._bound):
+                        requests.append(self.comm.Send_init(array[start:start + hi - lo], dest=dest,
+                                                            tag=_GHOST_TAG + 3 * tag + f))
+                else:
+                    packed.append((sent[tag] + lo, sent[tag] + hi))
+                    requests.append(self.comm.Send_init(self._send_all[sent[tag] + lo:sent[tag] + hi], dest=dest,
+                                                        tag=_GHOST_TAG + 3 * tag))
+            self._persistent.extend(requests)
+            self._updates[deep] = (requests, _bounds(packed), _bounds(unpacked), nbytes, shifts)
+
+    def _received_shift(self, source, tag):
+        """The periodic shift of the ghosts that direction `tag` receives (the sender's:
+        rank 0's rows going down appear above the top rank, the top rank's going up below
+        rank 0)."""
+        if tag == 0:           # from up, its rows near its lower face
+            return self.length if source == 0 and self.rank == self.size - 1 else 0.0
+        return -self.length if source == self.size - 1 and self.rank == 0 else 0.0
 
     def _free_updates(self):
         _free_requests(self._persistent)
@@ -329,10 +405,14 @@ class SlabDomain:
         travel; finish_ghost_update waits and unpacks."""
         if not self._updates:
             return
+        if state.x is not self._bound[0] or state.v is not self._bound[1] or state.omega is not self._bound[2]:
+            self._free_updates()          # the state's arrays were replaced: bind the requests anew
+            self._make_updates(state)
         self._pending = self._updates[deep]
-        requests, send_lo, send_hi, _, _, nbytes = self._pending
-        pack_ghosts(state.x, state.v, state.omega, self._ghost_index, send_lo, send_hi, self._ghost_shift,
-                    self.axis, self._send_all)
+        requests, (pack_lo, pack_hi), _, nbytes, _ = self._pending
+        if len(pack_lo):
+            pack_ghosts(state.x, state.v, state.omega, self._ghost_index, pack_lo, pack_hi, self._ghost_shift,
+                        self.axis, self._send_all)
         MPI.Prequest.Startall(requests)
         self.bytes_sent += nbytes
 
@@ -341,10 +421,13 @@ class SlabDomain:
         (also before a rebuild: no request may outlive its buffers)."""
         if self._pending is None:
             return
-        requests, _, _, recv_lo, recv_hi, _ = self._pending
+        requests, _, (unpack_lo, unpack_hi), _, shifts = self._pending
         self._pending = None
         MPI.Request.Waitall(requests)
-        unpack_ghosts(self._recv_all, recv_lo, recv_hi, state.n_owned, state.x, state.v, state.omega)
+        if len(unpack_lo):
+            unpack_ghosts(self._recv_all, unpack_lo, unpack_hi, state.n_owned, state.x, state.v, state.omega)
+        for rows, shift in shifts:
+            state.x[rows, self.axis] += shift
 
     def update_ghost_values(self, values):
         """One value per particle (e.g. surface temperatures) from owners to ghosts;

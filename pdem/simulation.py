@@ -233,7 +233,8 @@ class Simulation:
             st, fields, pairs = domain.migrate(st, fields, pairs)
         else:
             st, fields, pairs = carried
-        order = self.nlist.sort_order(st.x, st.n_owned)
+        # cell order, with the rows the ghost update sends grouped at the ends (slabs)
+        order = domain.order_for_ghosts(st.x, st.n_owned, self.nlist.sort_order(st.x, st.n_owned))
         st.permute(order)
         fields = {k: np.ascontiguousarray(v[order]) for k, v in fields.items()}
         domain.exchange_ghosts(st)

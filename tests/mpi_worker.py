@@ -160,6 +160,84 @@ def case_one_rank_without_ghosts(boundary):
     return f"owned {owned}, ghosts {ghosts}: matches one rank"
 
 
+def case_ghost_update_forms(boundary):
+    """The ghost update sends a face's rows as they lie (order_for_ghosts makes them one
+    run at each end; the receiver adds the periodic shift) or packs them. For slabs wider
+    than two halos and thinner ones, with every ghost a contact ghost or with a halo three
+    times deeper (as radiation asks): after each step the contact ghosts hold their
+    owners' x exactly (shifted by the box length across the periodic ends), after a deep
+    update every ghost holds x, v and omega, and 150 steps with every message packed end
+    where the direct messages end, to the bit (the same rows, the same arithmetic)."""
+    from decomposition.slab import SlabDomain
+
+    def run(height, depth, packed):
+        tables = scene(boundary, n_diameters=(8, 8, height))
+        d = tables.derived
+        domain = make_domain(tables)
+        domain = SlabDomain(domain.comm, domain.box, "z", depth * d.halo_width, contact_halo=d.contact_halo_width)
+        sim = Simulation(tables, domain)
+        if packed:
+            exchange = domain.exchange_ghosts
+
+            def exchange_packed(state):
+                exchange(state)
+                domain._free_updates()
+                domain._direct_send = [False] * len(domain._send)
+                domain._direct_recv = [False] * len(domain._send)
+                domain._make_updates(state)
+            domain.exchange_ghosts = exchange_packed
+        sim.rebuild()
+        forms = set(domain._direct_send) | set(domain._direct_recv)
+        shifted = any(shifts for *_, shifts in domain._updates.values())
+        for step in range(150):
+            sim.step()
+            if step % 10 == 0:
+                check_ghosts(sim, near_only=True)
+                sim.domain.update_ghosts(sim.state, deep=True)
+                check_ghosts(sim, near_only=False)
+        ids, x, v, omega, _ = sim.wrapped_owned()
+        order = np.argsort(ids)
+        return forms, shifted, ids[order], x[order], v[order], omega[order]
+
+    def check_ghosts(sim, near_only):
+        st, domain = sim.state, sim.domain
+        n, a = st.n_owned, domain.axis
+        lo, hi = domain.bounds[domain.rank], domain.bounds[domain.rank + 1]
+        owners = {}
+        for part in domain.comm.allgather((st.ids[:n], st.x[:n], st.v[:n], st.omega[:n])):
+            owners.update({int(i): (x, v, w) for i, x, v, w in zip(*part)})
+        checked = 0
+        for g in range(n, len(st.radius)):
+            # a contact ghost for sure: within the contact halo less what it may have moved since the rebuild
+            outside = max(lo - st.x[g, a], st.x[g, a] - hi)
+            if near_only and outside >= domain.contact_halo - 0.5 * sim.nlist.skin:
+                continue
+            x, v, w = owners[int(st.ids[g])]
+            shift = st.x[g, a] - x[a]
+            assert shift in (0.0, domain.length, -domain.length), shift
+            assert outside < domain.halo + sim.nlist.skin, (outside, domain.halo)     # in this rank's frame
+            assert st.x[g, a] == x[a] + shift and np.array_equal(np.delete(st.x[g], a), np.delete(x, a))
+            if not near_only:     # a step's closing half-kick changes v and omega after its update
+                assert np.array_equal(st.v[g], v) and np.array_equal(st.omega[g], w)
+            checked += 1
+        assert checked > 0
+
+    comm = world()[0]
+    done = []
+    for height, depth in ((12, 1.0), (20, 3.0), (12, 3.0)):
+        direct = run(height, depth, False)
+        apart = height / comm.Get_size() >= 2.0 * depth * scene(boundary).derived.halo_width
+        if apart:
+            assert direct[0] == {True}, direct[0]
+            assert comm.allreduce(int(direct[1])) > 0, "no rank received shifted ghosts: the shift went untested"
+            packed = run(height, depth, True)
+            assert packed[0] == {False}, packed[0]
+            for a, b in zip(direct[2:], packed[2:]):
+                assert np.array_equal(a, b)
+        done.append(f"{height} d tall, halo x{depth:g}: {'direct and packed agree' if apart else 'packed'}")
+    return "ghosts equal their owners; " + "; ".join(done)
+
+
 def case_start_file_per_slab(boundary):
     """A particle file on two ranks: an HDF5 file is read by each rank in chunks of
     CHUNK_ROWS rows, keeping only its slab; a CSV file is parsed by the root alone (the
