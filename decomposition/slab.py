@@ -349,11 +349,10 @@ class SlabDomain:
         sent = np.cumsum([0] + [len(p[2]) for p in self._send])
         got = np.cumsum([0] + [p[6].shape[0] for p in self._send])
         self._ghost_index = np.ascontiguousarray(np.concatenate([p[2] for p in self._send]), dtype=np.int64)
-        self._ghost_shift = np.array([p[3] for p in self._send], dtype=np.float64)
         self._send_all = np.empty((int(sent[-1]), _GHOST_FIELDS))
         self._recv_all = np.empty((int(got[-1]), _GHOST_FIELDS))
         for deep in (False, True):
-            requests, packed, unpacked, shifts, nbytes = [], [], [], [], 0
+            requests, packed, pack_shift, unpacked, shifts, nbytes = [], [], [], [], [], 0
             for tag, (dest, source, index, shift, _, first, recv, _, _) in enumerate(self._send):
                 send_run, recv_run = self._runs[tag]
                 lo, hi = (0, len(index)) if deep else send_run
@@ -376,10 +375,12 @@ class SlabDomain:
                                                             tag=_GHOST_TAG + 3 * tag + f))
                 else:
                     packed.append((sent[tag] + lo, sent[tag] + hi))
+                    pack_shift.append(shift)
                     requests.append(self.comm.Send_init(self._send_all[sent[tag] + lo:sent[tag] + hi], dest=dest,
                                                         tag=_GHOST_TAG + 3 * tag))
             self._persistent.extend(requests)
-            self._updates[deep] = (requests, _bounds(packed), _bounds(unpacked), nbytes, shifts)
+            self._updates[deep] = (requests, _bounds(packed), np.array(pack_shift, dtype=np.float64), _bounds(unpacked),
+                                   nbytes, shifts)
 
     def _received_shift(self, source, tag):
         """The periodic shift of the ghosts that direction `tag` receives (the sender's:
@@ -409,9 +410,9 @@ class SlabDomain:
             self._free_updates()          # the state's arrays were replaced: bind the requests anew
             self._make_updates(state)
         self._pending = self._updates[deep]
-        requests, (pack_lo, pack_hi), _, nbytes, _ = self._pending
+        requests, (pack_lo, pack_hi), pack_shift, _, nbytes, _ = self._pending
         if len(pack_lo):
-            pack_ghosts(state.x, state.v, state.omega, self._ghost_index, pack_lo, pack_hi, self._ghost_shift,
+            pack_ghosts(state.x, state.v, state.omega, self._ghost_index, pack_lo, pack_hi, pack_shift,
                         self.axis, self._send_all)
         MPI.Prequest.Startall(requests)
         self.bytes_sent += nbytes
@@ -421,7 +422,7 @@ class SlabDomain:
         (also before a rebuild: no request may outlive its buffers)."""
         if self._pending is None:
             return
-        requests, _, (unpack_lo, unpack_hi), _, shifts = self._pending
+        requests, _, _, (unpack_lo, unpack_hi), _, shifts = self._pending
         self._pending = None
         MPI.Request.Waitall(requests)
         if len(unpack_lo):

@@ -167,10 +167,13 @@ def case_ghost_update_forms(boundary):
     times deeper (as radiation asks): after each step the contact ghosts hold their
     owners' x exactly (shifted by the box length across the periodic ends), after a deep
     update every ghost holds x, v and omega, and 150 steps with every message packed end
-    where the direct messages end, to the bit (the same rows, the same arithmetic)."""
+    where the direct messages end, to the bit (the same rows, the same arithmetic), as
+    do 150 steps with one direction packed and the other direct."""
     from decomposition.slab import SlabDomain
 
     def run(height, depth, packed):
+        """packed: None (as the domain chooses), or the forms forced per direction (True:
+        packed), alike on every rank, so each message's sender and receiver agree"""
         tables = scene(boundary, n_diameters=(8, 8, height))
         d = tables.derived
         domain = make_domain(tables)
@@ -182,8 +185,8 @@ def case_ghost_update_forms(boundary):
             def exchange_packed(state):
                 exchange(state)
                 domain._free_updates()
-                domain._direct_send = [False] * len(domain._send)
-                domain._direct_recv = [False] * len(domain._send)
+                domain._direct_send = [not p for p in packed]
+                domain._direct_recv = [not p for p in packed]
                 domain._make_updates(state)
             domain.exchange_ghosts = exchange_packed
         sim.rebuild()
@@ -225,15 +228,16 @@ def case_ghost_update_forms(boundary):
     comm = world()[0]
     done = []
     for height, depth in ((12, 1.0), (20, 3.0), (12, 3.0)):
-        direct = run(height, depth, False)
+        direct = run(height, depth, None)
         apart = height / comm.Get_size() >= 2.0 * depth * scene(boundary).derived.halo_width
         if apart:
             assert direct[0] == {True}, direct[0]
             assert comm.allreduce(int(direct[1])) > 0, "no rank received shifted ghosts: the shift went untested"
-            packed = run(height, depth, True)
-            assert packed[0] == {False}, packed[0]
-            for a, b in zip(direct[2:], packed[2:]):
-                assert np.array_equal(a, b)
+            for forced in ((True, True), (False, True)):      # all packed; one direction packed
+                packed = run(height, depth, forced)
+                assert packed[0] == {False} if all(forced) else {False, True}, packed[0]
+                for a, b in zip(direct[2:], packed[2:]):
+                    assert np.array_equal(a, b), forced
         done.append(f"{height} d tall, halo x{depth:g}: {'direct and packed agree' if apart else 'packed'}")
     return "ghosts equal their owners; " + "; ".join(done)
 
