@@ -349,8 +349,9 @@ class SlabDomain:
         sent = np.cumsum([0] + [len(p[2]) for p in self._send])
         got = np.cumsum([0] + [p[6].shape[0] for p in self._send])
         self._ghost_index = np.ascontiguousarray(np.concatenate([p[2] for p in self._send]), dtype=np.int64)
-        self._send_all = np.empty((int(sent[-1]), _GHOST_FIELDS))
-        self._recv_all = np.empty((int(got[-1]), _GHOST_FIELDS))
+        # the buffers only where some direction packs (offsets as if every direction did)
+        self._send_all = np.empty((int(sent[-1]) if not all(self._direct_send) else 0, _GHOST_FIELDS))
+        self._recv_all = np.empty((int(got[-1]) if not all(self._direct_recv) else 0, _GHOST_FIELDS))
         for deep in (False, True):
             requests, packed, pack_shift, unpacked, shifts, nbytes = [], [], [], [], [], 0
             for tag, (dest, source, index, shift, _, first, recv, _, _) in enumerate(self._send):
