@@ -30,6 +30,20 @@ def _bounds(ranges):
     return np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
 
 
+def _kept_then_arrived(rows, keep, arrived):
+    """The rows flagged in `keep`, then the arrived pieces, in one new array (one copy;
+    none when all stay and none arrive)."""
+    count = int(np.count_nonzero(keep))
+    if count == len(rows) and not arrived:
+        return np.ascontiguousarray(rows)
+    out = np.empty((count + sum(len(a) for a in arrived),) + rows.shape[1:], dtype=rows.dtype)
+    np.compress(keep, rows, axis=0, out=out[:count])
+    for piece in arrived:
+        out[count:count + len(piece)] = piece
+        count += len(piece)
+    return out
+
+
 def _free_requests(requests):
     """Free persistent requests (MPI warns at finalize about any left) and forget them."""
     for request in requests:
@@ -248,14 +262,14 @@ class SlabDomain:
                 self.bytes_sent += int(rows.sum()) * (8 + values[0:1].nbytes)
             outgoing[q] = (state.fields(sel), {k: v[sel] for k, v in fields.items()}, tables)
             self.bytes_sent += int(sel.sum()) * (17 * 8 + sum(v[sel][0].nbytes for v in fields.values()))
-        incoming = self.comm.alltoall(outgoing)
+        incoming = [p for p in self.comm.alltoall(outgoing) if p is not None]
         keep = ~leaving
-        parts = [(state.fields(keep), {k: v[keep] for k, v in fields.items()}, pair_tables)]
-        parts += [p for p in incoming if p is not None]
-        particle = {name: np.concatenate([p[0][name] for p in parts]) for name in ParticleState.FIELDS}
-        fields = {k: np.ascontiguousarray(np.concatenate([p[1][k] for p in parts])) for k in fields}
-        pair_tables = {name: tuple(np.concatenate([p[2][name][m] for p in parts]) for m in range(2))
-                       for name in pair_tables}
+        particle = {name: _kept_then_arrived(getattr(state, name), keep, [p[0][name] for p in incoming])
+                    for name in ParticleState.FIELDS}
+        fields = {k: _kept_then_arrived(v, keep, [p[1][k] for p in incoming]) for k, v in fields.items()}
+        if incoming:
+            pair_tables = {name: tuple(np.concatenate([table[m]] + [p[2][name][m] for p in incoming]) for m in range(2))
+                           for name, table in pair_tables.items()}
         return ParticleState.from_fields(particle), fields, pair_tables
 
     # ----- ghosts
