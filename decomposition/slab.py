@@ -21,7 +21,7 @@ from pdem.particles import ParticleState
 
 _GHOST_FIELDS = 9          # x, v, omega per ghost and step
 _SCATTER_TAG = 16          # the pieces of a start-state file the root parsed
-_GHOST_TAG = 17            # point-to-point tags of the non-blocking ghost update (one per direction)
+_GHOST_TAG = 17            # first point-to-point tag of the ghost update (three per direction: x, v, omega)
 
 
 def _bounds(ranges):
@@ -101,7 +101,7 @@ class SlabDomain:
         self._neighbours()
         self._update_frame()
         self._send = []
-        self._updates = {}            # deep: (persistent requests, pack and unpack segments)
+        self._updates = {}            # deep: (requests, pack segments and shifts, unpack segments, bytes, receive shifts)
         self._pending = None
         self._persistent = []         # every live persistent request: freed at the next rebuild,
         weakref.finalize(self, _free_requests, self._persistent)   # or when the domain goes / at exit
@@ -327,7 +327,7 @@ class SlabDomain:
             fields = state.fields(index)
             fields["x"] = fields["x"].copy()
             fields["x"][:, a] += shift
-            received = self.comm.sendrecv((fields, near, near_at_end, direct), dest=dest, source=source)
+            received = self.comm.sendrecv((fields, near, near_at_end, direct, shift), dest=dest, source=source)
             self.bytes_sent += len(index) * 13 * 8
             plans.append((dest, source, index, shift, near, near_at_end, direct, received))
         ghosts = [p[7][0] for p in plans if p[7] is not None]
@@ -337,17 +337,18 @@ class SlabDomain:
         self.n_ghosts = len(state.radius) - n
         # every direction's sent rows, its contact ghosts' part, where its ghosts land and
         # in which form each message travels: all fixed until the next rebuild
-        self._send, self._runs, self._direct_send, self._direct_recv = [], [], [], []
+        # (dest, source, sent rows, their shift, first ghost received, ghosts received)
+        self._send, self._runs, self._direct_send, self._direct_recv, self._got_shift = [], [], [], [], []
         first = n
         for dest, source, index, shift, near, near_at_end, direct, received in plans:
             count = 0 if received is None else len(received[0]["radius"])
-            got_near, got_near_at_end, got_direct = (0, False, True) if received is None else received[1:]
-            self._send.append((dest, source, np.ascontiguousarray(index, dtype=np.int64), shift,
-                               None, first, np.empty((count, 0)), near, got_near))
+            got_near, got_near_at_end, got_direct, got_shift = (0, False, True, 0.0) if received is None else received[1:]
+            self._send.append((dest, source, np.ascontiguousarray(index, dtype=np.int64), shift, first, count))
             self._runs.append(((len(index) - near, len(index)) if near_at_end else (0, near),
                                (count - got_near, count) if got_near_at_end else (0, got_near)))
             self._direct_send.append(direct)
             self._direct_recv.append(got_direct)
+            self._got_shift.append(got_shift)      # what the sender would have added: the receiver adds it
             first += count
         self._make_updates(state)
 
@@ -361,24 +362,24 @@ class SlabDomain:
         direction and field: on two ranks both directions join the same pair of ranks."""
         self._bound = (state.x, state.v, state.omega)
         sent = np.cumsum([0] + [len(p[2]) for p in self._send])
-        got = np.cumsum([0] + [p[6].shape[0] for p in self._send])
+        got = np.cumsum([0] + [p[5] for p in self._send])
         self._ghost_index = np.ascontiguousarray(np.concatenate([p[2] for p in self._send]), dtype=np.int64)
         # the buffers only where some direction packs (offsets as if every direction did)
         self._send_all = np.empty((int(sent[-1]) if not all(self._direct_send) else 0, _GHOST_FIELDS))
         self._recv_all = np.empty((int(got[-1]) if not all(self._direct_recv) else 0, _GHOST_FIELDS))
         for deep in (False, True):
             requests, packed, pack_shift, unpacked, shifts, nbytes = [], [], [], [], [], 0
-            for tag, (dest, source, index, shift, _, first, recv, _, _) in enumerate(self._send):
+            for tag, (dest, source, index, shift, first, count) in enumerate(self._send):
                 send_run, recv_run = self._runs[tag]
                 lo, hi = (0, len(index)) if deep else send_run
-                r_lo, r_hi = (0, recv.shape[0]) if deep else recv_run
+                r_lo, r_hi = (0, count) if deep else recv_run
                 nbytes += (hi - lo) * _GHOST_FIELDS * 8
                 if self._direct_recv[tag]:
                     into = slice(first + r_lo, first + r_hi)
                     for f, array in enumerate(self._bound):
                         requests.append(self.comm.Recv_init(array[into], source=source, tag=_GHOST_TAG + 3 * tag + f))
-                    if r_hi > r_lo and self._received_shift(source, tag):
-                        shifts.append((into, self._received_shift(source, tag)))
+                    if r_hi > r_lo and self._got_shift[tag]:
+                        shifts.append((into, self._got_shift[tag]))
                 else:
                     unpacked.append((got[tag] + r_lo, got[tag] + r_hi))
                     requests.append(self.comm.Recv_init(self._recv_all[got[tag] + r_lo:got[tag] + r_hi],
@@ -396,14 +397,6 @@ class SlabDomain:
             self._persistent.extend(requests)
             self._updates[deep] = (requests, _bounds(packed), np.array(pack_shift, dtype=np.float64), _bounds(unpacked),
                                    nbytes, shifts)
-
-    def _received_shift(self, source, tag):
-        """The periodic shift of the ghosts that direction `tag` receives (the sender's:
-        rank 0's rows going down appear above the top rank, the top rank's going up below
-        rank 0)."""
-        if tag == 0:           # from up, its rows near its lower face
-            return self.length if source == 0 and self.rank == self.size - 1 else 0.0
-        return -self.length if source == self.size - 1 and self.rank == 0 else 0.0
 
     def _free_updates(self):
         _free_requests(self._persistent)
@@ -448,9 +441,9 @@ class SlabDomain:
     def update_ghost_values(self, values):
         """One value per particle (e.g. surface temperatures) from owners to ghosts;
         only models that need it call this, so a scene without them sends nothing."""
-        for dest, source, index, shift, send, first, recv, _, _ in self._send:
+        for dest, source, index, _, first, count in self._send:
             out = np.ascontiguousarray(values[index])
-            into = np.empty((recv.shape[0],) + values.shape[1:])
+            into = np.empty((count,) + values.shape[1:])
             self.comm.Sendrecv(out, dest=dest, recvbuf=into, source=source)
             self.bytes_sent += out.nbytes
             values[first:first + len(into)] = into
@@ -460,8 +453,8 @@ class SlabDomain:
         computed on j's own rank (where the pair is (owned j, ghost i)): each rank
         sends its values to the ranks its ghosts came from."""
         out = np.full(len(owned), np.nan)
-        for dest, source, index, shift, send, first, recv, _, _ in self._send:
-            mine = (ghosts >= first) & (ghosts < first + recv.shape[0])
+        for dest, source, _, _, first, count in self._send:
+            mine = (ghosts >= first) & (ghosts < first + count)
             parcel = (ids[owned[mine]], ids[ghosts[mine]], values[mine])
             theirs = self.comm.sendrecv(parcel, dest=source, source=dest)
             if theirs is None or len(theirs[0]) == 0:
