@@ -239,7 +239,7 @@ PACKING_SKIN = 0.5          # list skin of the packing sweeps, in largest diamet
                             # moves are long, and rebuilds, not sweeps, were the cost)
 RELAX = 1.8                 # of each overlap per Gauss-Seidel visit (over-relaxed: half the sweeps of 1.3)
 JAMMED_RELAX = 1.3          # the same near random close packing, where 1.8 diverges
-STAGE_TOLERANCE = 0.15      # overlaps left at the inflation stages (only the last one is held to the tolerance)
+STAGE_TOLERANCE = 0.2       # overlaps left at the inflation stages (only the last one is held to the tolerance)
 
 
 FAST_SHARE = 0.005          # moved particles an extra list may cover (of the rows, or FAST_FEWEST) ...
@@ -361,7 +361,7 @@ class OverlapSweeps:
         return worst
 
 
-def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=14):
+def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=10):
     """Positions for spheres of the given diameters with overlaps below `tolerance`.
 
     1. Insert at phi = 0.25 and inflate in stages, removing overlaps after each

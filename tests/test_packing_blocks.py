@@ -1,7 +1,7 @@
 """Random packings built in z blocks (pdem.packing.blocked_packing), as every rank
 builds its own slab: the same state whatever the slabs, overlaps within the
 tolerance, and the structure of a random packing (radial distribution, no
-crystalline order, no density defect at the joined block faces)."""
+crystalline order, no Bragg peak, no density defect at the joined block faces)."""
 import math
 
 import numpy as np
@@ -84,11 +84,40 @@ def test_radial_distribution_and_no_crystalline_order(packing):
     assert Q6 < 0.03, Q6
 
 
+def test_no_bragg_peak(packing):
+    """No long-range order (a grid the insertion left, say): the structure factor
+    S(q) = |sum exp(i q.x)|^2 / N over the wavevectors of the box with 2 < |q| d < 8
+    (the first peak of a dense liquid at ~7, a cubic grid of the volume per particle at
+    6.5, FCC's (111) at 7.7) against its mean over those of the same length. Random: the
+    ratio is exponential, its largest of ~39,000 about ln(39,000) ~ 11 (measured 13.0).
+    Inserting one particle per cell of such a grid left a peak of 80 times the shell's
+    mean at the grid's vectors (the pushes centre the particles in their cells), which
+    the radial distribution and Q6 of the test before let pass. The wavevectors
+    along z alone are left out: the harmonics of the block thickness see the seams
+    (12-19 times the small mean there, S < 2.5), which the next test bounds."""
+    x, _, _ = packing
+    box = np.array(BOX)
+    top = np.ceil(8.0 * box / (2.0 * np.pi)).astype(int)
+    m = np.stack(np.meshgrid(*[np.arange(-k, k + 1) for k in top], indexing="ij"), -1).reshape(-1, 3)
+    m = m[(m[:, 2] > 0) | ((m[:, 2] == 0) & ((m[:, 1] > 0) | ((m[:, 1] == 0) & (m[:, 0] > 0))))]  # S(-q) = S(q)
+    m = m[(m[:, 0] != 0) | (m[:, 1] != 0)]
+    q = m * (2.0 * np.pi / box)
+    length = np.linalg.norm(q, axis=1)
+    q, length = q[(length > 2.0) & (length < 8.0)], length[(length > 2.0) & (length < 8.0)]
+    s = np.concatenate([np.abs(np.exp(1j * (x @ part.T)).sum(axis=0)) ** 2 / len(x)
+                        for part in np.array_split(q, 40)])
+    shell = np.digitize(length, np.linspace(2.0, 8.0, 61))
+    mean = np.bincount(shell, weights=s) / np.maximum(np.bincount(shell), 1)
+    ratio = s / mean[shell]
+    assert len(q) > 10000
+    assert ratio.max() < 25.0, (ratio.max(), q[np.argmax(ratio)])
+
+
 def test_no_density_defect_at_the_joined_faces(packing):
     """Particles in 1 d thick layers centred on the block faces against the mean layer
     (~280 particles, counting noise 6 %). Healing pushes the two blocks apart a
-    little: measured 0.96 and 0.92 at the two faces of this packing (layers elsewhere
-    0.97-1.03), a seam the first shear strains erase; held here to at least 0.85 so
+    little: measured 0.89 and 0.93 at the two faces of this packing (0.92 in the mean of
+    12 faces of 40 x 40 d; layers elsewhere 0.98-1.04), a seam the first shear strains erase; held here to at least 0.85 so
     it cannot grow."""
     x, _, _ = packing
     faces = block_faces(HEIGHT, 1.0)
