@@ -240,12 +240,19 @@ class NeighbourList:
     """Cell grid + half list over a Frame. `sort_order` gives the order the owned
     particles must be permuted into before `build`."""
 
-    def __init__(self, frame, max_diameter, skin, index_type=np.int64, keep_grid=False):
+    def __init__(self, frame, max_diameter, skin, index_type=np.int64, keep_grid=False, drift=0.0):
         """index_type: of the partner indices (np.int32 halves a long-reaching list
         that is used once, such as the radiation pairs of a view-factor update).
         keep_grid: keep the last build's cell grid as `grid` = (cell of each particle,
-        cell starts, members by cell), for searches near the built positions."""
+        cell starts, members by cell), for searches near the built positions.
+        drift: how far the centres may lie outside the frame, both ends of a pair
+        together, per axis or one for all (a list built between rebuilds, when positions
+        were last wrapped: Simulation.drift_since_wrap). A centre outside is counted in the edge cell, so the
+        cells are that much wider than the cutoff; with cells exactly the cutoff
+        wide, a pair across a periodic face was missed (a centre 0.05 d past x = 0
+        and its partner 2.98 d away through the face, two cells off)."""
         self.skin = float(skin)
+        self.drift = np.asarray(drift, dtype=np.float64)
         self.keep_grid = keep_grid
         self.grid = None
         self.cutoff = float(max_diameter) + self.skin
@@ -259,7 +266,7 @@ class NeighbourList:
 
     def set_frame(self, frame):
         self.frame = frame
-        self.ncell = np.maximum(1, np.floor(frame.extent / self.cutoff)).astype(np.int64)
+        self.ncell = np.maximum(1, np.floor(frame.extent / (self.cutoff + self.drift))).astype(np.int64)
 
     @property
     def n_pairs(self):

@@ -216,8 +216,8 @@ class RadiationModel(Model):
         the list's own arrays are freed (rebuilt at the next update)."""
         st, box, domain = sim.state, sim.box, sim.domain
         n = st.n_owned
-        if self.nlist is None:
-            self.nlist = NeighbourList(domain.frame, *self.list_args, index_type=np.int32)
+        if self.nlist is None:    # built between rebuilds: the centres may lie outside the frame
+            self.nlist = NeighbourList(domain.frame, *self.list_args, index_type=np.int32, drift=sim.drift_since_wrap())
         self.nlist.set_frame(domain.frame)
         # the images are those of the main list's reference (positions are wrapped only
         # at rebuilds), so the exchange can displace them with sim.pair_offset

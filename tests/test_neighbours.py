@@ -105,3 +105,34 @@ def test_no_contact_is_missed_between_rebuilds(boundary):
         checked += len(touching)
     assert checked > 1000
     assert 2 <= sim.nlist.builds < 150     # the lists were reused, and rebuilt
+
+
+@pytest.mark.parametrize("offset", [0.0, 3.0974])
+def test_a_list_built_between_rebuilds_holds_the_pairs_of_centres_outside_the_frame(offset):
+    """Between rebuilds the centres are not wrapped: one counted in the edge cell of
+    the grid can sit up to the drift outside it. The radiation list of a 12 d box
+    (reach 3 d = the cell width) missed the pair of a centre 0.054 d past x = 0 and one
+    2.99 d away through the face (two cells off; found by a 1-rank / 2-rank run that
+    disagreed); with the drift the cells are widened. Against brute force, with 300
+    centres moved up to 0.6 d past the x faces and 0.05 d past the others."""
+    rng = np.random.default_rng(4)
+    box = np.array([12.0, 12.0, 12.0])
+    x = rng.uniform(0.0, 1.0, (2000, 3)) * box
+    x[0], x[1] = (-0.054, 0.731, 0.800), (8.974, 0.392, 0.729)        # the pair that was missed
+    moved = rng.choice(np.arange(2, 2000), 300, replace=False)
+    x[moved, 0] = np.where(x[moved, 0] < 6.0, -1.0, 1.0) * rng.uniform(0.0, 0.6, 300) + np.where(
+        x[moved, 0] < 6.0, 0.0, 12.0)
+    x[moved, 1:] += rng.uniform(-0.05, 0.05, (300, 2))
+    radius = np.full(len(x), 0.5)
+    periodic = np.array([1, 1, 1])
+    expected = {tuple(sorted(p)) for p in brute_force_pairs(x, radius, 2.0, box, periodic, offset)}
+    assert (0, 1) in expected
+    order = np.arange(len(x))
+
+    def listed(drift):
+        nlist = NeighbourList(Frame(np.zeros(3), box, periodic), 1.0, 2.0, drift=drift)
+        nlist.build(x, radius, len(x), box, offset)
+        return _pairs(nlist, order)
+
+    assert listed([1.3, 0.1, 0.1]) == expected
+    assert (0, 1) not in listed(0.0)           # the defect: cells exactly the reach wide
