@@ -222,6 +222,20 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
 
 
 @kernel
+def unwrap_image_codes(nbr_start, nbr_j, nbr_image, turns):
+    """The image codes of a list searched with x wrapped (x - turns L_x) made those of
+    the positions as given: kx of pair (i, j) becomes kx + turns_i - turns_j. Returns
+    False where one left {-1, 0, 1} (a centre further out than half the box)."""
+    for i in range(nbr_start.shape[0] - 1):
+        for k in range(nbr_start[i], nbr_start[i + 1]):
+            kx = nbr_image[k] % 3 - 1 + turns[i] - turns[nbr_j[k]]
+            if kx < -1 or kx > 1:
+                return False
+            nbr_image[k] = (nbr_image[k] // 3) * 3 + kx + 1
+    return True
+
+
+@kernel
 def brute_force_pairs(x, radius, skin, box, periodic, offset):
     """All pairs (i < j) within r_i + r_j + skin, O(n^2): the reference for tests."""
     n = x.shape[0]
@@ -246,11 +260,12 @@ class NeighbourList:
         keep_grid: keep the last build's cell grid as `grid` = (cell of each particle,
         cell starts, members by cell), for searches near the built positions.
         drift: how far the centres may lie outside the frame, both ends of a pair
-        together, per axis or one for all (a list built between rebuilds, when positions
-        were last wrapped: Simulation.drift_since_wrap). A centre outside is counted in the edge cell, so the
+        together (a list built between rebuilds, when positions were last wrapped:
+        the main list's skin). A centre outside is counted in the edge cell, so the
         cells are that much wider than the cutoff; with cells exactly the cutoff
-        wide, a pair across a periodic face was missed (a centre 0.05 d past x = 0
-        and its partner 2.98 d away through the face, two cells off)."""
+        wide, a pair across a periodic face was missed (a centre 0.054 d past x = 0
+        and its partner 2.99 d away through the face, two cells off). Along x a sheared
+        box's flow carries centres much further between rebuilds (build's wrap_x)."""
         self.skin = float(skin)
         self.drift = np.asarray(drift, dtype=np.float64)
         self.keep_grid = keep_grid
@@ -277,9 +292,22 @@ class NeighbourList:
         cells = cell_index(x, n_owned, f.origin, f.extent, self.ncell)
         return np.argsort(cells, kind="stable")
 
-    def build(self, x, radius, n_owned, box_lengths, offset):
-        """Rows for the first n_owned particles (already in sort_order), partners among all."""
+    def build(self, x, radius, n_owned, box_lengths, offset, wrap_x=False):
+        """Rows for the first n_owned particles (already in sort_order), partners among all.
+        wrap_x: the centres may have left the box along x since they were last wrapped
+        (a list built between rebuilds in a sheared box, where the flow carries a centre
+        up to (L_y / 2 + skin / 2) skin / (cutoff + skin) past the face: 4.4 d in a box of
+        97 d, a drift no cell margin should pay for): the cells are searched with x
+        wrapped into the box and the image codes made those of x as given."""
         f = self.frame
+        turns = None
+        if wrap_x and f.periodic[0]:
+            turns = np.floor((x[:, 0] - f.origin[0]) / box_lengths[0]).astype(np.int64)
+            if turns.any():
+                x = x.copy()
+                x[:, 0] -= turns * box_lengths[0]
+            else:
+                turns = None
         cells = cell_index(x, len(radius), f.origin, f.extent, self.ncell)
         start, members = cell_members(cells, int(np.prod(self.ncell)))
         if len(self.start) != n_owned + 1:
@@ -299,6 +327,8 @@ class NeighbourList:
                 break
             self._allocate(int(1.3 * found) + 16)
         self.found_last, self.rows_last = int(1.3 * found) + 16, n_owned
+        if turns is not None and not unwrap_image_codes(self.start, self.partners, self.images, turns):
+            raise RuntimeError("a centre left the box along x by more than half of it since the last rebuild")
         self.builds += 1
         if self.keep_grid:
             self.grid = (cells, start, members)

@@ -296,18 +296,6 @@ class Simulation:
                 return np.full(n, since / n)
         return np.ones(n)
 
-    def drift_since_wrap(self):
-        """How far the centres can lie outside the frame since the last rebuild wrapped
-        them, both ends of a pair together, per axis: half a skin of motion off the flow
-        each, and along x the flow's own drift while rebuild_measure keeps within the
-        skin (at most (L_y / 2 + skin / 2) skin / (cutoff + skin) each: 0.55 d in a 12 d
-        box, where half a skin is 0.05 d). For lists built between rebuilds."""
-        skin = self.nlist.skin
-        affine = 0.0
-        if self.stream_rate > 0.0:
-            affine = (0.5 * self.box.lengths[1] + 0.5 * skin) * skin / (self.nlist.cutoff + skin)
-        return np.array([skin + 2.0 * affine, skin, skin])
-
     def rebuild_measure(self, worst_disp2, since=None):
         """Upper bound of how much closer any two particles got since the rebuild (or
         `since` seconds, over displacements accumulated as long): both non-affine
@@ -444,7 +432,8 @@ class Simulation:
 
     def wrapped_owned(self):
         """ids, x, v, omega, radius of the owned particles with x wrapped into the box
-        (between rebuilds positions may sit up to half a skin outside)."""
+        (between rebuilds positions may sit outside: half a skin off the flow, and along x
+        in a sheared box as far as the flow carries them)."""
         st, box = self.state, self.box
         n = st.n_owned
         x, v = st.x[:n].copy(), st.v[:n].copy()

@@ -110,11 +110,14 @@ def test_no_contact_is_missed_between_rebuilds(boundary):
 @pytest.mark.parametrize("offset", [0.0, 3.0974])
 def test_a_list_built_between_rebuilds_holds_the_pairs_of_centres_outside_the_frame(offset):
     """Between rebuilds the centres are not wrapped: one counted in the edge cell of
-    the grid can sit up to the drift outside it. The radiation list of a 12 d box
-    (reach 3 d = the cell width) missed the pair of a centre 0.054 d past x = 0 and one
-    2.99 d away through the face (two cells off; found by a 1-rank / 2-rank run that
-    disagreed); with the drift the cells are widened. Against brute force, with 300
-    centres moved up to 0.6 d past the x faces and 0.05 d past the others."""
+    the grid can sit outside it, along x by the flow's drift in a sheared box. The
+    radiation list of a 12 d box (reach 3 d = the cell width) missed the pair of a
+    centre 0.054 d past x = 0 and one 2.99 d away through the face (two cells off;
+    found by a 1-rank / 2-rank run that disagreed). Built with x wrapped and the
+    cells a skin wider: against brute force, with 300 centres moved up to 0.6 d past
+    the x faces and 0.05 d past the others, and every pair's image code giving its
+    displacement as the positions stand."""
+    from pdem.box import image_shifts
     rng = np.random.default_rng(4)
     box = np.array([12.0, 12.0, 12.0])
     x = rng.uniform(0.0, 1.0, (2000, 3)) * box
@@ -128,11 +131,16 @@ def test_a_list_built_between_rebuilds_holds_the_pairs_of_centres_outside_the_fr
     expected = {tuple(sorted(p)) for p in brute_force_pairs(x, radius, 2.0, box, periodic, offset)}
     assert (0, 1) in expected
     order = np.arange(len(x))
+    shift = np.empty((27, 3))
+    image_shifts(box, offset, shift)
 
-    def listed(drift):
+    def listed(drift, wrap_x):
         nlist = NeighbourList(Frame(np.zeros(3), box, periodic), 1.0, 2.0, drift=drift)
-        nlist.build(x, radius, len(x), box, offset)
+        nlist.build(x, radius, len(x), box, offset, wrap_x=wrap_x)
+        rows = np.repeat(np.arange(len(x)), np.diff(nlist.start))
+        gap = x[rows] - x[nlist.partners[:nlist.n_pairs]] - shift[nlist.images[:nlist.n_pairs]]
+        assert np.all(np.linalg.norm(gap, axis=1) < 3.0)                  # the codes as x stands
         return _pairs(nlist, order)
 
-    assert listed([1.3, 0.1, 0.1]) == expected
-    assert (0, 1) not in listed(0.0)           # the defect: cells exactly the reach wide
+    assert listed(0.1, True) == expected
+    assert (0, 1) not in listed(0.0, False)      # the defect: cells exactly the reach wide, x as it is
