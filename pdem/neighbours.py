@@ -222,16 +222,54 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
 
 
 @kernel
+def wrapped_into_frame(x, origin, box, periodic, offset):
+    """A copy of x with every centre put back into the box along the frame's periodic
+    axes (crossing y displaces x by -+offset, the images' Lees-Edwards shift), and the
+    box lengths each was moved by per axis: a grid counts a centre outside in its edge
+    cell, which along a periodic axis is the wrong end (a centre 0.054 d past x = 0 and
+    a partner 2.99 d away through the face were two cells apart and missed)."""
+    out = x.copy()
+    turns = np.zeros(x.shape, dtype=np.int64)
+    for i in range(x.shape[0]):
+        if periodic[1]:
+            t = int(np.floor((out[i, 1] - origin[1]) / box[1]))
+            out[i, 1] -= t * box[1]
+            out[i, 0] -= t * offset
+            turns[i, 1] = t
+        for a in (0, 2):
+            if periodic[a]:
+                t = int(np.floor((out[i, a] - origin[a]) / box[a]))
+                out[i, a] -= t * box[a]
+                turns[i, a] = t
+    return out, turns
+
+
+@kernel
 def unwrap_image_codes(nbr_start, nbr_j, nbr_image, turns):
-    """The image codes of a list searched with x wrapped (x - turns L_x) made those of
-    the positions as given: kx of pair (i, j) becomes kx + turns_i - turns_j. Returns
-    False where one left {-1, 0, 1} (a centre further out than half the box)."""
+    """The image codes of a list searched in wrapped_into_frame's copy made those of
+    the positions as given: along each axis k of pair (i, j) becomes k + turns_i -
+    turns_j (the shift table's x part, kx L_x + ky offset, follows). Only the pairs of
+    a moved centre change (digit by digit: the code is (kx + 1) + 3 (ky + 1) + 9 (kz + 1)).
+    Returns False where one left {-1, 0, 1} (a centre further out than half the box)."""
+    moved = np.zeros(turns.shape[0], dtype=np.bool_)
+    for i in range(turns.shape[0]):
+        moved[i] = turns[i, 0] != 0 or turns[i, 1] != 0 or turns[i, 2] != 0
     for i in range(nbr_start.shape[0] - 1):
         for k in range(nbr_start[i], nbr_start[i + 1]):
-            kx = nbr_image[k] % 3 - 1 + turns[i] - turns[nbr_j[k]]
-            if kx < -1 or kx > 1:
-                return False
-            nbr_image[k] = (nbr_image[k] // 3) * 3 + kx + 1
+            j = nbr_j[k]
+            if not (moved[i] or moved[j]):
+                continue
+            code = nbr_image[k]
+            new = 0
+            place = 1
+            for a in range(3):
+                step = code % 3 - 1 + turns[i, a] - turns[j, a]
+                code //= 3
+                if step < -1 or step > 1:
+                    return False
+                new += (step + 1) * place
+                place *= 3
+            nbr_image[k] = new
     return True
 
 
@@ -254,20 +292,12 @@ class NeighbourList:
     """Cell grid + half list over a Frame. `sort_order` gives the order the owned
     particles must be permuted into before `build`."""
 
-    def __init__(self, frame, max_diameter, skin, index_type=np.int64, keep_grid=False, drift=0.0):
+    def __init__(self, frame, max_diameter, skin, index_type=np.int64, keep_grid=False):
         """index_type: of the partner indices (np.int32 halves a long-reaching list
         that is used once, such as the radiation pairs of a view-factor update).
         keep_grid: keep the last build's cell grid as `grid` = (cell of each particle,
-        cell starts, members by cell), for searches near the built positions.
-        drift: how far the centres may lie outside the frame, both ends of a pair
-        together (a list built between rebuilds, when positions were last wrapped:
-        the main list's skin). A centre outside is counted in the edge cell, so the
-        cells are that much wider than the cutoff; with cells exactly the cutoff
-        wide, a pair across a periodic face was missed (a centre 0.054 d past x = 0
-        and its partner 2.99 d away through the face, two cells off). Along x a sheared
-        box's flow carries centres much further between rebuilds (build's wrap_x)."""
+        cell starts, members by cell), for searches near the built positions."""
         self.skin = float(skin)
-        self.drift = np.asarray(drift, dtype=np.float64)
         self.keep_grid = keep_grid
         self.grid = None
         self.cutoff = float(max_diameter) + self.skin
@@ -281,7 +311,7 @@ class NeighbourList:
 
     def set_frame(self, frame):
         self.frame = frame
-        self.ncell = np.maximum(1, np.floor(frame.extent / (self.cutoff + self.drift))).astype(np.int64)
+        self.ncell = np.maximum(1, np.floor(frame.extent / self.cutoff)).astype(np.int64)
 
     @property
     def n_pairs(self):
@@ -292,22 +322,19 @@ class NeighbourList:
         cells = cell_index(x, n_owned, f.origin, f.extent, self.ncell)
         return np.argsort(cells, kind="stable")
 
-    def build(self, x, radius, n_owned, box_lengths, offset, wrap_x=False):
+    def build(self, x, radius, n_owned, box_lengths, offset, unwrapped=False):
         """Rows for the first n_owned particles (already in sort_order), partners among all.
-        wrap_x: the centres may have left the box along x since they were last wrapped
-        (a list built between rebuilds in a sheared box, where the flow carries a centre
-        up to (L_y / 2 + skin / 2) skin / (cutoff + skin) past the face: 4.4 d in a box of
-        97 d, a drift no cell margin should pay for): the cells are searched with x
-        wrapped into the box and the image codes made those of x as given."""
+        unwrapped: the centres may have left the box since they were last wrapped (a list
+        built between rebuilds: half a skin off the flow, and along x in a sheared box as
+        far as the flow carries them, (L_y / 2 + skin / 2) skin / (cutoff + skin), 4.4 d
+        in a box of 97 d): the cells are searched in a wrapped copy (wrapped_into_frame)
+        and the image codes made those of x as given. Along an axis that is not periodic
+        a centre past the end is counted in the end cell, whose search reaches a cell
+        further in: no copy needed."""
         f = self.frame
         turns = None
-        if wrap_x and f.periodic[0]:
-            turns = np.floor((x[:, 0] - f.origin[0]) / box_lengths[0]).astype(np.int64)
-            if turns.any():
-                x = x.copy()
-                x[:, 0] -= turns * box_lengths[0]
-            else:
-                turns = None
+        if unwrapped and np.any(f.periodic):
+            x, turns = wrapped_into_frame(x, f.origin, box_lengths, f.periodic, offset)
         cells = cell_index(x, len(radius), f.origin, f.extent, self.ncell)
         start, members = cell_members(cells, int(np.prod(self.ncell)))
         if len(self.start) != n_owned + 1:
@@ -328,7 +355,7 @@ class NeighbourList:
             self._allocate(int(1.3 * found) + 16)
         self.found_last, self.rows_last = int(1.3 * found) + 16, n_owned
         if turns is not None and not unwrap_image_codes(self.start, self.partners, self.images, turns):
-            raise RuntimeError("a centre left the box along x by more than half of it since the last rebuild")
+            raise RuntimeError("a centre left the box by more than half of it since the last rebuild")
         self.builds += 1
         if self.keep_grid:
             self.grid = (cells, start, members)

@@ -216,12 +216,13 @@ class RadiationModel(Model):
         the list's own arrays are freed (rebuilt at the next update)."""
         st, box, domain = sim.state, sim.box, sim.domain
         n = st.n_owned
-        if self.nlist is None:    # built between rebuilds: the centres may lie outside the frame
-            self.nlist = NeighbourList(domain.frame, *self.list_args, index_type=np.int32, drift=sim.nlist.skin)
+        if self.nlist is None:
+            self.nlist = NeighbourList(domain.frame, *self.list_args, index_type=np.int32)
         self.nlist.set_frame(domain.frame)
         # the images are those of the main list's reference (positions are wrapped only
-        # at rebuilds), so the exchange can displace them with sim.pair_offset
-        self.nlist.build(st.x, st.radius, n, box.lengths, sim.pair_offset, wrap_x=True)
+        # at rebuilds: searched wrapped, unwrapped=True), so the exchange can displace
+        # them with sim.pair_offset
+        self.nlist.build(st.x, st.radius, n, box.lengths, sim.pair_offset, unwrapped=True)
         n_pairs = int(self.nlist.start[n])
         start = self.nlist.start.copy()
         cols, codes = self.nlist.partners[:n_pairs], self.nlist.images[:n_pairs]   # views: no copies

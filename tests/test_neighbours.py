@@ -113,9 +113,9 @@ def test_a_list_built_between_rebuilds_holds_the_pairs_of_centres_outside_the_fr
     the grid can sit outside it, along x by the flow's drift in a sheared box. The
     radiation list of a 12 d box (reach 3 d = the cell width) missed the pair of a
     centre 0.054 d past x = 0 and one 2.99 d away through the face (two cells off;
-    found by a 1-rank / 2-rank run that disagreed). Built with x wrapped and the
-    cells a skin wider: against brute force, with 300 centres moved up to 0.6 d past
-    the x faces and 0.05 d past the others, and every pair's image code giving its
+    found by a 1-rank / 2-rank run that disagreed). Searched in a wrapped copy: against
+    brute force, with 300 centres moved up to 0.6 d past the x faces and up to 0.05 d past
+    the y and z faces (across the sheared y faces too), and every pair's image code giving its
     displacement as the positions stand."""
     from pdem.box import image_shifts
     rng = np.random.default_rng(4)
@@ -125,7 +125,8 @@ def test_a_list_built_between_rebuilds_holds_the_pairs_of_centres_outside_the_fr
     moved = rng.choice(np.arange(2, 2000), 300, replace=False)
     x[moved, 0] = np.where(x[moved, 0] < 6.0, -1.0, 1.0) * rng.uniform(0.0, 0.6, 300) + np.where(
         x[moved, 0] < 6.0, 0.0, 12.0)
-    x[moved, 1:] += rng.uniform(-0.05, 0.05, (300, 2))
+    x[moved, 1:] = np.where(x[moved, 1:] < 6.0, -1.0, 1.0) * rng.uniform(0.0, 0.05, (300, 2)) + np.where(
+        x[moved, 1:] < 6.0, 0.0, 12.0)
     radius = np.full(len(x), 0.5)
     periodic = np.array([1, 1, 1])
     expected = {tuple(sorted(p)) for p in brute_force_pairs(x, radius, 2.0, box, periodic, offset)}
@@ -134,13 +135,14 @@ def test_a_list_built_between_rebuilds_holds_the_pairs_of_centres_outside_the_fr
     shift = np.empty((27, 3))
     image_shifts(box, offset, shift)
 
-    def listed(drift, wrap_x):
-        nlist = NeighbourList(Frame(np.zeros(3), box, periodic), 1.0, 2.0, drift=drift)
-        nlist.build(x, radius, len(x), box, offset, wrap_x=wrap_x)
+    def listed(unwrapped):
+        nlist = NeighbourList(Frame(np.zeros(3), box, periodic), 1.0, 2.0)
+        nlist.build(x, radius, len(x), box, offset, unwrapped=unwrapped)
         rows = np.repeat(np.arange(len(x)), np.diff(nlist.start))
         gap = x[rows] - x[nlist.partners[:nlist.n_pairs]] - shift[nlist.images[:nlist.n_pairs]]
         assert np.all(np.linalg.norm(gap, axis=1) < 3.0)                  # the codes as x stands
         return _pairs(nlist, order)
 
-    assert listed(0.1, True) == expected
-    assert (0, 1) not in listed(0.0, False)      # the defect: cells exactly the reach wide, x as it is
+    assert np.any(x < 0.0, axis=0).all() and np.any(x >= box, axis=0).all()     # outside on every face
+    assert listed(True) == expected
+    assert (0, 1) not in listed(False)           # the defect: searched as it is
