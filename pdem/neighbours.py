@@ -229,7 +229,7 @@ def wrapped_into_frame(x, origin, box, periodic, offset):
     cell, which along a periodic axis is the wrong end (a centre 0.054 d past x = 0 and
     a partner 2.99 d away through the face were two cells apart and missed)."""
     out = x.copy()
-    turns = np.zeros(x.shape, dtype=np.int64)
+    turns = np.zeros(x.shape, dtype=np.int8)       # a box or two at most (unwrap_image_codes checks)
     for i in range(x.shape[0]):
         if periodic[1]:
             t = int(np.floor((out[i, 1] - origin[1]) / box[1]))
