@@ -17,7 +17,7 @@ from thermal.kernels import contact_conductance_at, region_weight
 
 from .box import image_shifts
 from .ids import split_pair_key, unordered_pair_key
-from .jit import inline, kernel, prefetch_item
+from .jit import as_index, inline, kernel, prefetch_item
 from .models import Declared, Model
 from .neighbours import pair_rows
 
@@ -195,6 +195,7 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
     worst = 0.0
     shift = np.empty((27, 3))
     image_shifts(box, offset, shift)
+    owned_rows = as_index(n_owned)
     for segment in range(segments.shape[0]):
         for first in range(segments[segment, 0], segments[segment, 1], CONTACT_CHUNK):
             stop = min(first + CONTACT_CHUNK, segments[segment, 1])
@@ -202,9 +203,10 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
             found = 0
             for c in range(first, stop):
                 if use_near:
-                    k, i, j, code = near[0, c], near[1, c], near[2, c], near[3, c]
+                    k, i, j, code = (as_index(near[0, c]), as_index(near[1, c]), as_index(near[2, c]),
+                                     as_index(near[3, c]))
                 else:
-                    k, i, j, code = c, pair_row[c], nbr_j[c], nbr_image[c]
+                    k, i, j, code = as_index(c), as_index(pair_row[c]), as_index(nbr_j[c]), as_index(nbr_image[c])
                 dx = x[i, 0] - x[j, 0] - shift[code, 0]
                 dy = x[i, 1] - x[j, 1] - shift[code, 1]
                 dz = x[i, 2] - x[j, 2] - shift[code, 2]
@@ -234,16 +236,16 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
                         hist[k, 2] = 0.0
             # phase 2: the touching pairs, gathered into lanes, the law across them, scattered
             for m in range(found):
-                k = touched[m]
-                i = pair_row[k]
-                j = nbr_j[k]
-                code = nbr_image[k]
+                k = as_index(touched[m])
+                i = as_index(pair_row[k])
+                j = as_index(nbr_j[k])
+                code = as_index(nbr_image[k])
                 ri, rj, mi, mj = radius[i], radius[j], mass[i], mass[j]
                 lanes[IN_DX, m] = x[i, 0] - x[j, 0] - shift[code, 0]
                 lanes[IN_DY, m] = x[i, 1] - x[j, 1] - shift[code, 1]
                 lanes[IN_DZ, m] = x[i, 2] - x[j, 2] - shift[code, 2]
                 lanes[IN_RSUM, m] = ri + rj
-                lanes[IN_DVX, m] = v[i, 0] - v[j, 0] - ((code // 3) % 3 - 1) * vshift
+                lanes[IN_DVX, m] = v[i, 0] - v[j, 0] - (np.int64(code // 3 % 3) - 1) * vshift
                 lanes[IN_DVY, m] = v[i, 1] - v[j, 1]
                 lanes[IN_DVZ, m] = v[i, 2] - v[j, 2]
                 lanes[IN_WX, m] = ri * omega[i, 0] + rj * omega[j, 0]
@@ -255,16 +257,16 @@ def pair_forces(x, v, omega, radius, mass, n_owned, pair_row, nbr_j, nbr_image, 
                 lanes[IN_UZ, m] = hist[k, 2]
             contact_lanes(lanes, out, found, k_n, zeta2, k_t, eta_t_ratio, mu, dt)
             for m in range(found):
-                k = touched[m]
-                i = pair_row[k]
-                j = nbr_j[k]
+                k = as_index(touched[m])
+                i = as_index(pair_row[k])
+                j = as_index(nbr_j[k])
                 ri, rj = radius[i], radius[j]
                 hist[k, 0] = out[OUT_UX, m]
                 hist[k, 1] = out[OUT_UY, m]
                 hist[k, 2] = out[OUT_UZ, m]
                 dx, dy, dz = lanes[IN_DX, m], lanes[IN_DY, m], lanes[IN_DZ, m]
                 r = out[OUT_R, m]
-                owned = j < n_owned
+                owned = j < owned_rows
                 weight = 1.0 if owned else 0.5
                 contacts += weight
                 smaller = 2.0 * min(ri, rj)

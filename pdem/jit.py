@@ -1,5 +1,6 @@
 """One set of numba flags for every kernel of the project."""
 from llvmlite import ir
+import numpy as np
 from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
@@ -18,6 +19,16 @@ def kernel(fn):
 def inline(fn):
     """Small scalar laws, inlined into the loops that call them."""
     return njit(inline="always", **JIT)(fn)
+
+
+@inline
+def as_index(i):
+    """i (>= 0) as an unsigned index. numba makes every read at a signed index test it
+    for a negative value (Python's wrap-around), a test and a select per array and read,
+    which filled the hot loops: the list build's candidate loop was 1.35x as long, the
+    packing's sweep 1.13x (measured). Mixed with a signed integer an unsigned one
+    becomes a float: compare it with as_index(n), not n."""
+    return np.uint64(i)
 
 
 # Machine instructions numba does not expose, as LLVM intrinsics inlined into the

@@ -12,7 +12,7 @@ the halo along the slab axis, which then does not wrap (ghosts are the images).
 import numpy as np
 
 from .box import minimum_image
-from .jit import inline, kernel
+from .jit import as_index, inline, kernel
 
 
 class Frame:
@@ -188,15 +188,18 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
             sx, sy, sz = shift[s, 0], shift[s, 1], shift[s, 2]
             if unchecked:
                 image = code[s]
-                for k in range(run_begin[s], run_end[s]):
+                slot = as_index(count)
+                row = as_index(i)
+                for k in range(as_index(run_begin[s]), as_index(run_end[s])):
                     j = members[k]
                     dx = xi - xs[k, 0] - sx
                     dy = yi - xs[k, 1] - sy
                     dz = zi - xs[k, 2] - sz
                     reach = ri + xs[k, 3]
-                    nbr_j[count] = j
-                    nbr_image[count] = image
-                    count += (j > i) & (dx * dx + dy * dy + dz * dz < reach * reach)
+                    nbr_j[slot] = j
+                    nbr_image[slot] = image
+                    slot += as_index((as_index(j) > row) & (dx * dx + dy * dy + dz * dz < reach * reach))
+                count = np.int64(slot)
                 continue
             for k in range(run_begin[s], run_end[s]):
                 j = members[k]

@@ -6,7 +6,7 @@ import math
 import numpy as np
 
 from .errors import SceneError
-from .jit import inline, kernel
+from .jit import as_index, inline, kernel
 from .box import image_shifts, minimum_image
 from .neighbours import Frame, NeighbourList, axis_cell, pair_rows
 
@@ -46,10 +46,10 @@ def push_apart(x, radius, pair_row, nbr_j, nbr_image, n_pairs, shift, walls, hei
     row, whose end was mispredicted at every row)."""
     any_fixed = fixed.shape[0] == x.shape[0]
     worst = 0.0
-    for k in range(n_pairs):
-        i = np.int64(pair_row[k])
-        j = nbr_j[k]
-        code = nbr_image[k]
+    for k in range(as_index(n_pairs)):
+        i = as_index(pair_row[k])
+        j = as_index(nbr_j[k])
+        code = as_index(nbr_image[k])
         dx = x[i, 0] - x[j, 0] - shift[code, 0]
         dy = x[i, 1] - x[j, 1] - shift[code, 1]
         dz = x[i, 2] - x[j, 2] - shift[code, 2]

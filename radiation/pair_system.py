@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from pdem.errors import RunError
-from pdem.jit import kernel
+from pdem.jit import as_index, kernel
 
 
 @kernel
@@ -29,11 +29,11 @@ def gather_pairs(pair_i, pair_j, weight, values, n_owned, out):
     m = pair_i.shape[0]
     if m == 0:
         return
-    row = pair_i[0]
+    row = as_index(pair_i[0])
     own = 0.0
     value_i = values[row]
     for k in range(m):
-        i, j = pair_i[k], pair_j[k]
+        i, j = as_index(pair_i[k]), as_index(pair_j[k])
         if i != row:
             out[row] += own
             own = 0.0
