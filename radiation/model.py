@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from pdem.box import image_shifts, minimum_image
-from pdem.jit import kernel
+from pdem.jit import as_index, kernel
 from pdem.neighbours import NeighbourList
 from pdem.errors import RunError
 from pdem.ids import split_pair_key, unordered_pair_keys_of
@@ -115,7 +115,7 @@ def chord_conductances(pair_i, pair_j, AF, theta):
     (the numpy expression held six pair-sized temporaries at the run's memory peak)."""
     out = np.empty(pair_i.shape[0])
     for k in range(pair_i.shape[0]):
-        ti, tj = theta[pair_i[k]], theta[pair_j[k]]
+        ti, tj = theta[as_index(pair_i[k])], theta[as_index(pair_j[k])]
         out[k] = SIGMA * AF[k] * (ti + tj) * (ti * ti + tj * tj)
     return out
 
@@ -130,24 +130,24 @@ def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo,
     m = pair_i.shape[0]
     if m == 0:
         return
-    row = -1
+    row = as_index(pair_i[0])
     own = 0.0
     fx, fy, fz = 0.0, 0.0, 0.0
-    x_i, y_i, z_i, J_i = 0.0, 0.0, 0.0, 0.0
+    x_i, y_i, z_i, J_i = x[row, 0], x[row, 1], x[row, 2], J[row]
+    owned_rows = as_index(n_owned)
     for k in range(m):
-        i, j = pair_i[k], pair_j[k]
+        i, j = as_index(pair_i[k]), as_index(pair_j[k])
         if i != row:
-            if row >= 0:
-                q[row] += own
+            q[row] += own
             own = 0.0
             row = i
             x_i, y_i, z_i, J_i = x[i, 0], x[i, 1], x[i, 2], J[i]
         heat = AF[k] * (J[j] - J_i)
         own += heat
-        owned = j < n_owned
+        owned = j < owned_rows
         if owned:
             q[j] -= heat
-        c = pair_code[k]
+        c = as_index(pair_code[k])
         dx = x_i - x[j, 0] - shift[c, 0]
         dy = y_i - x[j, 1] - shift[c, 1]
         dz = z_i - x[j, 2] - shift[c, 2]
