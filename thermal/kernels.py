@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from pdem.jit import inline, kernel
+from pdem.jit import as_index, inline, kernel
 
 
 SURFACE_COLUMNS = 7     # per class: g, G_s, dT_s/dq_ext, g/(g+alpha), 1/(g+alpha), A, alpha
@@ -154,14 +154,14 @@ def advance_shells(T, n_owned, T_f, q_ext, factors, surface_factors, factor_clas
     # a block whose particles share one class (equal size, density, alpha) reads each
     # shell's factors as scalars; other blocks read their classes' per lane (a gather)
     scratch = np.empty((shells, SHELL_BLOCK))
-    lanes = np.empty(SHELL_BLOCK, dtype=np.int64)
+    lanes = np.empty(SHELL_BLOCK, dtype=np.uint64)      # unsigned: gathered without a wrap-around test
     for first in range(0, n_owned, SHELL_BLOCK):
         count = min(SHELL_BLOCK, n_owned - first)
         stop = first + count
-        c = factor_class[first]
+        c = as_index(factor_class[first])
         shared = True
         for p in range(count):
-            lanes[p] = factor_class[first + p]
+            lanes[p] = as_index(factor_class[first + p])
             shared = shared and lanes[p] == c
         q = q_ext[first:stop]
         if shared:
@@ -288,7 +288,7 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
         else:
             for p in range(count):
                 i = first + p
-                c = factor_class[i] if classes else i
+                c = as_index(factor_class[i] if classes else i)
                 t_free = (lumped[c, 0] * temperature[p] + heat[p] + lumped[c, 1] * T_f) * lumped[c, 2]
                 t_new = t_free
                 if held and codes[i] != 0:
