@@ -121,19 +121,16 @@ def chord_conductances(pair_i, pair_j, AF, theta):
 
 
 @kernel
-def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo, b_hi, q, flux):
-    """Q = AF (J_j - J_i) into i for every pair, owned ends updated, and the flux sum
-    of (5.47) over region B. As in gather_pairs, a row's own heat and the flux are
-    summed in registers (through memory, each pair waited for the last one's store),
-    and what depends on i alone is taken once per row (22 -> 14 ms on 2.6 million
-    pairs with region_weight's common case, most of it the flux)."""
+def _exchange(pair_i, pair_j, AF, J, n_owned, q):
+    """Q = AF (J_j - J_i) into i for every pair, owned ends updated. As in gather_pairs, a
+    row's own heat is summed in a register (through memory, each pair waited for the last
+    one's store)."""
     m = pair_i.shape[0]
     if m == 0:
         return
     row = as_index(pair_i[0])
     own = 0.0
-    fx, fy, fz = 0.0, 0.0, 0.0
-    x_i, y_i, z_i, J_i = x[row, 0], x[row, 1], x[row, 2], J[row]
+    J_i = J[row]
     owned_rows = as_index(n_owned)
     for k in range(m):
         i, j = as_index(pair_i[k]), as_index(pair_j[k])
@@ -141,24 +138,75 @@ def _exchange(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo,
             q[row] += own
             own = 0.0
             row = i
-            x_i, y_i, z_i, J_i = x[i, 0], x[i, 1], x[i, 2], J[i]
+            J_i = J[i]
         heat = AF[k] * (J[j] - J_i)
         own += heat
-        owned = j < owned_rows
-        if owned:
+        if j < owned_rows:
             q[j] -= heat
+    q[row] += own
+
+
+@kernel
+def _exchange_flux(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo, b_hi, flux):
+    """The flux sum of (5.47) over region B of _exchange's heat, w Q_ij r_ij with w the
+    branch's share inside B, halved for a ghost partner. Summed in registers, and what
+    depends on i alone taken once per row. It reads every partner's position and weighs
+    every branch: 3.7x the time of the heat alone (28.8 against 7.7 ms on 2.6 million
+    pairs), so it runs only when something reads it (DeferredFlux)."""
+    m = pair_i.shape[0]
+    if m == 0:
+        return
+    row = as_index(pair_i[0])
+    fx, fy, fz = 0.0, 0.0, 0.0
+    x_i, y_i, z_i, J_i = x[row, 0], x[row, 1], x[row, 2], J[row]
+    owned_rows = as_index(n_owned)
+    for k in range(m):
+        i, j = as_index(pair_i[k]), as_index(pair_j[k])
+        if i != row:
+            row = i
+            x_i, y_i, z_i, J_i = x[i, 0], x[i, 1], x[i, 2], J[i]
+        heat = AF[k] * (J[j] - J_i)
         c = as_index(pair_code[k])
         dx = x_i - x[j, 0] - shift[c, 0]
         dy = y_i - x[j, 1] - shift[c, 1]
         dz = z_i - x[j, 2] - shift[c, 2]
-        w = region_weight(y_i, dy, height, b_lo, b_hi) * (1.0 if owned else 0.5)
+        w = region_weight(y_i, dy, height, b_lo, b_hi) * (1.0 if j < owned_rows else 0.5)
         fx += w * heat * dx
         fy += w * heat * dy
         fz += w * heat * dz
-    q[row] += own
     flux[0] += fx
     flux[1] += fy
     flux[2] += fz
+
+
+class DeferredFlux:
+    """A flux sum (5.47) of a pairwise exchange, made from what its step left
+    (_exchange_flux's arguments, the positions copied) when it is first read: only the
+    samples and the checkpoints read it, and it was three quarters of the exchange's
+    time. The same value, to the bit, whenever it is read."""
+
+    def __init__(self):
+        self._value = np.zeros(3)
+        self._inputs = None
+
+    def defer(self, *inputs):
+        self._inputs = inputs
+
+    def drop(self):
+        """Forget the inputs (their step is being replaced): what they hold is freed."""
+        self._inputs = None
+
+    @property
+    def value(self):
+        if self._inputs is not None:
+            self._value = np.zeros(3)
+            _exchange_flux(*self._inputs, self._value)
+            self._inputs = None
+        return self._value
+
+    @value.setter
+    def value(self, flux):
+        self._value, self._inputs = np.array(flux, dtype=np.float64), None
 
 
 class RadiationModel(Model):
@@ -201,8 +249,8 @@ class RadiationModel(Model):
         self.builds_seen = -1
         self.updates = 0
         self.q_rad = np.zeros(0)         # explicit rates at the last update [W], owned
-        self.flux = np.zeros(3)           # of the explicit rates at the last update
-        self.flux_implicit = np.zeros(3)  # of the implicit increments of the last thermal step
+        self.explicit_flux = DeferredFlux()     # of the explicit rates at the last update
+        self.implicit_flux = DeferredFlux()     # of the implicit increments of the last thermal step
         self.escaping = math.nan         # area-weighted share of emission no neighbour within the cutoff receives
         self.pairs = None
         self.stored = None               # the last pair factors by id pair
@@ -358,7 +406,9 @@ class RadiationModel(Model):
         n = st.n_owned
         rebuilt = sim.nlist.builds != self.builds_seen
         due = self.updates % self.update_interval == 0
+        self.implicit_flux.drop()          # this thermal step makes its own
         if due or rebuilt:
+            self.explicit_flux.drop()      # before the new pairs exist beside what it holds
             fresh = due and (self.updates // self.update_interval) % self.view_factor_interval == 0
             if fresh or self.stored is None:
                 self._pair_factors(sim)
@@ -371,8 +421,8 @@ class RadiationModel(Model):
             shift = np.empty((27, 3))
             image_shifts(box.lengths, sim.pair_offset, shift)
             self.q_rad = np.zeros(n)
-            self.flux = np.zeros(3)
-            _exchange(pi, pj, af, J, n, st.x, shift, codes, thermal.height, b_lo, b_hi, self.q_rad, self.flux)
+            _exchange(pi, pj, af, J, n, self.q_rad)
+            self.explicit_flux.defer(pi, pj, af, J, n, st.x.copy(), shift, codes, thermal.height, b_lo, b_hi)
             if self.walls:             # not in the flux of 5.47, which is between particles
                 from_walls = self._from_walls(n) - self.wall_af.sum(axis=1) * J[:n]
                 self.q_rad += from_walls
@@ -420,11 +470,11 @@ class RadiationModel(Model):
             trial_surface - T_ref[:n], 1e-12, "the implicit radiative step")
         # the increments pairwise, their flux (5.47) too: the series report the heat moved
         increment = np.zeros(n)
-        self.flux_implicit = np.zeros(3)
         shift = np.empty((27, 3))
         image_shifts(sim.box.lengths, sim.pair_offset, shift)
-        _exchange(pi, pj, s, theta, n, sim.state.x, shift, self.pairs[3], thermal.height, b_lo, b_hi, increment,
-                  self.flux_implicit)
+        _exchange(pi, pj, s, theta, n, increment)
+        self.implicit_flux.defer(pi, pj, s, theta, n, sim.state.x.copy(), shift, self.pairs[3], thermal.height,
+                                 b_lo, b_hi)
         self.wall_heat = 0.0
         if self.walls:
             from_walls = -s_wall.sum(axis=1) * theta[:n]
@@ -440,14 +490,14 @@ class RadiationModel(Model):
         pairs = {"pair_factors": self.stored} if self.stored is not None else {}
         return Declared(fields=fields, pairs=pairs,
                         scalars={"updates": self.updates, "builds_seen": self.builds_seen, "escaping": self.escaping},
-                        accumulators={"flux": self.flux, "flux_implicit": self.flux_implicit,
+                        accumulators={"flux": self.explicit_flux.value, "flux_implicit": self.implicit_flux.value,
                                       "wall_heat": self.wall_heat, "wall_heat_explicit": self.wall_heat_explicit})
 
     def restore(self, scalars, accumulators):
         self.updates, self.builds_seen = int(scalars["updates"]), int(scalars["builds_seen"])
         self.escaping = float(scalars["escaping"])
         a = accumulators
-        self.flux, self.flux_implicit = np.array(a["flux"], dtype=np.float64), np.array(a["flux_implicit"], dtype=np.float64)
+        self.explicit_flux.value, self.implicit_flux.value = a["flux"], a["flux_implicit"]
         self.wall_heat, self.wall_heat_explicit = float(a["wall_heat"]), float(a["wall_heat_explicit"])
 
     def adopt(self, sim, fields, pairs):

@@ -624,3 +624,31 @@ def test_hot_walls_radiate_to_the_particles_they_see():
     off = simulation(tables, x=x, v=[[0, 0, 0]] * 3, radius=[R] * 3)
     off.thermal.step(off)
     assert np.all(off.thermal.radiation.q_rad == 0.0)
+
+
+def test_the_flux_series_is_the_same_whenever_it_is_read():
+    """The radiative flux (5.47) is made only when a sample or a checkpoint reads it
+    (radiation.model.DeferredFlux): read every step or every fifth, the q_rad series of
+    the same sheared run agrees to the bit where both have it, with the explicit rates
+    updated every second thermal step (so a read sees an update made steps before, at
+    positions that have moved since)."""
+    from conftest import simulation
+    tables = {"particles": {"volume_fraction": 0.5, "diameter": 1e-3, "density": 2500.0, "seed": 4},
+              "box": {"boundary": "lees_edwards", "size_in_diameters": [8, 8, 8]},
+              "shear": {"rate": 10.0, "gdot_star": 0.05}, "contact": {"friction": 0.5},
+              "thermal": {"model": "lumped", "conductivity": 1.0, "peclet": 1.0, "biot": 1.0, "top_temperature": 1200.0,
+                          "bottom_temperature": 1000.0, "fixed_region_thickness": 2e-3, "coupling_interval": 2},
+              "radiation": {"model": "view_factor", "emissivity": 0.8, "update_interval": 2}}
+    series = []
+    for every in (1, 5):
+        sim = simulation(tables)
+        rows = {}
+        for step in range(1, 31):
+            sim.run(1)
+            if step % every == 0:
+                rows[step] = sim.sample()["q_rad"]
+        series.append(rows)
+    common = sorted(set(series[0]) & set(series[1]))
+    assert len(common) == 6 and any(np.any(series[0][s] != 0.0) for s in common)
+    for step in common:
+        assert np.array_equal(series[0][step], series[1][step]), step

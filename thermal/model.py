@@ -425,7 +425,8 @@ class ThermalModel(Model):
             "mean_temperature": domain.sum(float(np.sum(t_vol))) / max(domain.sum(float(n)), 1.0),
         }
         if self.radiation is not None:
-            row["q_rad"] = domain.sum(self.radiation.flux + self.radiation.flux_implicit) / volume_b     # (5.47)
+            flux = self.radiation.explicit_flux.value + self.radiation.implicit_flux.value
+            row["q_rad"] = domain.sum(flux) / volume_b     # (5.47)
             row["q_tot"] = row["q_conv"] + row["q_cond"] + row["q_rad"]      # (5.49)
             # share of the emission no neighbour within the cutoff receives (widen the cutoff if large)
             row["radiation_escaping"] = self.radiation.escaping
