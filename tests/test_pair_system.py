@@ -10,7 +10,7 @@ from numba import njit
 
 from decomposition.serial import SerialDomain
 from pdem.ids import unordered_pair_key, unordered_pair_keys_of
-from radiation.model import _exchange, kept_by_row
+from radiation.model import DeferredFlux, _exchange, _exchange_flux, kept_by_row
 from radiation.pair_system import gather_pairs, pair_weight_sums, solve_pair_system
 from thermal.kernels import branch_share_in_region
 
@@ -80,11 +80,16 @@ def test_the_exchange_is_the_dense_one_and_its_flux_weighs_every_branch(by_row):
     codes = rng.integers(0, 27, len(pi)).astype(np.int8)
     J = rng.uniform(1.0, 3.0, n_total)
     q, flux = np.zeros(n), np.zeros(3)
-    _exchange(pi, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi, q, flux)
+    _exchange(pi, pj, AF, J, n, q)
+    _exchange_flux(pi, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi, flux)
     W = dense(pi, pj, AF, n, n_total)
     assert np.allclose(q, W @ J - W.sum(axis=1) * J[:n], rtol=1e-12, atol=1e-12)
     expected = reference_flux(pi, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi)
     assert np.allclose(flux, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+    # made when read, from the inputs left for it: the same sum
+    deferred = DeferredFlux()
+    deferred.defer(pi, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi)
+    assert np.array_equal(deferred.value, flux) and np.array_equal(deferred.value, flux)
 
 
 def test_kept_pairs_come_by_row_in_their_order_within_it():
