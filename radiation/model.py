@@ -251,6 +251,7 @@ class RadiationModel(Model):
         self.q_rad = np.zeros(0)         # explicit rates at the last update [W], owned
         self.explicit_flux = DeferredFlux()     # of the explicit rates at the last update
         self.implicit_flux = DeferredFlux()     # of the implicit increments of the last thermal step
+        self._positions = None                  # (step, copy of x) the deferred fluxes read
         self.escaping = math.nan         # area-weighted share of emission no neighbour within the cutoff receives
         self.pairs = None
         self.stored = None               # the last pair factors by id pair
@@ -394,6 +395,13 @@ class RadiationModel(Model):
         raise RunError(f"the reflection iteration did not fall below radiation.reflection_tolerance = {self.i_break:g} "
                        f"in {MAX_BOUNCES} bounces; raise it or set radiation.reflection = 'exact'", collective=True)
 
+    def _positions_now(self, sim):
+        """A copy of the positions (owned and ghosts) for the deferred fluxes, one per step:
+        the update and the implicit step of a thermal step share it."""
+        if self._positions is None or self._positions[0] != sim.step_count:
+            self._positions = (sim.step_count, sim.state.x.copy())
+        return self._positions[1]
+
     def _from_walls(self, n):
         """sum over the walls of A_i F_i,wall J_wall (zero without radiating walls)."""
         return self.wall_af @ self.wall_J if self.walls else np.zeros(n)
@@ -407,6 +415,7 @@ class RadiationModel(Model):
         rebuilt = sim.nlist.builds != self.builds_seen
         due = self.updates % self.update_interval == 0
         self.implicit_flux.drop()          # this thermal step makes its own
+        self._positions = None
         if due or rebuilt:
             self.explicit_flux.drop()      # before the new pairs exist beside what it holds
             fresh = due and (self.updates // self.update_interval) % self.view_factor_interval == 0
@@ -422,7 +431,8 @@ class RadiationModel(Model):
             image_shifts(box.lengths, sim.pair_offset, shift)
             self.q_rad = np.zeros(n)
             _exchange(pi, pj, af, J, n, self.q_rad)
-            self.explicit_flux.defer(pi, pj, af, J, n, st.x.copy(), shift, codes, thermal.height, b_lo, b_hi)
+            self.explicit_flux.defer(pi, pj, af, J, n, self._positions_now(sim), shift, codes, thermal.height,
+                                     b_lo, b_hi)
             if self.walls:             # not in the flux of 5.47, which is between particles
                 from_walls = self._from_walls(n) - self.wall_af.sum(axis=1) * J[:n]
                 self.q_rad += from_walls
@@ -473,7 +483,7 @@ class RadiationModel(Model):
         shift = np.empty((27, 3))
         image_shifts(sim.box.lengths, sim.pair_offset, shift)
         _exchange(pi, pj, s, theta, n, increment)
-        self.implicit_flux.defer(pi, pj, s, theta, n, sim.state.x.copy(), shift, self.pairs[3], thermal.height,
+        self.implicit_flux.defer(pi, pj, s, theta, n, self._positions_now(sim), shift, self.pairs[3], thermal.height,
                                  b_lo, b_hi)
         self.wall_heat = 0.0
         if self.walls:
