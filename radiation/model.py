@@ -251,7 +251,7 @@ class RadiationModel(Model):
         self.q_rad = np.zeros(0)         # explicit rates at the last update [W], owned
         self.explicit_flux = DeferredFlux()     # of the explicit rates at the last update
         self.implicit_flux = DeferredFlux()     # of the implicit increments of the last thermal step
-        self._positions = None                  # (step, copy of x) the deferred fluxes read
+        self._positions = None                  # the copy of x this thermal step's deferred fluxes read
         self.escaping = math.nan         # area-weighted share of emission no neighbour within the cutoff receives
         self.pairs = None
         self.stored = None               # the last pair factors by id pair
@@ -396,11 +396,11 @@ class RadiationModel(Model):
                        f"in {MAX_BOUNCES} bounces; raise it or set radiation.reflection = 'exact'", collective=True)
 
     def _positions_now(self, sim):
-        """A copy of the positions (owned and ghosts) for the deferred fluxes, one per step:
-        the update and the implicit step of a thermal step share it."""
-        if self._positions is None or self._positions[0] != sim.step_count:
-            self._positions = (sim.step_count, sim.state.x.copy())
-        return self._positions[1]
+        """A copy of the positions (owned and ghosts) for the deferred fluxes: the update and
+        the implicit step of a thermal step share it (heat() forgets it as the step begins)."""
+        if self._positions is None:
+            self._positions = sim.state.x.copy()
+        return self._positions
 
     def _from_walls(self, n):
         """sum over the walls of A_i F_i,wall J_wall (zero without radiating walls)."""
@@ -414,8 +414,8 @@ class RadiationModel(Model):
         n = st.n_owned
         rebuilt = sim.nlist.builds != self.builds_seen
         due = self.updates % self.update_interval == 0
-        self.implicit_flux.drop()          # this thermal step makes its own
-        self._positions = None
+        self.implicit_flux.drop()          # this thermal step makes its own,
+        self._positions = None             # from its own positions
         if due or rebuilt:
             self.explicit_flux.drop()      # before the new pairs exist beside what it holds
             fresh = due and (self.updates // self.update_interval) % self.view_factor_interval == 0
@@ -478,7 +478,7 @@ class RadiationModel(Model):
         theta, self.iterations_implicit = solve_pair_system(
             domain, (pi, pj, s), kappa + sums, kappa * (trial_surface - T_ref[:n]), len(T_ref),
             trial_surface - T_ref[:n], 1e-12, "the implicit radiative step")
-        # the increments pairwise, their flux (5.47) too: the series report the heat moved
+        # the increments pairwise, their flux (5.47) too when read: the series report the heat moved
         increment = np.zeros(n)
         shift = np.empty((27, 3))
         image_shifts(sim.box.lengths, sim.pair_offset, shift)
