@@ -15,7 +15,6 @@ Hooks, all optional; every one is timed under the model's `phase`:
     snapshot_fields(sim)       its per-particle snapshot columns (owned rows)
 """
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 
@@ -65,15 +64,27 @@ class Timers(dict):
         super().__init__(dict.fromkeys(phases, 0.0))
         self._inner = []
 
-    @contextmanager
     def phase(self, name):
-        t0 = time.perf_counter()
-        self._inner.append(0.0)
-        try:
-            yield
-        finally:
-            elapsed = time.perf_counter() - t0
-            inner = self._inner.pop()
-            self[name] = self.get(name, 0.0) + elapsed - inner
-            if self._inner:
-                self._inner[-1] += elapsed
+        """A context timing `name` (a class, not a generator: the step times a phase
+        every step, and contextlib's machinery took a few microseconds of it)."""
+        return _Phase(self, name)
+
+
+class _Phase:
+    __slots__ = ("timers", "name", "t0")
+
+    def __init__(self, timers, name):
+        self.timers, self.name = timers, name
+
+    def __enter__(self):
+        self.timers._inner.append(0.0)
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exception):
+        elapsed = time.perf_counter() - self.t0
+        timers = self.timers
+        inner = timers._inner.pop()
+        timers[self.name] = timers.get(self.name, 0.0) + elapsed - inner
+        if timers._inner:
+            timers._inner[-1] += elapsed
+        return False

@@ -239,9 +239,9 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
     (C/dt + alpha A) per particle, `lumped` from lumped_factors, per class (one class:
     scalars, the loop reads nothing per particle but T, q_ext and G) or per particle;
     limits (two entries: else skipped) receive coupling_ratios' two ratios (no surface
-    node: the first is 0) from the same loop, and consume is as in advance_shells. One
-    loop per block over slices of it (the ratios' pass, the clearing and the update apart
-    cost 2.5x: each its own pass over memory, and the indexed loops were not vectorised).
+    node: the first is 0) from the same loop, and consume is as in advance_shells. Blocks
+    over slices of the arrays (the ratios' pass, the clearing and the update as passes of
+    their own cost 2.5x, and the indexed loops were not vectorised).
     codes, band, x, ... T_top: the held regions (hold_codes; no codes: none held), the
     codes of the `band` rows first set from their centres, then in the update a held
     particle takes its region's temperature by a select (the held rows as an indexed
@@ -256,6 +256,9 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
     held = codes.shape[0] == n_owned
     cap, h_area, inverse = lumped[0, 0], lumped[0, 1], lumped[0, 2]
     inverse_one = inverse_capacity.shape[0] == 1
+    # the thermal step of one class: the update, the maxima of G and the clearing in one
+    # loop per block (as three loops the step took 1.05-1.1x as long)
+    fused = one and want_limits and inverse_one and consume and not want_response
     transfer = np.empty(SHELL_BLOCK)
     gain = np.zeros(SHELL_BLOCK)
     largest = np.zeros(SHELL_BLOCK)     # running maxima per lane (a maximum is exact in any order)
@@ -269,6 +272,33 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
         stop = first + count
         temperature, heat, surface = T[0, first:stop], q_ext[first:stop], T_surface[first:stop]
         exchange = conductance[first:stop]
+        if fused and held:
+            code = codes[first:stop]
+            for p in range(count):
+                t_free = (cap * temperature[p] + heat[p] + source) * inverse
+                target = T_bottom if code[p] == HELD_BOTTOM else T_top
+                t_new = t_free if code[p] == 0 else target
+                temperature[p] = t_new
+                surface[p] = t_new
+                transfer[p] = h_area * (t_free - T_f)
+                gain[p] = cap * (t_new - t_free)
+                largest[p] = max(largest[p], exchange[p])
+                heat[p] = 0.0
+                exchange[p] = 0.0
+            total += lane_sum(transfer, count)
+            added += lane_sum(gain, count)
+            continue
+        if fused:
+            for p in range(count):
+                t_new = (cap * temperature[p] + heat[p] + source) * inverse
+                temperature[p] = t_new
+                surface[p] = t_new
+                transfer[p] = h_area * (t_new - T_f)
+                largest[p] = max(largest[p], exchange[p])
+                heat[p] = 0.0
+                exchange[p] = 0.0
+            total += lane_sum(transfer, count)
+            continue
         if one and held:
             code = codes[first:stop]
             for p in range(count):

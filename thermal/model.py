@@ -155,15 +155,34 @@ class ThermalModel(Model):
         y = np.mod(x[:n, 1], self.height)
         return ((y >= self.th.region) & (y < self.height - self.th.region)).astype(np.float64)
 
+    def uniform(self, state, n):
+        """Whether the owned particles are all of one radius and mass (kept per layout): their
+        per-particle constants are then those of the first, made once (the powers of every
+        radius took a third of a millisecond per layout at 11,000 particles)."""
+        if "uniform" not in self._cache:
+            radius, mass = state.radius[:n], state.mass[:n]
+            self._cache["uniform"] = bool(n) and bool(np.all(radius == radius[0]) and np.all(mass == mass[0]))
+        return self._cache["uniform"]
+
+    def _per_particle(self, state, n, of_rows):
+        """of_rows(m), a constant of each of the first m owned rows, for all n: computed for
+        the first row alone when the particles are uniform."""
+        if self.uniform(state, n):
+            return np.full(n, of_rows(1)[0])
+        return of_rows(n)
+
     def rho_c(self, state, n):
         if "rho_c" not in self._cache:
-            self._cache["rho_c"] = state.mass[:n] / (4.0 / 3.0 * math.pi * state.radius[:n] ** 3) * self.cp
+            self._cache["rho_c"] = self._per_particle(
+                state, n, lambda m: state.mass[:m] / (4.0 / 3.0 * math.pi * state.radius[:m] ** 3) * self.cp)
         return self._cache["rho_c"]
 
     def surface_capacity(self, state, n):
         if "capacity" not in self._cache:
             surface_cell = 1.0 - ((self.shells - 1) / self.shells) ** 3
-            self._cache["capacity"] = self.rho_c(state, n) * 4.0 / 3.0 * math.pi * state.radius[:n] ** 3 * surface_cell
+            rho_c = self.rho_c(state, n)
+            self._cache["capacity"] = self._per_particle(
+                state, n, lambda m: rho_c[:m] * 4.0 / 3.0 * math.pi * state.radius[:m] ** 3 * surface_cell)
         return self._cache["capacity"]
 
     def alpha(self, state, n, volume_fraction_of_bins):
@@ -190,6 +209,8 @@ class ThermalModel(Model):
             return self._cache["factors"]
         # one elimination per class of equal (radius, rho c, alpha): the kernel then reads a
         # small table instead of 400 bytes per particle (a polydisperse bed keeps one each)
+        if n and self.uniform(st, n) and self.th.nusselt != "gunn":     # alpha follows the radius
+            return self._made_factors(np.array([[st.radius[0], rho_c[0], alpha[0]]]), np.zeros(n, dtype=np.int32))
         keys = np.stack([st.radius[:n], rho_c[:n], alpha[:n]], axis=1)
         if n and np.all(keys == keys[0]):
             classes, factor_class = keys[:1], np.zeros(n, dtype=np.int32)
@@ -200,6 +221,10 @@ class ThermalModel(Model):
             factor_class = factor_class.reshape(-1).astype(np.int32)
             if len(classes) > n // 4:                  # hardly shared: the particles' own rows read best
                 classes, factor_class = keys, np.empty(0, dtype=np.int32)
+        return self._made_factors(classes, factor_class)
+
+    def _made_factors(self, classes, factor_class):
+        """factors' tables of these classes (rows: radius, rho c, alpha), kept but under Gunn."""
         radius, rho_c_class, alpha_class = (np.ascontiguousarray(classes[:, k]) for k in range(3))
         if self.shells == 1:
             table, surface = _NO_SHELL_TABLE, lumped_factors(len(classes), radius, rho_c_class, alpha_class, self.dt)
