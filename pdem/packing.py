@@ -6,7 +6,7 @@ import math
 import numpy as np
 
 from .errors import SceneError
-from .jit import as_index, inline, kernel
+from .jit import as_index, inline, kernel, prefetch_item
 from .box import image_shifts, minimum_image
 from .neighbours import Frame, NeighbourList, axis_cell, pair_rows
 
@@ -109,6 +109,134 @@ def push_off_walls(x, radius, rows, height, move, fixed):
         if move and not (any_fixed and fixed[i]):
             x[i, 1] = min(max(x[i, 1], r), height - r)
     return worst
+
+
+@kernel
+def insert_sequentially(candidates, next_candidate, order, done, radius, y_low, y_span, box, periodic, side, ncell,
+                        slots, counts, x):
+    """Random sequential insertion: particles order[done:], in turn, each at the first
+    of the candidates (uniform in the unit cube, from next_candidate on) where its
+    sphere of `radius` overlaps none placed before, mapped into the box (y into
+    y_low + y_span u, walls' room). The placed spheres are kept by cell (cells of `side`,
+    at least the largest diameter, ncell per axis, at least 3 along a periodic axis):
+    slots[cell, k] = x, y, z, r, counts[cell] of them. Returns (particles done, next
+    candidate, 1 if a cell is full (grow the slots and call again), else 0: all done, or
+    the candidates ran out). (Reading the 27 cells' slots as nine runs of fixed length,
+    without counts or branches, took twice as long: most cells hold none or one.)"""
+    capacity = slots.shape[1]
+    c = next_candidate
+    for k in range(done, order.shape[0]):
+        i = as_index(order[k])
+        r = radius[i]
+        while True:
+            if c >= candidates.shape[0]:
+                return k, c, 0
+            ahead = c + INSERTION_LOOKAHEAD     # its cells read now: each candidate's are apart in memory
+            if ahead < candidates.shape[0]:
+                qx = min(int(candidates[ahead, 0] * box[0] / side[0]), ncell[0] - 1)
+                qy = min(int(candidates[ahead, 1] * box[1] / side[1]), ncell[1] - 1)
+                qz = min(int(candidates[ahead, 2] * box[2] / side[2]), ncell[2] - 1)
+                for ax in range(-1, 2):
+                    for ay in range(-1, 2):
+                        run = ((qx + ax) % ncell[0] * ncell[1] + (qy + ay) % ncell[1]) * ncell[2]
+                        for az in range(-1, 2):
+                            prefetch_item(slots, run + (qz + az) % ncell[2])
+                        prefetch_item(counts, run + qz)
+            px = candidates[c, 0] * box[0]
+            py = y_low[i] + candidates[c, 1] * y_span[i]
+            pz = candidates[c, 2] * box[2]
+            c += 1
+            home = (min(int(px / side[0]), ncell[0] - 1), min(int(py / side[1]), ncell[1] - 1),
+                    min(int(pz / side[2]), ncell[2] - 1))
+            free = True
+            for ax in range(-1, 2):
+                cx, sx = home[0] + ax, 0.0
+                if cx < 0 or cx >= ncell[0]:
+                    if not periodic[0]:
+                        continue
+                    sx = box[0] if cx < 0 else -box[0]       # the cell's spheres seen from p's side
+                    cx %= ncell[0]
+                for ay in range(-1, 2):
+                    cy, sy = home[1] + ay, 0.0
+                    if cy < 0 or cy >= ncell[1]:
+                        if not periodic[1]:
+                            continue
+                        sy = box[1] if cy < 0 else -box[1]
+                        cy %= ncell[1]
+                    for az in range(-1, 2):
+                        cz, sz = home[2] + az, 0.0
+                        if cz < 0 or cz >= ncell[2]:
+                            if not periodic[2]:
+                                continue
+                            sz = box[2] if cz < 0 else -box[2]
+                            cz %= ncell[2]
+                        cell = (cx * ncell[1] + cy) * ncell[2] + cz
+                        for m in range(counts[cell]):
+                            dx = px - slots[cell, m, 0] + sx
+                            dy = py - slots[cell, m, 1] + sy
+                            dz = pz - slots[cell, m, 2] + sz
+                            reach = r + slots[cell, m, 3]
+                            free &= dx * dx + dy * dy + dz * dz >= reach * reach
+                        if not free:
+                            break
+                    if not free:
+                        break
+                if not free:
+                    break
+            if free:
+                cell = (home[0] * ncell[1] + home[1]) * ncell[2] + home[2]
+                if counts[cell] == capacity:
+                    return k, c - 1, 1
+                slots[cell, counts[cell], 0] = px
+                slots[cell, counts[cell], 1] = py
+                slots[cell, counts[cell], 2] = pz
+                slots[cell, counts[cell], 3] = r
+                counts[cell] += 1
+                x[i, 0] = px
+                x[i, 1] = py
+                x[i, 2] = pz
+                break
+    return order.shape[0], c, 0
+
+
+INSERTION_LOOKAHEAD = 4           # candidates ahead whose cells insert_sequentially prefetches (0.5x the time; 8 and 16 no better)
+
+
+def sequential_insertion(radius, wall_radius, box, walls, rng):
+    """Positions of spheres of `radius` none of which overlap, placed one after the other
+    (largest first) where uniform draws from `rng` find room (insert_sequentially); y
+    kept wall_radius off the walls. None where the box is under three largest diameters
+    along a periodic axis (then uniform draws are as good)."""
+    n = len(radius)
+    periodic = np.array([True, not walls, True])
+    # cells of about one particle each, at least the largest diameter wide: a cell's slots
+    # fill one cache line, and the stencil's 27 cells stay in cache (cells of the diameter
+    # alone, 0.2 particles each, took twice as long: the stencil read memory)
+    side = max(2.0 * float(radius.max()), float(np.prod(box) / n) ** (1.0 / 3.0)) if n else 1.0
+    ncell = np.floor(box / side).astype(np.int64)
+    if not n or np.any(ncell[periodic] < 3):
+        return None
+    ncell = np.maximum(ncell, 1)
+    side = box / ncell
+    y_low, y_span = (wall_radius, box[1] - 2.0 * wall_radius) if walls else (np.zeros(n), np.full(n, box[1]))
+    order = np.argsort(-radius, kind="stable")
+    x = np.empty((n, 3))
+    capacity = 4
+    # single precision: the start only needs to be even, the sweeps that follow are exact
+    slots = np.empty((int(np.prod(ncell)), capacity, 4), dtype=np.float32)
+    counts = np.zeros(int(np.prod(ncell)), dtype=np.int32)
+    done, c = 0, 0
+    candidates = np.zeros((0, 3))
+    while done < n:
+        done, c, full = insert_sequentially(candidates, c, order, done, radius, y_low, y_span, box, periodic, side,
+                                            ncell, slots, counts, x)
+        if full:       # room for twice as many per cell, the placed ones copied over
+            grown = np.empty((slots.shape[0], 2 * capacity, 4), dtype=np.float32)
+            grown[:, :capacity] = slots
+            slots, capacity = grown, 2 * capacity
+        elif done < n:
+            candidates, c = rng.uniform(0.0, 1.0, (max(n, 1024), 3)), 0
+    return x
 
 
 @kernel
@@ -239,6 +367,7 @@ PACKING_SKIN = 0.5          # list skin of the packing sweeps, in largest diamet
                             # moves are long, and rebuilds, not sweeps, were the cost)
 RELAX = 1.8                 # of each overlap per Gauss-Seidel visit (over-relaxed: half the sweeps of 1.3)
 JAMMED_RELAX = 1.3          # the same near random close packing, where 1.8 diverges
+INSERTION_SIZE = 0.9         # of the first stage's radii, where the start is inserted without overlaps
 STAGE_TOLERANCE = 0.2       # overlaps left at the inflation stages (only the last one is held to the tolerance)
 
 
@@ -364,7 +493,8 @@ class OverlapSweeps:
 def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=10):
     """Positions for spheres of the given diameters with overlaps below `tolerance`.
 
-    1. Insert at phi = 0.25 and inflate in stages, removing overlaps after each
+    1. Insert at phi = 0.25 (one by one without overlaps at INSERTION_SIZE of that
+       size, sequential_insertion) and inflate in stages, removing overlaps after each
        (fast up to phi ~ 0.6 for monodisperse spheres).
     2. Near random close packing that jams (phi_J ~ 0.634 for a quench), so then
        over-inflate by 5 % and shrink back slowly while pushing (the force-biased
@@ -373,11 +503,16 @@ def random_packing(diameters, box_lengths, walls, tolerance, rng, stages=10):
     box = np.asarray(box_lengths, dtype=np.float64)
     n = len(diameters)
     radius = 0.5 * np.asarray(diameters, dtype=np.float64)
-    x = rng.uniform(0.0, 1.0, (n, 3)) * box
-    if walls:
-        x[:, 1] = radius + rng.uniform(0.0, 1.0, n) * (box[1] - 2 * radius)
     phi = np.sum(np.pi / 6 * diameters ** 3) / np.prod(box)
     start_scale = min(1.0, (0.25 / phi) ** (1.0 / 3.0))
+    # inserted one by one without overlaps at INSERTION_SIZE of the first stage's size:
+    # the stages then start from an even bed (uniform draws overlap at random, and their
+    # first stage alone took a fifth of the sweeps and a third of the list builds)
+    x = sequential_insertion(INSERTION_SIZE * start_scale * radius, radius, box, walls, rng)
+    if x is None:
+        x = rng.uniform(0.0, 1.0, (n, 3)) * box
+        if walls:
+            x[:, 1] = radius + rng.uniform(0.0, 1.0, n) * (box[1] - 2 * radius)
     sweeps = OverlapSweeps(x, radius, box, [True, not walls, True], walls, box[1])
     sweep = sweeps.sweep
 

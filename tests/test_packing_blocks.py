@@ -213,7 +213,10 @@ def test_the_extra_list_holds_every_near_pair_of_the_particles_that_moved_far(wa
     sweeps = OverlapSweeps(x0.copy(), radius.copy(), box, [True, not walls, True], walls, box[1])
     sweeps._ensure_list(1.0)
     limit = 0.5 * PACKING_SKIN * sweeps.d_max
-    fast = rng.choice(n, 30, replace=False)
+    # the fast ones where a wall does not clip their move (it would leave them below the limit)
+    room = (np.abs(sweeps.x[:, 1] - 0.5 * box[1]) < 0.5 * box[1] - sweeps.radius - 2.4 * limit if walls
+            else np.ones(n, bool))
+    fast = rng.choice(np.nonzero(room)[0], 30, replace=False)
     step = rng.normal(size=(n, 3))
     step /= np.linalg.norm(step, axis=1)[:, None]
     length = rng.uniform(0.0, 0.8 * limit, n)
@@ -276,3 +279,34 @@ def test_the_same_particles_for_any_slabs_between_walls():
     got_x = np.concatenate([p[0] for p in parts])
     a, b = np.argsort(whole[2]), np.argsort(got_ids)
     assert np.array_equal(whole[2][a], got_ids[b]) and np.array_equal(whole[0][a], got_x[b])
+
+
+@pytest.mark.parametrize("walls", [False, True])
+@pytest.mark.parametrize("sizes", ["mono", "wide"])
+def test_sequential_insertion_places_every_sphere_without_overlap(walls, sizes):
+    """The packing's start (sequential_insertion): every sphere placed, none overlapping
+    another across the periodic faces (a tree search of all pairs), centres in the box
+    and a wall radius off the walls, the same from the same seed. Wide sizes (0.1-1)
+    put dozens in a cell, so the cells' slots grow on the way; a dense insertion
+    (phi 0.3 of the inserted spheres) runs out of candidates and draws more."""
+    from pdem.packing import sequential_insertion
+    rng = np.random.default_rng(8)
+    box = np.array([9.0, 7.0, 11.0])
+    n = 1500 if sizes == "mono" else 6000
+    radius = np.full(n, 0.5) if sizes == "mono" else rng.uniform(0.05, 0.5, n)
+    volume = np.sum(4.0 / 3.0 * math.pi * radius ** 3)
+    inserted = radius * (0.3 * box.prod() / volume) ** (1.0 / 3.0)      # phi 0.3: several draws each
+    wall_radius = 1.2 * inserted
+    x = sequential_insertion(inserted, wall_radius, box, walls, np.random.default_rng(5))
+    assert np.array_equal(x, sequential_insertion(inserted, wall_radius, box, walls, np.random.default_rng(5)))
+    assert np.all((x >= 0.0) & (x < box))
+    if walls:
+        assert np.all(x[:, 1] >= wall_radius) and np.all(x[:, 1] <= box[1] - wall_radius)
+    tree_box = box.copy()
+    shifted = x.copy()
+    if walls:                                  # no wrap in y
+        tree_box[1] = 4.0 * box[1]
+        shifted[:, 1] += box[1]
+    pairs, d = _pairs(shifted, tree_box, 3.0 * inserted.max())
+    gap = np.linalg.norm(d, axis=1) - inserted[pairs[:, 0]] - inserted[pairs[:, 1]]
+    assert len(pairs) and gap.min() >= -1e-5 * inserted.max()      # single-precision cells
