@@ -117,12 +117,13 @@ def insert_sequentially(candidates, next_candidate, order, done, radius, y_low, 
     """Random sequential insertion: particles order[done:], in turn, each at the first
     of the candidates (uniform in the unit cube, from next_candidate on) where its
     sphere of `radius` overlaps none placed before, mapped into the box (y into
-    y_low + y_span u, walls' room). The placed spheres are kept by cell (cells of `side`,
-    at least the largest diameter, ncell per axis, at least 3 along a periodic axis):
-    slots[cell, k] = x, y, z, r, counts[cell] of them. Returns (particles done, next
+    y_low + y_span u, walls' room). The placed spheres are kept by cell: slots[cell, k] =
+    x, y, z, r, counts[cell] of them; cells of `side`, at least twice the largest
+    diameter, so the spheres a candidate can touch lie in the 2 x 2 x 2 cells around the
+    corner of its cell it is nearest to (8 cells of ~3 spheres read faster than 27 of
+    ~1), ncell per axis, at least 2 along a periodic axis. Returns (particles done, next
     candidate, 1 if a cell is full (grow the slots and call again), else 0: all done, or
-    the candidates ran out). (Reading the 27 cells' slots as nine runs of fixed length,
-    without counts or branches, took twice as long: most cells hold none or one.)"""
+    the candidates ran out)."""
     capacity = slots.shape[1]
     c = next_candidate
     for k in range(done, order.shape[0]):
@@ -133,38 +134,39 @@ def insert_sequentially(candidates, next_candidate, order, done, radius, y_low, 
                 return k, c, 0
             ahead = c + INSERTION_LOOKAHEAD     # its cells read now: each candidate's are apart in memory
             if ahead < candidates.shape[0]:
-                qx = min(int(candidates[ahead, 0] * box[0] / side[0]), ncell[0] - 1)
-                qy = min(int(candidates[ahead, 1] * box[1] / side[1]), ncell[1] - 1)
-                qz = min(int(candidates[ahead, 2] * box[2] / side[2]), ncell[2] - 1)
-                for ax in range(-1, 2):
-                    for ay in range(-1, 2):
-                        run = ((qx + ax) % ncell[0] * ncell[1] + (qy + ay) % ncell[1]) * ncell[2]
-                        for az in range(-1, 2):
-                            prefetch_item(slots, run + (qz + az) % ncell[2])
-                        prefetch_item(counts, run + qz)
+                qx = candidates[ahead, 0] * box[0] / side[0]
+                qy = candidates[ahead, 1] * box[1] / side[1]
+                qz = candidates[ahead, 2] * box[2] / side[2]
+                lx, ly, lz = int(qx + 0.5) - 1, int(qy + 0.5) - 1, int(qz + 0.5) - 1
+                for ax in range(2):
+                    for ay in range(2):
+                        run = ((lx + ax) % ncell[0] * ncell[1] + (ly + ay) % ncell[1]) * ncell[2]
+                        for az in range(2):
+                            prefetch_item(slots, run + (lz + az) % ncell[2])
+                        prefetch_item(counts, run + (lz + 1) % ncell[2])
             px = candidates[c, 0] * box[0]
             py = y_low[i] + candidates[c, 1] * y_span[i]
             pz = candidates[c, 2] * box[2]
             c += 1
-            home = (min(int(px / side[0]), ncell[0] - 1), min(int(py / side[1]), ncell[1] - 1),
-                    min(int(pz / side[2]), ncell[2] - 1))
+            # the lower of the two cells per axis: the home cell's neighbour on p's side
+            low = (int(px / side[0] + 0.5) - 1, int(py / side[1] + 0.5) - 1, int(pz / side[2] + 0.5) - 1)
             free = True
-            for ax in range(-1, 2):
-                cx, sx = home[0] + ax, 0.0
+            for ax in range(2):
+                cx, sx = low[0] + ax, 0.0
                 if cx < 0 or cx >= ncell[0]:
                     if not periodic[0]:
                         continue
                     sx = box[0] if cx < 0 else -box[0]       # the cell's spheres seen from p's side
                     cx %= ncell[0]
-                for ay in range(-1, 2):
-                    cy, sy = home[1] + ay, 0.0
+                for ay in range(2):
+                    cy, sy = low[1] + ay, 0.0
                     if cy < 0 or cy >= ncell[1]:
                         if not periodic[1]:
                             continue
                         sy = box[1] if cy < 0 else -box[1]
                         cy %= ncell[1]
-                    for az in range(-1, 2):
-                        cz, sz = home[2] + az, 0.0
+                    for az in range(2):
+                        cz, sz = low[2] + az, 0.0
                         if cz < 0 or cz >= ncell[2]:
                             if not periodic[2]:
                                 continue
@@ -184,7 +186,8 @@ def insert_sequentially(candidates, next_candidate, order, done, radius, y_low, 
                 if not free:
                     break
             if free:
-                cell = (home[0] * ncell[1] + home[1]) * ncell[2] + home[2]
+                cell = ((min(int(px / side[0]), ncell[0] - 1) * ncell[1] + min(int(py / side[1]), ncell[1] - 1))
+                        * ncell[2] + min(int(pz / side[2]), ncell[2] - 1))
                 if counts[cell] == capacity:
                     return k, c - 1, 1
                 slots[cell, counts[cell], 0] = px
@@ -205,23 +208,22 @@ INSERTION_LOOKAHEAD = 4           # candidates ahead whose cells insert_sequenti
 def sequential_insertion(radius, wall_radius, box, walls, rng):
     """Positions of spheres of `radius` none of which overlap, placed one after the other
     (largest first) where uniform draws from `rng` find room (insert_sequentially); y
-    kept wall_radius off the walls. None where the box is under three largest diameters
+    kept wall_radius off the walls. None where the box is under four largest diameters
     along a periodic axis (then uniform draws are as good)."""
     n = len(radius)
     periodic = np.array([True, not walls, True])
-    # cells of about one particle each, at least the largest diameter wide: a cell's slots
-    # fill one cache line, and the stencil's 27 cells stay in cache (cells of the diameter
-    # alone, 0.2 particles each, took twice as long: the stencil read memory)
-    side = max(2.0 * float(radius.max()), float(np.prod(box) / n) ** (1.0 / 3.0)) if n else 1.0
+    # cells twice the largest diameter wide (insert_sequentially reads 8 of them), and not
+    # under the volume per sphere
+    side = max(4.0 * float(radius.max()), float(np.prod(box) / n) ** (1.0 / 3.0)) if n else 1.0
     ncell = np.floor(box / side).astype(np.int64)
-    if not n or np.any(ncell[periodic] < 3):
+    if not n or np.any(ncell[periodic] < 2):
         return None
     ncell = np.maximum(ncell, 1)
     side = box / ncell
     y_low, y_span = (wall_radius, box[1] - 2.0 * wall_radius) if walls else (np.zeros(n), np.full(n, box[1]))
     order = np.argsort(-radius, kind="stable")
     x = np.empty((n, 3))
-    capacity = 4
+    capacity = 8
     # single precision: the start only needs to be even, the sweeps that follow are exact
     slots = np.empty((int(np.prod(ncell)), capacity, 4), dtype=np.float32)
     counts = np.zeros(int(np.prod(ncell)), dtype=np.int32)
