@@ -62,7 +62,7 @@ def test_no_overlap_beyond_the_tolerance(packing):
 def test_radial_distribution_and_no_crystalline_order(packing):
     """g(r): a contact peak at d, nothing inside, the split second peak of a random
     close packing at ~ sqrt(3) d and 2 d, and g -> 1 by 3 d. Steinhardt's global
-    Q6 (measured 0.011) over the bonds (< 1.2 d) stays at the level of a random packing (~ 1/sqrt(bonds)),
+    Q6 (measured 0.011; 0.0074 since the start is inserted without overlaps) over the bonds (< 1.2 d) stays at the level of a random packing (~ 1/sqrt(bonds)),
     far from FCC (0.575) or even 5 % of crystallites."""
     x, _, _ = packing
     box = np.array(BOX)
@@ -89,7 +89,8 @@ def test_no_bragg_peak(packing):
     S(q) = |sum exp(i q.x)|^2 / N over the wavevectors of the box with 2 < |q| d < 8
     (the first peak of a dense liquid at ~7, a cubic grid of the volume per particle at
     6.5, FCC's (111) at 7.7) against its mean over those of the same length. Random: the
-    ratio is exponential, its largest of ~39,000 about ln(39,000) ~ 11 (measured 13.0).
+    ratio is exponential, its largest of ~39,000 about ln(39,000) ~ 11 (measured 13.0; 13.3 since the start is inserted without
+    overlaps).
     Inserting one particle per cell of such a grid left a peak of 80 times the shell's
     mean at the grid's vectors (the pushes centre the particles in their cells), which
     the radial distribution and Q6 of the test before let pass. The wavevectors
@@ -116,7 +117,8 @@ def test_no_bragg_peak(packing):
 def test_no_density_defect_at_the_joined_faces(packing):
     """Particles in 1 d thick layers centred on the block faces against the mean layer
     (~280 particles, counting noise 6 %). Healing pushes the two blocks apart a
-    little: measured 0.89 and 0.93 at the two faces of this packing (0.92 in the mean of
+    little: measured 0.89 and 0.93 at the two faces of this packing (0.90 and 0.98 since the
+    start is inserted without overlaps; 0.92 in the mean of
     12 faces of 40 x 40 d; layers elsewhere 0.98-1.04), a seam the first shear strains erase; held here to at least 0.85 so
     it cannot grow."""
     x, _, _ = packing
