@@ -594,9 +594,11 @@ def lattice_positions(diameters, box_lengths, walls, seed, z_range=None):
 
 # ----- start states built block by block (each rank only the blocks of its slab)
 BLOCK_THICKNESS = 16.0   # generation blocks along z, at least this many largest diameters thick
-INTERFACE_REACH = 4.0    # particles within this (largest diameters) of a block face move to heal it
-# (a thick layer heals in fewer sweeps; reach + reach + context <= BLOCK_THICKNESS keeps the faces
-# of a block independent of each other, so each is healed from its two blocks alone)
+INTERFACE_REACH = 3.0    # particles within this (largest diameters) of a block face move to heal it
+# (faces of 100 x 100 d, four of them: 3 d healed in 0.85x the time of 4 d, 5 d in 1.05x, 2.5 d
+# like 3 d; the seam's layer 0.94 of the mean against 0.915 with 4 d; reach + reach + context <=
+# BLOCK_THICKNESS keeps the faces of a block independent of each other, so each is healed from
+# its two blocks alone)
 INTERFACE_CONTEXT = 1.0  # and those up to this much further hold still around them
 HEAL_RELAX = 1.8         # over-relaxation of the face healing: a layer between held ones converges like
 # an elliptic problem, 7x fewer sweeps than at RELAX for monodisperse beds (1.9 was erratic, measured)

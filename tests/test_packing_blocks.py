@@ -117,9 +117,9 @@ def test_no_bragg_peak(packing):
 def test_no_density_defect_at_the_joined_faces(packing):
     """Particles in 1 d thick layers centred on the block faces against the mean layer
     (~280 particles, counting noise 6 %). Healing pushes the two blocks apart a
-    little: measured 0.89 and 0.93 at the two faces of this packing (0.90 and 0.98 since the
-    start is inserted without overlaps; 0.92 in the mean of
-    12 faces of 40 x 40 d; layers elsewhere 0.98-1.04), a seam the first shear strains erase; held here to at least 0.85 so
+    little: measured 0.89 and 0.93 at the two faces of this packing (0.90 and 0.97 since the
+    start is inserted without overlaps and 3 d heal; 0.92 in the mean of
+    12 faces of 40 x 40 d, 0.94 with 3 d; layers elsewhere 0.98-1.04), a seam the first shear strains erase; held here to at least 0.85 so
     it cannot grow."""
     x, _, _ = packing
     faces = block_faces(HEIGHT, 1.0)
