@@ -111,6 +111,14 @@ def push_off_walls(x, radius, rows, height, move, fixed):
     return worst
 
 
+@inline
+def _cell_seen_from(c, count, wraps, length):
+    """Cell c of an axis of `count` cells (_stencil_cell: -1 beyond a face that does not
+    wrap), and the shift of its spheres as seen from the side of c."""
+    shift = 0.0 if 0 <= c < count else (length if c < 0 else -length)
+    return _stencil_cell(c, count, wraps), shift
+
+
 @kernel
 def insert_sequentially(candidates, next_candidate, order, done, radius, y_low, y_span, box, periodic, side, ncell,
                         slots, counts, x):
@@ -152,26 +160,17 @@ def insert_sequentially(candidates, next_candidate, order, done, radius, y_low, 
             low = (int(px / side[0] + 0.5) - 1, int(py / side[1] + 0.5) - 1, int(pz / side[2] + 0.5) - 1)
             free = True
             for ax in range(2):
-                cx, sx = low[0] + ax, 0.0
-                if cx < 0 or cx >= ncell[0]:
-                    if not periodic[0]:
-                        continue
-                    sx = box[0] if cx < 0 else -box[0]       # the cell's spheres seen from p's side
-                    cx %= ncell[0]
+                cx, sx = _cell_seen_from(low[0] + ax, ncell[0], periodic[0], box[0])
+                if cx < 0:
+                    continue
                 for ay in range(2):
-                    cy, sy = low[1] + ay, 0.0
-                    if cy < 0 or cy >= ncell[1]:
-                        if not periodic[1]:
-                            continue
-                        sy = box[1] if cy < 0 else -box[1]
-                        cy %= ncell[1]
+                    cy, sy = _cell_seen_from(low[1] + ay, ncell[1], periodic[1], box[1])
+                    if cy < 0:
+                        continue
                     for az in range(2):
-                        cz, sz = low[2] + az, 0.0
-                        if cz < 0 or cz >= ncell[2]:
-                            if not periodic[2]:
-                                continue
-                            sz = box[2] if cz < 0 else -box[2]
-                            cz %= ncell[2]
+                        cz, sz = _cell_seen_from(low[2] + az, ncell[2], periodic[2], box[2])
+                        if cz < 0:
+                            continue
                         cell = (cx * ncell[1] + cy) * ncell[2] + cz
                         for m in range(counts[cell]):
                             dx = px - slots[cell, m, 0] + sx

@@ -257,7 +257,8 @@ def advance_lumped(T, n_owned, T_f, q_ext, lumped, factor_class, T_surface, resp
     cap, h_area, inverse = lumped[0, 0], lumped[0, 1], lumped[0, 2]
     inverse_one = inverse_capacity.shape[0] == 1
     # the thermal step of one class: the update, the maxima of G and the clearing in one
-    # loop per block (as three loops the step took 1.05-1.1x as long)
+    # loop per block, loops of their own (as three loops the step took 1.05-1.1x as long;
+    # the fused lines as a branch inside the loops below, 1.14-1.28x)
     fused = one and want_limits and inverse_one and consume and not want_response
     transfer = np.empty(SHELL_BLOCK)
     gain = np.zeros(SHELL_BLOCK)
