@@ -201,6 +201,8 @@ def insert_sequentially(candidates, next_candidate, order, done, radius, y_low, 
     return order.shape[0], c, 0
 
 
+INSERTION_CROWD = 512        # spheres per cell on average beyond which sequential_insertion declines (400: 7 us a sphere)
+INSERTION_DRAWS = 100        # draws per sphere beyond which it declines (random_packing's 0.18: 3.3)
 INSERTION_LOOKAHEAD = 4           # candidates ahead whose cells insert_sequentially prefetches (0.5x the time; 8 and 16 no better)
 
 
@@ -208,14 +210,17 @@ def sequential_insertion(radius, wall_radius, box, walls, rng):
     """Positions of spheres of `radius` none of which overlap, placed one after the other
     (largest first) where uniform draws from `rng` find room (insert_sequentially); y
     kept wall_radius off the walls. None where the box is under four largest diameters
-    along a periodic axis (then uniform draws are as good)."""
+    along a periodic axis, where the cells would hold more than INSERTION_CROWD spheres on
+    average (sizes that wide: a draw would read them all), or where INSERTION_DRAWS per
+    sphere did not place them all (past saturation); then uniform draws do."""
     n = len(radius)
     periodic = np.array([True, not walls, True])
     # cells twice the largest diameter wide (insert_sequentially reads 8 of them), and not
     # under the volume per sphere
     side = max(4.0 * float(radius.max()), float(np.prod(box) / n) ** (1.0 / 3.0)) if n else 1.0
     ncell = np.floor(box / side).astype(np.int64)
-    if not n or np.any(ncell[periodic] < 2):
+    # (sizes so wide that the cells of the largest hold crowds: a draw would read them all)
+    if not n or np.any(ncell[periodic] < 2) or n > INSERTION_CROWD * np.prod(np.maximum(ncell, 1)):
         return None
     ncell = np.maximum(ncell, 1)
     side = box / ncell
@@ -226,7 +231,7 @@ def sequential_insertion(radius, wall_radius, box, walls, rng):
     # single precision: the start only needs to be even, the sweeps that follow are exact
     slots = np.empty((int(np.prod(ncell)), capacity, 4), dtype=np.float32)
     counts = np.zeros(int(np.prod(ncell)), dtype=np.int32)
-    done, c = 0, 0
+    done, c, drawn = 0, 0, 0
     candidates = np.zeros((0, 3))
     while done < n:
         done, c, full = insert_sequentially(candidates, c, order, done, radius, y_low, y_span, box, periodic, side,
@@ -236,7 +241,10 @@ def sequential_insertion(radius, wall_radius, box, walls, rng):
             grown[:, :capacity] = slots
             slots, capacity = grown, 2 * capacity
         elif done < n:
+            if drawn > INSERTION_DRAWS * n:      # saturated: no room left at this size
+                return None
             candidates, c = rng.uniform(0.0, 1.0, (max(n, 1024), 3)), 0
+            drawn += len(candidates)
     return x
 
 

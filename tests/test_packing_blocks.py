@@ -312,3 +312,20 @@ def test_sequential_insertion_places_every_sphere_without_overlap(walls, sizes):
     pairs, d = _pairs(shifted, tree_box, 3.0 * inserted.max())
     gap = np.linalg.norm(d, axis=1) - inserted[pairs[:, 0]] - inserted[pairs[:, 1]]
     assert len(pairs) and gap.min() >= -1e-5 * inserted.max()      # single-precision cells
+
+
+def test_sequential_insertion_declines_crowded_cells_and_the_packing_goes_on():
+    """Sizes so wide that the cells of the largest sphere would hold crowds (one of 10 d
+    among 20,000 of 0.1 d: 2,500 a cell), or spheres too many to place one by one (past
+    the saturation of a random sequential insertion, phi ~ 0.38): the insertion
+    declines, and random_packing starts from uniform draws instead."""
+    from pdem.packing import sequential_insertion
+    d = np.full(20001, 0.1)
+    d[0] = 10.0
+    box = np.array([40.0, 40.0, 40.0])
+    assert sequential_insertion(0.4 * d, 0.5 * d, box, False, np.random.default_rng(1)) is None
+    few = np.full(1000, 0.3)           # phi 0.065 of the inserted spheres: placed
+    cube = np.array([12.0, 12.0, 12.0])
+    assert sequential_insertion(few, few, cube, False, np.random.default_rng(1)) is not None
+    many = np.full(4000, 0.5)          # phi 1.2
+    assert sequential_insertion(many, many, cube, False, np.random.default_rng(1)) is None
