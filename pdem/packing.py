@@ -201,9 +201,9 @@ def insert_sequentially(candidates, next_candidate, order, done, radius, y_low, 
     return order.shape[0], c, 0
 
 
-INSERTION_CROWD = 512        # spheres per cell on average beyond which sequential_insertion declines (400: 7 us a sphere)
-INSERTION_DRAWS = 100        # draws per sphere beyond which it declines (random_packing's 0.18: 3.3)
-INSERTION_LOOKAHEAD = 4           # candidates ahead whose cells insert_sequentially prefetches (0.5x the time; 8 and 16 no better)
+INSERTION_CROWD = 512     # spheres per cell on average beyond which sequential_insertion declines (400: 7 us a sphere)
+INSERTION_DRAWS = 100     # draws per sphere beyond which it declines (random_packing's phi 0.18 takes 3.3)
+INSERTION_LOOKAHEAD = 4   # draws ahead whose cells insert_sequentially prefetches (half the time; 8 or 16 no better)
 
 
 def sequential_insertion(radius, wall_radius, box, walls, rng):
@@ -219,7 +219,6 @@ def sequential_insertion(radius, wall_radius, box, walls, rng):
     # under the volume per sphere
     side = max(4.0 * float(radius.max()), float(np.prod(box) / n) ** (1.0 / 3.0)) if n else 1.0
     ncell = np.floor(box / side).astype(np.int64)
-    # (sizes so wide that the cells of the largest hold crowds: a draw would read them all)
     if not n or np.any(ncell[periodic] < 2) or n > INSERTION_CROWD * np.prod(np.maximum(ncell, 1)):
         return None
     ncell = np.maximum(ncell, 1)
