@@ -218,10 +218,9 @@ def sequential_insertion(radius, wall_radius, box, walls, rng):
     # cells twice the largest diameter wide (insert_sequentially reads 8 of them), and not
     # under the volume per sphere
     side = max(4.0 * float(radius.max()), float(np.prod(box) / n) ** (1.0 / 3.0)) if n else 1.0
-    ncell = np.floor(box / side).astype(np.int64)
-    if not n or np.any(ncell[periodic] < 2) or n > INSERTION_CROWD * np.prod(np.maximum(ncell, 1)):
+    ncell = np.maximum(np.floor(box / side).astype(np.int64), 1)
+    if not n or np.any(ncell[periodic] < 2) or n > INSERTION_CROWD * np.prod(ncell):
         return None
-    ncell = np.maximum(ncell, 1)
     side = box / ncell
     y_low, y_span = (wall_radius, box[1] - 2.0 * wall_radius) if walls else (np.zeros(n), np.full(n, box[1]))
     order = np.argsort(-radius, kind="stable")

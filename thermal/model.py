@@ -209,8 +209,6 @@ class ThermalModel(Model):
             return self._cache["factors"]
         # one elimination per class of equal (radius, rho c, alpha): the kernel then reads a
         # small table instead of 400 bytes per particle (a polydisperse bed keeps one each)
-        if n and self.uniform(st, n) and self.th.nusselt != "gunn":     # alpha follows the radius
-            return self._made_factors(np.array([[st.radius[0], rho_c[0], alpha[0]]]), np.zeros(n, dtype=np.int32))
         keys = np.stack([st.radius[:n], rho_c[:n], alpha[:n]], axis=1)
         if n and np.all(keys == keys[0]):
             classes, factor_class = keys[:1], np.zeros(n, dtype=np.int32)
@@ -221,10 +219,6 @@ class ThermalModel(Model):
             factor_class = factor_class.reshape(-1).astype(np.int32)
             if len(classes) > n // 4:                  # hardly shared: the particles' own rows read best
                 classes, factor_class = keys, np.empty(0, dtype=np.int32)
-        return self._made_factors(classes, factor_class)
-
-    def _made_factors(self, classes, factor_class):
-        """factors' tables of these classes (rows: radius, rho c, alpha), kept but under Gunn."""
         radius, rho_c_class, alpha_class = (np.ascontiguousarray(classes[:, k]) for k in range(3))
         if self.shells == 1:
             table, surface = _NO_SHELL_TABLE, lumped_factors(len(classes), radius, rho_c_class, alpha_class, self.dt)
