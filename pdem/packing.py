@@ -292,7 +292,7 @@ def _stencil_cell(c, count, wraps):
 
 @kernel
 def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncell, origin, extent, box, periodic,
-                  margin, nbr_start, nbr_j, nbr_image, extra_row, extra_j, extra_image):
+                  margin, nbr_start, nbr_j, nbr_image, extra_row, extra_j, extra_image, fast_head):
     """The pairs with a particle of `fast` (is_fast flags them) whose gap is below
     `margin` now and that the half list (nbr_*, rows `rows`) lacks, into extra_*
     (row, partner, image code); returns their count (beyond the capacity: grow and
@@ -301,15 +301,43 @@ def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncel
     they are searched in the 27 cells (of the build's grid: grid_start, grid_members)
     around the fast particle's present cell (the cells are at least the list's reach
     plus its skin wide, and every wrapping axis has three or more); pairs of two fast
-    particles are tested directly."""
+    particles in the same cells of their present positions, kept as lists per cell
+    (fast_head: -1 for every cell of the grid, and left so; the pairs tested directly,
+    all with all, took 60 % of a call of 600), each particle's in the order of `fast`."""
+    nx, ny, nz = ncell[0], ncell[1], ncell[2]
+    n_fast = fast.shape[0]
+    fast_cell = np.empty(n_fast, dtype=np.int64)
+    fast_next = np.empty(n_fast, dtype=np.int64)
+    for a in range(n_fast - 1, -1, -1):      # each cell's list ascending in a
+        f = fast[a]
+        c = (_grid_cell(x[f, 2], 2, origin, extent, box, periodic, nz) * ny
+             + _grid_cell(x[f, 1], 1, origin, extent, box, periodic, ny)) * nx + _grid_cell(
+                 x[f, 0], 0, origin, extent, box, periodic, nx)
+        fast_cell[a] = c
+        fast_next[a] = fast_head[c]
+        fast_head[c] = a
+    count = _search_escapers(x, radius, fast, is_fast, rows, grid_start, grid_members, ncell, origin, extent, box,
+                             periodic, margin, nbr_start, nbr_j, nbr_image, extra_row, extra_j, extra_image,
+                             fast_head, fast_next)
+    for a in range(n_fast):
+        fast_head[fast_cell[a]] = -1
+    return count
+
+
+@inline
+def _search_escapers(x, radius, fast, is_fast, rows, grid_start, grid_members, ncell, origin, extent, box, periodic,
+                     margin, nbr_start, nbr_j, nbr_image, extra_row, extra_j, extra_image, fast_head, fast_next):
+    """escaper_pairs' search, the fast particles listed per cell (fast_head, fast_next)."""
     capacity = extra_row.shape[0]
     count = 0
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
+    partners = np.empty(fast.shape[0], dtype=np.int64)
     for a in range(fast.shape[0]):
         f = fast[a]
         cx = _grid_cell(x[f, 0], 0, origin, extent, box, periodic, nx)     # of the centre wrapped into the box
         cy = _grid_cell(x[f, 1], 1, origin, extent, box, periodic, ny)
         cz = _grid_cell(x[f, 2], 2, origin, extent, box, periodic, nz)
+        n_partners = 0
         for dz in range(-1, 2):
             kz = _stencil_cell(cz + dz, nz, periodic[2])
             if kz < 0:
@@ -331,8 +359,15 @@ def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncel
                                                nbr_image, extra_row, extra_j, extra_image, count, capacity)
                         if count < 0:
                             return -1
-        for b in range(a + 1, fast.shape[0]):
-            count = _add_near_pair(f, fast[b], x, radius, box, periodic, margin, rows, nbr_start, nbr_j,
+                    b = fast_head[c]
+                    while b >= 0:
+                        if b > a:
+                            partners[n_partners] = b
+                            n_partners += 1
+                        b = fast_next[b]
+        partners[:n_partners].sort()      # in the order of the all-with-all test this replaced
+        for p in range(n_partners):
+            count = _add_near_pair(f, fast[partners[p]], x, radius, box, periodic, margin, rows, nbr_start, nbr_j,
                                    nbr_image, extra_row, extra_j, extra_image, count, capacity)
             if count < 0:
                 return -1
@@ -414,6 +449,7 @@ class OverlapSweeps:
         self.extra = (np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int8))
         self.n_extra = 0
         self.is_fast = np.zeros(len(radius), dtype=np.bool_)
+        self.fast_head = np.full(int(np.prod(self.nlist.ncell)), -1, dtype=np.int64)   # escaper_pairs' cells
         self.rebuilds = self.extra_lists = 0     # how the list was kept valid (diagnostics)
         self.extra_since_build = 0               # particles the extra lists since the build covered, summed
 
@@ -454,7 +490,7 @@ class OverlapSweeps:
                 row, partner, image = self.extra
                 found = escaper_pairs(self.x, self.scaled, fast, self.is_fast, self.rows, grid_start, grid_members,
                                       nl.ncell, nl.frame.origin, nl.frame.extent, self.box, nl.frame.periodic, limit,
-                                      nl.start, nl.partners, nl.images, row, partner, image)
+                                      nl.start, nl.partners, nl.images, row, partner, image, self.fast_head)
                 if found <= len(row):
                     break
                 size = 2 * found + 64

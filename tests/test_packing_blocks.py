@@ -211,8 +211,9 @@ def test_the_extra_list_holds_every_near_pair_of_the_particles_that_moved_far(wa
     """OverlapSweeps keeps its list valid by an extra list for the few particles that
     moved beyond half the skin: with 30 of them moved 0.3-0.6 d and the others up to
     0.2 d (below the limit, 0.25 d), the list and the extra list together hold every
-    pair of a fast particle within the limit's gap, every overlapping pair, and no pair
-    twice; against a tree search of all pairs."""
+    pair of a fast particle within the limit's gap (of two fast ones too: found in cells
+    of their present positions), every overlapping pair, and no pair twice; against a
+    tree search of all pairs."""
     from pdem.packing import PACKING_SKIN, OverlapSweeps
     rng = np.random.default_rng(3)
     box = np.array([10.0, 10.0, 10.0])
@@ -224,11 +225,23 @@ def test_the_extra_list_holds_every_near_pair_of_the_particles_that_moved_far(wa
     # the fast ones where a wall does not clip their move (it would leave them below the limit)
     room = (np.abs(sweeps.x[:, 1] - 0.5 * box[1]) < 0.5 * box[1] - sweeps.radius - 2.4 * limit if walls
             else np.ones(n, bool))
-    fast = rng.choice(np.nonzero(room)[0], 30, replace=False)
     step = rng.normal(size=(n, 3))
     step /= np.linalg.norm(step, axis=1)[:, None]
     length = rng.uniform(0.0, 0.8 * limit, n)
-    length[fast] = rng.uniform(1.2 * limit, 2.4 * limit, 30)
+    # ten pairs beyond the skin (gap 0.6-0.75 d) move towards each other by 1.3 limits each,
+    # to within the limit's gap: pairs of two fast ones the list lacks; ten more fast ones at random
+    pairs, d = _pairs(sweeps.x, box, 1.75)
+    gap = np.linalg.norm(d, axis=1) - 1.0
+    closing, used = [], set()
+    for (i, j), g, dij in zip(pairs.tolist(), gap, d):
+        if 0.6 < g < 0.75 and room[i] and room[j] and not {i, j} & used and len(closing) < 10:
+            closing.append((i, j))
+            used |= {i, j}
+            step[i], step[j] = -dij / np.linalg.norm(dij), dij / np.linalg.norm(dij)
+            length[i] = length[j] = 1.3 * limit
+    assert len(closing) == 10
+    others = rng.choice(np.setdiff1d(np.nonzero(room)[0], list(used)), 10, replace=False)
+    length[others] = rng.uniform(1.2 * limit, 2.4 * limit, 10)
     sweeps.x += step * length[:, None]
     if walls:                        # the sweeps keep centres a radius off the walls
         sweeps.x[:, 1] = np.clip(sweeps.x[:, 1], sweeps.radius, box[1] - sweeps.radius)
@@ -253,6 +266,8 @@ def test_the_extra_list_holds_every_near_pair_of_the_particles_that_moved_far(wa
     needed = {tuple(p) for p, g in zip(pairs.tolist(), gap) if g < 0.0 or (g < limit and is_fast[p].any())}
     assert needed <= set(held)
     assert needed - set(listed)                                   # which the list alone lacked
+    both_fast = {p for p in needed - set(listed) if is_fast[list(p)].all()}
+    assert both_fast                                              # pairs of two fast ones among them
 
 
 @pytest.mark.parametrize("sizes", ["monodisperse", "uniform"])
