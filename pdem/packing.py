@@ -449,7 +449,7 @@ class OverlapSweeps:
         self.extra = (np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int8))
         self.n_extra = 0
         self.is_fast = np.zeros(len(radius), dtype=np.bool_)
-        self.fast_head = np.full(int(np.prod(self.nlist.ncell)), -1, dtype=np.int64)   # escaper_pairs' cells
+        self.fast_head = None            # escaper_pairs' heads per cell, made with the first extra list
         self.rebuilds = self.extra_lists = 0     # how the list was kept valid (diagnostics)
         self.extra_since_build = 0               # particles the extra lists since the build covered, summed
 
@@ -485,6 +485,8 @@ class OverlapSweeps:
         nl = self.nlist
         _, grid_start, grid_members = nl.grid
         self.is_fast[fast] = True
+        if self.fast_head is None:
+            self.fast_head = np.full(int(np.prod(nl.ncell)), -1, dtype=np.int64)
         try:
             while True:
                 row, partner, image = self.extra
