@@ -146,3 +146,19 @@ def test_a_list_built_between_rebuilds_holds_the_pairs_of_centres_outside_the_fr
     assert np.any(x < 0.0, axis=0).all() and np.any(x >= box, axis=0).all()     # outside on every face
     assert listed(True) == expected
     assert (0, 1) not in listed(False)           # the defect: searched as it is
+
+
+@pytest.mark.parametrize("count", [20, 3000])
+def test_the_cell_order_is_the_stable_sort_by_cell(count):
+    """sort_order: the rows by cell, ties in their given order (the order every list and
+    its force sums follow), whether it counts per cell (dense) or sorts (a dilute bed,
+    cells many more than particles); centres outside the frame go to its edge cells."""
+    from pdem.neighbours import cell_index
+    rng = np.random.default_rng(count)
+    frame = Frame(np.zeros(3), np.array([12.0, 10.0, 9.0]), np.array([1, 0, 1]))
+    nlist = NeighbourList(frame, 1.0, 0.1)
+    x = rng.uniform(-1.0, 13.0, (count, 3))
+    order = nlist.sort_order(x, count - 5)
+    cells = cell_index(x, count - 5, frame.origin, frame.extent, nlist.ncell)
+    assert np.array_equal(order, np.argsort(cells, kind="stable"))
+    assert (np.prod(nlist.ncell) > 4 * (count - 5)) == (count == 20)      # both ways taken
