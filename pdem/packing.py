@@ -403,6 +403,24 @@ def wrap_into_box(x, box, periodic):
             x[x[:, c] >= box[c], c] = 0.0
 
 
+@kernel
+def rows_in_order(order, x, radius, index, scale):
+    """x, a copy of it, radius, radius * scale and index with the first len(order) rows
+    taken in `order`, the rest as they are: one pass for what took six array operations."""
+    n = x.shape[0]
+    x_out, x_copy, r_out, scaled, index_out = np.empty((n, 3)), np.empty((n, 3)), np.empty(n), np.empty(n), \
+        np.empty(n, dtype=index.dtype)
+    for k in range(n):
+        i = order[k] if k < order.shape[0] else k
+        for c in range(3):
+            x_out[k, c] = x[i, c]
+            x_copy[k, c] = x[i, c]
+        r_out[k] = radius[i]
+        scaled[k] = radius[i] * scale
+        index_out[k] = index[i]
+    return x_out, x_copy, r_out, scaled, index_out
+
+
 NOT_FIXED = np.zeros(0, dtype=np.bool_)
 NO_LIMITS = (-np.inf, np.inf)
 PACKING_SKIN = 0.5          # list skin of the packing sweeps, in largest diameters (wide: over-relaxed
@@ -469,14 +487,14 @@ class OverlapSweeps:
                         and self._extra_pairs(fast, limit)):
                     return
         wrap_into_box(self.x, self.box, self.periodic)
-        order = np.concatenate([self.nlist.sort_order(self.x, self.rows), np.arange(self.rows, len(self.radius))])
-        self.x, self.radius, self.index = self.x[order], self.radius[order], self.index[order]
+        order = self.nlist.sort_order(self.x, self.rows)
+        self.x, self.x_built, self.radius, self.scaled, self.index = rows_in_order(order, self.x, self.radius,
+                                                                                 self.index, scale)
         if self.fixed.shape[0]:
-            self.fixed = self.fixed[order]
-        self.scaled = self.radius * scale
+            self.fixed = np.concatenate([self.fixed[order], self.fixed[self.rows:]])
         self.nlist.build(self.x, self.scaled, self.rows, self.box, 0.0)
         self.pair_row = pair_rows(self.nlist.start)
-        self.x_built, self.scale_built = self.x.copy(), scale
+        self.scale_built = scale
         self.rebuilds += 1
         self.extra_since_build = 0
 
