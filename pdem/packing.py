@@ -300,10 +300,10 @@ def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncel
     Partners that are not fast moved less than `margin` since the list's build, so
     they are searched in the 27 cells (of the build's grid: grid_start, grid_members)
     around the fast particle's present cell (the cells are at least the list's reach
-    plus its skin wide, and every wrapping axis has three or more); pairs of two fast
-    particles in the same cells of their present positions, kept as lists per cell
-    (fast_head: -1 for every cell of the grid, and left so; the pairs tested directly,
-    all with all, took 60 % of a call of 600), each particle's in the order of `fast`."""
+    plus its skin wide, and every wrapping axis has three or more); a fast particle's
+    fast partners in the same 27 cells of their present positions, the fast ones listed
+    per cell (fast_head: -1 for every cell of the grid, and left so), visited in the
+    order of `fast` (testing all with all took 60 % of a call of 600)."""
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
     n_fast = fast.shape[0]
     fast_cell = np.empty(n_fast, dtype=np.int64)
