@@ -310,15 +310,16 @@ def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncel
     fast_next = np.empty(n_fast, dtype=np.int64)
     for a in range(n_fast - 1, -1, -1):      # each cell's list ascending in a
         f = fast[a]
-        c = (_grid_cell(x[f, 2], 2, origin, extent, box, periodic, nz) * ny
-             + _grid_cell(x[f, 1], 1, origin, extent, box, periodic, ny)) * nx + _grid_cell(
-                 x[f, 0], 0, origin, extent, box, periodic, nx)
+        cx = _grid_cell(x[f, 0], 0, origin, extent, box, periodic, nx)     # of the centre wrapped into the box
+        cy = _grid_cell(x[f, 1], 1, origin, extent, box, periodic, ny)
+        cz = _grid_cell(x[f, 2], 2, origin, extent, box, periodic, nz)
+        c = (cz * ny + cy) * nx + cx
         fast_cell[a] = c
         fast_next[a] = fast_head[c]
         fast_head[c] = a
     count = _search_escapers(x, radius, fast, is_fast, rows, grid_start, grid_members, ncell, origin, extent, box,
                              periodic, margin, nbr_start, nbr_j, nbr_image, extra_row, extra_j, extra_image,
-                             fast_head, fast_next)
+                             fast_head, fast_next, fast_cell)
     for a in range(n_fast):
         fast_head[fast_cell[a]] = -1
     return count
@@ -326,17 +327,17 @@ def escaper_pairs(x, radius, fast, is_fast, rows, grid_start, grid_members, ncel
 
 @inline
 def _search_escapers(x, radius, fast, is_fast, rows, grid_start, grid_members, ncell, origin, extent, box, periodic,
-                     margin, nbr_start, nbr_j, nbr_image, extra_row, extra_j, extra_image, fast_head, fast_next):
-    """escaper_pairs' search, the fast particles listed per cell (fast_head, fast_next)."""
+                     margin, nbr_start, nbr_j, nbr_image, extra_row, extra_j, extra_image, fast_head, fast_next,
+                     fast_cell):
+    """escaper_pairs' search, the fast particles listed per cell (fast_head, fast_next; their
+    cells fast_cell)."""
     capacity = extra_row.shape[0]
     count = 0
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
     partners = np.empty(fast.shape[0], dtype=np.int64)
     for a in range(fast.shape[0]):
         f = fast[a]
-        cx = _grid_cell(x[f, 0], 0, origin, extent, box, periodic, nx)     # of the centre wrapped into the box
-        cy = _grid_cell(x[f, 1], 1, origin, extent, box, periodic, ny)
-        cz = _grid_cell(x[f, 2], 2, origin, extent, box, periodic, nz)
+        cx, cy, cz = fast_cell[a] % nx, (fast_cell[a] // nx) % ny, fast_cell[a] // (nx * ny)
         n_partners = 0
         for dz in range(-1, 2):
             kz = _stencil_cell(cz + dz, nz, periodic[2])
