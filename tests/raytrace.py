@@ -1,42 +1,67 @@
 """Monte-Carlo ray tracing of view factors between spheres: the reference the radiation
 tests compare with, independent of the marking algorithm. Rays leave uniformly
 distributed surface points of sphere i in cosine-weighted directions; the first
-sphere each ray hits receives it."""
+sphere each ray hits receives it. One compiled loop over the rays (numba; the
+array-per-chunk version took 13 s for the three-sphere references and 18 s for the
+dense bed's two rows of the suite)."""
+import math
+
 import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _trace(c, r, i, n_rays, seed, floor, with_floor, hits):
+    """hits[j] += the rays of sphere i whose first hit is sphere j; returns those whose
+    first hit is the plane y = floor (with_floor)."""
+    np.random.seed(seed)
+    plane = 0
+    for _ in range(n_rays):
+        # a uniform surface point: z uniform in [-1, 1] and the azimuth uniform (Archimedes)
+        nz = 2.0 * np.random.random() - 1.0
+        phi = 2.0 * math.pi * np.random.random()
+        ring = math.sqrt(max(0.0, 1.0 - nz * nz))
+        nx, ny = ring * math.cos(phi), ring * math.sin(phi)
+        ox, oy, oz = c[i, 0] + r[i] * nx, c[i, 1] + r[i] * ny, c[i, 2] + r[i] * nz
+        u1, u2 = np.random.random(), np.random.random()
+        rr, th = math.sqrt(u1), 2.0 * math.pi * u2
+        # t1 = normal x a with a = x unless the normal is near x, then y
+        if abs(nx) < 0.9:
+            t1x, t1y, t1z = 0.0, nz, -ny
+        else:
+            t1x, t1y, t1z = -nz, 0.0, nx
+        norm = math.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
+        t1x, t1y, t1z = t1x / norm, t1y / norm, t1z / norm
+        t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
+        a, b_, up = rr * math.cos(th), rr * math.sin(th), math.sqrt(1.0 - u1)
+        dx, dy, dz = a * t1x + b_ * t2x + up * nx, a * t1y + b_ * t2y + up * ny, a * t1z + b_ * t2z + up * nz
+        best, who = np.inf, -1
+        if with_floor and dy < 0.0:      # the plane first: a sphere nearer along the ray takes the ray from it
+            best, who = (floor - oy) / dy, r.shape[0]
+        for j in range(r.shape[0]):
+            if j == i:
+                continue
+            px, py, pz = ox - c[j, 0], oy - c[j, 1], oz - c[j, 2]
+            b = px * dx + py * dy + pz * dz
+            disc = b * b - (px * px + py * py + pz * pz - r[j] * r[j])
+            if disc > 0.0:
+                t = -b - math.sqrt(disc)
+                if 1e-12 < t < best:
+                    best, who = t, j
+        if who == r.shape[0]:
+            plane += 1
+        elif who >= 0:
+            hits[who] += 1.0
+    return plane
+
+
 def ray_trace(centers, radii, i, n_rays, seed=1, floor=None):
     """Fraction of cosine-distributed rays from sphere i whose first hit is each sphere;
     floor: a plane y = floor takes part too, and (fractions, the plane's) is returned."""
-    rng = np.random.default_rng(seed)
-    c = np.asarray(centers, float); r = np.asarray(radii, float)
+    c = np.ascontiguousarray(centers, dtype=float)
+    r = np.ascontiguousarray(radii, dtype=float)
     hits = np.zeros(len(r))
-    plane = 0
-    chunk = 200000
-    for start in range(0, n_rays, chunk):
-        m = min(chunk, n_rays - start)
-        normal = rng.normal(size=(m, 3)); normal /= np.linalg.norm(normal, axis=1)[:, None]
-        origin = c[i] + r[i] * normal
-        # cosine-weighted direction about the normal
-        u1, u2 = rng.random(m), rng.random(m)
-        rr, th = np.sqrt(u1), 2 * np.pi * u2
-        t1 = np.cross(normal, np.where(np.abs(normal[:, :1]) < 0.9, [[1, 0, 0]], [[0, 1, 0]]))
-        t1 /= np.linalg.norm(t1, axis=1)[:, None]
-        t2 = np.cross(normal, t1)
-        d = (rr * np.cos(th))[:, None] * t1 + (rr * np.sin(th))[:, None] * t2 + np.sqrt(1 - u1)[:, None] * normal
-        best = np.full(m, np.inf); who = np.full(m, -1)
-        if floor is not None:            # the plane first: a sphere nearer along the ray takes the ray from it
-            down = d[:, 1] < 0.0
-            best[down] = (floor - origin[down, 1]) / d[down, 1]
-            who[down] = len(r)
-        for j in range(len(r)):
-            if j == i: continue
-            oc = origin - c[j]
-            b = np.einsum("ij,ij->i", oc, d); cc = np.einsum("ij,ij->i", oc, oc) - r[j] ** 2
-            disc = b * b - cc
-            t = -b - np.sqrt(np.maximum(disc, 0))
-            ok = (disc > 0) & (t > 1e-12) & (t < best)
-            best[ok] = t[ok]; who[ok] = j
-        hits += np.bincount(who[who >= 0], minlength=len(r) + 1)[:len(r)]
-        plane += np.count_nonzero(who == len(r))
+    plane = _trace(c, r, int(i), int(n_rays), int(seed), 0.0 if floor is None else float(floor), floor is not None, hits)
     return hits / n_rays if floor is None else (hits / n_rays, plane / n_rays)
 
 
