@@ -346,10 +346,14 @@ class NeighbourList:
         if len(self.start) != n_owned + 1:
             self.start = np.zeros(n_owned + 1, dtype=np.int64)
         # room for what the last build found (a list freed between uses, drop_pairs, is
-        # built once instead of twice: the radiation list's first pass at 8 per row overflowed)
+        # built once instead of twice: the radiation list's first pass at 8 per row overflowed),
+        # at the first build for what an even bed of these spheres holds
         wanted = 8 * n_owned + 16
         if len(self.partners) == 0:
-            wanted = max(wanted, int(self.found_last * (n_owned + 1) / (self.rows_last + 1)))
+            if self.found_last:
+                wanted = max(wanted, int(self.found_last * (n_owned + 1) / (self.rows_last + 1)))
+            else:
+                wanted = max(wanted, self.pairs_expected(radius, n_owned))
         if len(self.partners) < wanted:
             self._allocate(wanted)
         csx = f.extent[0] / self.ncell[0]
@@ -365,6 +369,19 @@ class NeighbourList:
         self.builds += 1
         if self.keep_grid:
             self.grid = (cells, start, members)
+
+    def pairs_expected(self, radius, n_owned):
+        """Room for the pairs of n_owned rows in an even bed of `radius` over the frame:
+        half the spheres within the mean reach (2 mean r + skin) of each, and 15 % more
+        (a phi 0.58 bed's 3 d list held 62.75 per row, 62.6 expected; an uneven bed just
+        builds twice, as every first build did)."""
+        n_all = len(radius)
+        volume = float(np.prod(self.frame.extent))
+        if not n_all or volume <= 0.0:
+            return 16
+        reach = 2.0 * float(np.mean(radius)) + self.skin
+        per_row = 0.5 * n_all / volume * 4.0 / 3.0 * np.pi * reach ** 3
+        return int(min(1.15 * per_row, n_all) * n_owned) + 16
 
     def drop_pairs(self):
         """Free the pair arrays until the next build (a list used once per update)."""

@@ -162,3 +162,27 @@ def test_the_cell_order_is_the_stable_sort_by_cell(count):
     cells = cell_index(x, count - 5, frame.origin, frame.extent, nlist.ncell)
     assert np.array_equal(order, np.argsort(cells, kind="stable"))
     assert (np.prod(nlist.ncell) > 4 * (count - 5)) == (count == 20)      # both ways taken
+
+
+def test_a_first_build_of_a_long_reaching_list_is_sized_by_the_bed(monkeypatch):
+    """The radiation list (3 d centre distance, ~60 pairs per row) overflowed the first
+    build's room of 8 per row and was built twice; sized by the bed's density it is
+    built once, with room within 25 % of what it holds (15 % measured), and holds
+    the brute-force pairs."""
+    from pdem import neighbours
+    scene = scene_from({"particles": {"volume_fraction": 0.55, "diameter": 1.0, "density": 1.0, "seed": 5},
+                        "box": {"boundary": "periodic", "size_in_diameters": [10, 10, 10]},
+                        "contact": {"stiffness": 1e4}})
+    box = Box(scene.derived.box, "periodic")
+    state = initial_state(scene, box)
+    calls = []
+    kernel = neighbours.build_half_list
+    monkeypatch.setattr(neighbours, "build_half_list", lambda *a: calls.append(1) or kernel(*a))
+    nlist = NeighbourList(Frame.whole_box(box), 1.0, 2.0)
+    order = nlist.sort_order(state.x, len(state.x))
+    nlist.build(state.x[order], state.radius[order], len(state.x), box.lengths, 0.0)
+    n = len(state.x)
+    assert nlist.n_pairs > 40 * n                 # far beyond the 8 per row of the default room
+    assert len(calls) == 1
+    assert nlist.n_pairs <= len(nlist.partners) <= 1.25 * nlist.n_pairs + 16      # 1.15 measured
+    assert _pairs(nlist, order) == set(brute_force_pairs(state.x, state.radius, 2.0, box.lengths, box.periodic, 0.0))
