@@ -11,7 +11,8 @@ halo h, number density n):
     wait      = s x compute                    (ranks drift apart between syncs)
     E(K)      = (N t_p / K) / (compute + exchange + wait)
 t_p comes from the one-rank run; f_dup (owned-ghost pairs are computed on both
-sides), s and the exchange cost from the two-rank run; a, bw, r are the
+sides), s and the exchange cost from the two-rank run (its timed ghost update and
+reduction where scaling_run.py measured them, else the model's); a, bw, r are the
 latency, bandwidth and reduction cost of the interconnect (defaults: shared
 memory, as measured on the project machine; pass cluster values). Slabs stop
 working at K = Lz / h (a slab thinner than the halo is refused).
@@ -45,8 +46,11 @@ def main():
     compute2 = owned * t_p * (1 + f_dup * g2)
     n_ghost2 = g2 * owned
     exchange2 = 2 * (args.latency + 72 * n_ghost2 / 2 / args.bandwidth) + args.reduce
+    measured = two.get("ghost_exchange_seconds_per_step")
+    if measured is not None:          # timed by scaling_run.py: the wait is what the step lost beyond it
+        exchange2 = measured + two["reduction_seconds_per_step"]
     s = max(0.0, (comm - exchange2) / compute2)
-    fit = {"t_p_seconds": t_p, "f_dup": f_dup, "wait_fraction_s": s,
+    fit = {"t_p_seconds": t_p, "f_dup": f_dup, "wait_fraction_s": s, "two_rank_exchange_seconds": exchange2,
            "measured_two_rank_efficiency_vs_capacity": two.get("efficiency_vs_capacity")}
     n_density = 0.55 * 6 / math.pi          # spheres of d = 1 at phi = 0.55
     table = []

@@ -13,7 +13,10 @@ particle_steps_per_second, speedup, capacity_particle_steps_per_second,
 efficiency_vs_capacity, comm_fraction, ghost_fraction, bytes_sent_per_step_per_rank,
 seconds_per_phase and step_sync_bound (the ranks' own compute seconds over the sum of
 each step's slowest rank: what a run that synchronises every step could reach were
-communication free; below 1 when the cores' speed varies from step to step). The capacity of K cores is measured in the same invocation:
+communication free; below 1 when the cores' speed varies from step to step), and
+ghost_exchange_seconds_per_step and reduction_seconds_per_step (a step's ghost update and
+its reduction timed with the ranks in step after the run: what the step pays for them
+before any wait). The capacity of K cores is measured in the same invocation:
 K concurrent one-rank runs of N/K particles each (on shared vCPUs two processes do
 not get twice the throughput of one), their timed steps started together, as all their
 particle-steps over the span until the last one ends (what K cores do together; the
@@ -157,7 +160,7 @@ def summarise(reps):
             row[name] = float(np.median([r[name] for r in reps]))
     row["repeats"] = {name: spread([r[name] for r in reps]) for name in
                       ("particle_steps_per_second", "capacity_particle_steps_per_second", "efficiency_vs_capacity",
-                       "step_sync_bound") if all(r.get(name) is not None for r in reps)}
+                       "step_sync_bound", "ghost_exchange_seconds_per_step") if all(r.get(name) is not None for r in reps)}
     return row
 
 

@@ -43,6 +43,29 @@ def start_together(directory, count, timeout=600.0):
         time.sleep(0.002)
 
 
+def exchange_cost(domain, state, rounds=300):
+    """What a step's ghost update and its reduction cost with the ranks in step, after
+    the run: (median of begin, the step's reduction, finish less the reduction alone;
+    the reduction alone), seconds. The update's messages travel inside the MPI call that
+    follows their start (MPICH has no progress thread), so the step's reduction is
+    where a step pays for them, whatever compute lies between."""
+    one = [0.0] * 6
+    loop, alone = [], []
+    for _ in range(rounds):
+        domain.comm.Barrier()
+        t = time.perf_counter()
+        domain.max(one)
+        alone.append(time.perf_counter() - t)
+        domain.comm.Barrier()
+        t = time.perf_counter()
+        domain.begin_ghost_update(state)
+        domain.max(one)
+        domain.finish_ghost_update(state)
+        loop.append(time.perf_counter() - t)
+    reduction = domain.max(float(np.median(alone)))
+    return domain.max(float(np.median(loop))) - reduction, reduction
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--n", type=int, default=50000)
@@ -97,6 +120,7 @@ def main():
     # own compute over the sum of each step's slowest rank: the efficiency a run that
     # synchronises every step could reach with free communication
     sync_bound = domain.sum(float(work.sum())) / domain.size / max(float(slowest.sum()), 1e-300)
+    exchange, reduction = exchange_cost(domain, sim.state) if domain.size > 1 else (0.0, 0.0)
     if domain.is_root:
         print(json.dumps({
             "ranks": domain.size,
@@ -111,6 +135,8 @@ def main():
             "bytes_sent_per_step_per_rank": sent / args.steps / domain.size,
             "neighbour_builds": sim.nlist.builds - builds0,
             "step_sync_bound": sync_bound,
+            "ghost_exchange_seconds_per_step": exchange,
+            "reduction_seconds_per_step": reduction,
         }), flush=True)
 
 
