@@ -243,6 +243,7 @@ class RadiationModel(Model):
         self.wall_T = np.array([th.bottom, th.top]) if self.walls else np.zeros(2)
         self.height = d.box[1]
         self.wall_af = None              # A_i F_i,wall (owned, 2): per particle, migrates with it
+        self.radiosity = None            # the last exact radiosity (owned): the next solve starts from it
         self.wall_heat = 0.0             # radiative heat from the walls in the last thermal step [W], owned
         self.wall_heat_explicit = 0.0
         self.nlist = None
@@ -365,8 +366,12 @@ class RadiationModel(Model):
             # (A eps/(1-eps) + sum AF) J_i - sum_j AF_ij J_j = A eps E_b/(1-eps)
             diag = area[:n] * eps / (1.0 - eps) + self.seen
             rhs = area[:n] * eps / (1.0 - eps) * emission[:n] + self._from_walls(n)
+            # from the last update's radiosity, which the temperatures have moved little since
+            # (a phi 0.58 bed: 5-6 iterations against 7 from the emission), else the emission
+            start = self.radiosity if self.radiosity is not None and len(self.radiosity) == n else emission[:n]
             J, self.iterations = solve_pair_system(domain, (pi, pj, af), diag, rhs,
-                                                   len(J), emission[:n], self.tolerance, "the grey radiosity")
+                                                   len(J), start, self.tolerance, "the grey radiosity")
+            self.radiosity = J[:n].copy()
             return J
         # successive reflections from J = eps E_b: each bounce reflects (1 - eps) of what
         # arrives; stop once a bounce changes no heat rate by i_break of the first ones (5.32)
@@ -497,6 +502,8 @@ class RadiationModel(Model):
         fields = {}
         if self.walls and self.wall_af is not None:
             fields["wall_af"] = self.wall_af[:sim.state.n_owned]
+        if self.radiosity is not None:
+            fields["radiosity"] = self.radiosity[:sim.state.n_owned]
         pairs = {"pair_factors": self.stored} if self.stored is not None else {}
         return Declared(fields=fields, pairs=pairs,
                         scalars={"updates": self.updates, "builds_seen": self.builds_seen, "escaping": self.escaping},
@@ -513,6 +520,8 @@ class RadiationModel(Model):
     def adopt(self, sim, fields, pairs):
         if "wall_af" in fields:
             self.wall_af = fields["wall_af"]
+        # the solve's start: a checkpoint without it (an older one) starts from the emission
+        self.radiosity = fields.get("radiosity")
         if "pair_factors" in pairs:
             keys, af = pairs["pair_factors"]
             keys, first = np.unique(keys, return_index=True)      # a pair a rank got twice

@@ -436,6 +436,27 @@ def test_iterative_reflection_approaches_the_exact_radiosity(i_break):
     assert 1 <= bounces < 200
 
 
+def test_the_radiosity_solve_starts_from_the_last_one_and_gives_the_same_radiosity():
+    """The exact grey radiosity of a thermal step starts its conjugate gradients from
+    the last step's (carried per particle through rebuilds and checkpoints, a declared
+    field): fewer iterations than from the emission, the same radiosity to the solve's
+    tolerance (1e-10 of the residual: 1e-8 of J is far above what it leaves)."""
+    sim = _hot_bed("lumped", 0.5, 1000.0, 300.0, 1.0)
+    radiation, n = sim.thermal.radiation, sim.state.n_owned
+    sim.thermal.T[:, 0] = sim.thermal.T_surface[:n] = np.linspace(300.0, 1000.0, n)
+    sim.thermal.step(sim)
+    for _ in range(3):
+        surface = sim.thermal.T_surface.copy()
+        sim.thermal.step(sim)
+    warm, warm_iterations = radiation.radiosity.copy(), radiation.iterations
+    assert "radiosity" in radiation.declare(sim).fields
+    radiation.radiosity = None                       # the same system from the emission
+    area = 4.0 * np.pi * sim.state.radius ** 2
+    cold = radiation._radiosity(sim.domain, SIGMA * surface ** 4, area, n)[:n]
+    assert warm_iterations < radiation.iterations         # 10 against 13 (measured)
+    assert np.abs(warm - cold).max() <= 1e-8 * np.abs(cold).max()
+
+
 def test_pair_exchange_by_iteration_is_5_27():
     sim, o = _hot_pair(1.5e-3, 0.6)
     sim.thermal.radiation.reflection, sim.thermal.radiation.i_break = "iterative", 1e-10
