@@ -33,8 +33,10 @@ def _trace(c, r, i, n_rays, seed, floor, with_floor, hits):
         norm = math.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
         t1x, t1y, t1z = t1x / norm, t1y / norm, t1z / norm
         t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
-        a, b_, up = rr * math.cos(th), rr * math.sin(th), math.sqrt(1.0 - u1)
-        dx, dy, dz = a * t1x + b_ * t2x + up * nx, a * t1y + b_ * t2y + up * ny, a * t1z + b_ * t2z + up * nz
+        along_t1, along_t2, up = rr * math.cos(th), rr * math.sin(th), math.sqrt(1.0 - u1)
+        dx = along_t1 * t1x + along_t2 * t2x + up * nx
+        dy = along_t1 * t1y + along_t2 * t2y + up * ny
+        dz = along_t1 * t1z + along_t2 * t2z + up * nz
         best, who = np.inf, -1
         if with_floor and dy < 0.0:      # the plane first: a sphere nearer along the ray takes the ray from it
             best, who = (floor - oy) / dy, r.shape[0]
