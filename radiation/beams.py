@@ -43,7 +43,7 @@ import numpy as np
 
 from pdem.jit import inline, kernel
 
-from .view_factors import order_by_gap, row_neighbours, row_scratch, unshadowed_factor
+from .view_factors import order_by_gap, pair_entry, row_neighbours, row_scratch, side_of, unshadowed_factor
 
 # lines: (Korobov generator g, shift, disc map), the best of jobs/bench/beam_lattices.py
 # (the lowest RMS error of the soft blocked fraction over 3,000 random blocker
@@ -210,7 +210,7 @@ def beam_transmittance(pattern, lo, rays, trans, wx, wy, w2, inv_w2, near, block
 
 
 @kernel
-def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart, transposed, weight, out_ij, out_ji, shift,
+def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart, transposed, weight, out, shift,
                       pattern, rays, cutoff, walls, height, exact, table):
     """row_view_factors (radiation/view_factors.py: the same pairs, arguments and
     outputs; ids: the particles' ids, which end of a pair its beam starts from) with
@@ -286,7 +286,7 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
             j = near_j[e]
             f = unshadowed_factor(dist, radius[i], radius[j], log_r[j] - log_r[i], exact, table)
             p = near_pair[e]
-            f = min(f * transmitted[p if p >= 0 else -1 - p], left)
+            f = min(f * transmitted[pair_entry(p)], left)
             left -= f
             if pending_lo or pending_hi:
                 # the part of j's cap (seen from i's centre, of the area of f) beyond
@@ -300,10 +300,7 @@ def beam_view_factors(x, radius, ids, n_owned, start, rows, cols, codes, bstart,
                         towards[w2] += f
                     elif side > -1.0:
                         towards[w2] += f * (math.acos(-side) + side * math.sqrt(1.0 - side * side)) / math.pi
-            if p >= 0:
-                out_ij[p] += weight[i] * f
-            else:
-                out_ji[-1 - p] += weight[i] * f
+            out[pair_entry(p), side_of(p, out)] += weight[i] * f
         for w in range(2):
             if (pending_lo if w == 0 else pending_hi) and left > 0.0:
                 f = min(max(0.0, 0.5 - towards[w]), left)

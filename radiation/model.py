@@ -293,7 +293,7 @@ class RadiationModel(Model):
         image_shifts(box.lengths, sim.pair_offset, shift)
         area = 4.0 * math.pi * st.radius ** 2
         af = np.zeros(len(cols))
-        pairs = (n, start, rows, cols, codes, bstart, transposed, 0.5 * area, af, af, shift)
+        pairs = (n, start, rows, cols, codes, bstart, transposed, 0.5 * area, af.reshape(-1, 1), shift)
         if self.shadowing == "beams":
             F_wall = beam_view_factors(st.x, st.radius, st.ids, *pairs, self.beam_lines, self.beam_rays, self.cutoff, self.wall_flags,
                                        self.height, self.exact, self.table)

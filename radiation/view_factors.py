@@ -88,17 +88,19 @@ MASK_AHEAD = 6     # neighbours ahead whose mask read starts early (each read mi
 
 @kernel
 def cube_cell(ux, uy, uz):
-    """The cell of direction u on the cube map (faces +x, -x, +y, -y, +z, -z). Its face
-    by selects, not branches: which axis is largest is a coin toss from one neighbour
-    to the next."""
+    """The cell of direction u (of any length) on the cube map (faces +x, -x, +y, -y,
+    +z, -z). Its face by arithmetic on 0/1 weights, not by selects: which axis is largest
+    is a coin toss from one neighbour to the next, and LLVM made the selects branches
+    (the walk's keys 0.86 paired, the same cells)."""
     ax, ay, az = abs(ux), abs(uy), abs(uz)
-    along_x = (ax >= ay) & (ax >= az)
-    along_y = (ay >= az) & (not along_x)
-    major = ax if along_x else (ay if along_y else az)
-    signed = ux if along_x else (uy if along_y else uz)
-    face = (0 if along_x else (2 if along_y else 4)) + (0 if signed > 0.0 else 1)
-    a = (uy if along_x else ux) / major
-    b = (uy if not (along_x | along_y) else uz) / major
+    on_x = 1.0 if (ax >= ay) & (ax >= az) else 0.0
+    on_z = 1.0 if (az > ax) & (az > ay) else 0.0
+    on_y = 1.0 - on_x - on_z
+    major = max(ax, max(ay, az))
+    signed = on_x * ux + on_y * uy + on_z * uz
+    face = int(2.0 * on_y + 4.0 * on_z) + int(signed <= 0.0)
+    a = (on_x * uy + (1.0 - on_x) * ux) / major        # products by 0 and 1: exactly the chosen component
+    b = (on_z * uy + (1.0 - on_z) * uz) / major
     ia = min(CUBE - 1, max(0, int((a + 1.0) * 0.5 * CUBE)))
     ib = min(CUBE - 1, max(0, int((b + 1.0) * 0.5 * CUBE)))
     return (face * CUBE + ia) * CUBE + ib
@@ -399,6 +401,21 @@ def order_by_gap_within(gaps, m, lo, hi, contact, order, fill, bucket):
 
 
 @inline
+def pair_entry(pair):
+    """The pair of row_partners' near_pair entry (p, or -1 - p where i is its partner), by
+    bits: which end of a pair a neighbour is, is a coin toss along a row (its branch
+    was 0.95 paired)."""
+    return pair ^ (pair >> 63)
+
+
+@inline
+def side_of(pair, out):
+    """The column of `out` (pairs, 1 or 2) that takes a factor from near_pair's end: 1
+    for the partner's factor when out has two, else 0."""
+    return (pair >> 63) & (out.shape[1] - 1)
+
+
+@inline
 def row_scratch(n_owned, start, bstart):
     """The longest row (half-list row and transposed pairs) and the per-neighbour scratch
     of row_neighbours and order_by_gap for it."""
@@ -482,7 +499,7 @@ def equal_level(distance, r, column, levels, per_bin):
 
 
 @kernel
-def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, transposed, weight, out_ij, out_ji, shift,
+def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, transposed, weight, out, shift,
                      points, ring_start, ring_theta, masks, cutoff, walls, height, exact, table):
     """The view factors of every owned particle i to its neighbours: those of its half
     list row (pairs p in start[i]:start[i+1], partner cols[p] at image codes[p]) and
@@ -504,8 +521,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
     a cap's level comes from equal_level_table (the level is all the walk needs of a
     hidden neighbour), so only the seen ones' pair factors are computed, after the walk:
     the same factors, for half of the neighbours (0.935 paired).
-    Adds weight[i] F_ij to out_ij[p] for i = rows[p] and
-    weight[j] F_ji to out_ji[p] (the two may be one array: a pair's symmetric factor).
+    Adds weight[i] F_ij to out[p, 0] for i = rows[p] and weight[j] F_ji to out[p, 1];
+    out of one column (pairs, 1) takes both in out[p, 0] (a pair's symmetric factor).
     Returns the view factors to the two planes (n_owned, 2)."""
     use_masks = masks.shape[0] > 0
     whole_line = masks.shape[1] == LINE_WORDS       # the points' bits and their count in one line: claim_bits
@@ -523,7 +540,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
     longest, gaps, dists, near_j, near_code, near_pair, order, bucket_fill, bucket = row_scratch(n_owned, start,
                                                                                                bstart)
     pair_f = np.empty(longest)                         # per neighbour: the pair factor, -1 beyond the cutoff
-    direction = np.empty((longest, 3))                 # and the unit vector from i to the neighbour
+    direction = np.empty((longest, 3))                 # and the line from i to it (a unit vector without masks)
     key = np.zeros(longest, dtype=np.uint64)           # the mask's row; unsigned, as `order` (the two: 0.94 paired)
     seen = np.zeros(longest, dtype=np.int64)           # the neighbours that kept free points
     seen_share = np.zeros(longest)                     # and the share of their caps' points they kept
@@ -557,7 +574,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
             gap = dist - radius[i] - radius[j]
             gaps[e] = gap
             lo, hi = min(lo, gap), max(hi, gap)
-            inv = 1.0 / dist if dist > 0.0 else 0.0
+            # the masks' cells need only the line (cube_cell); the points' scan the unit vector
+            inv = 1.0 if use_masks else (1.0 / dist if dist > 0.0 else 0.0)
             direction[e, 0], direction[e, 1], direction[e, 2] = dx * inv, dy * inv, dz * inv
         order_by_gap_within(gaps, m, lo, hi, 2.0 * radius[i], order, bucket_fill, bucket)
         if deferred:                      # a level per neighbour, no pair factor yet (0: within the cutoff)
@@ -599,11 +617,7 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
                         prefetch_item(masks, key[a])
                 further = q + 2 * MASK_AHEAD
                 if further < m:                      # and its entry, added to if it is seen
-                    pair = near_pair[order[further]]
-                    if pair >= 0:
-                        prefetch_item(out_ij, pair)
-                    else:
-                        prefetch_item(out_ji, -1 - pair)
+                    prefetch_item(out, pair_entry(near_pair[order[further]]))
                 # masked_share written out: called, it costs an atomic reference count
                 # on each of its array arguments per neighbour (numba keeps them through its branches)
                 row = key[e]
@@ -637,10 +651,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
             if f == 0.0:
                 continue
             left -= f
-            if near_pair[e] >= 0:
-                out_ij[near_pair[e]] += weight[i] * f
-            else:
-                out_ji[-1 - near_pair[e]] += weight[i] * f
+            pair = near_pair[e]
+            out[pair_entry(pair), side_of(pair, out)] += weight[i] * f
         # the planes after every particle: a particle lies inside both, so in front of a
         # plane along any line from i that reaches both (taken at its surface gap, a
         # plane i touches took the whole half of its emission that its neighbours on the
@@ -713,8 +725,8 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
     start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
     rows = half_pair_rows(start)
     bstart, transposed = transpose_pairs(n, start, rows, cols, codes)
-    F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-    pairs = (n, start, rows, cols, codes, bstart, transposed, np.ones(len(radius)), F_ij, F_ji, np.zeros((27, 3)))
+    F = np.zeros((len(cols), 2))                       # F_ij, F_ji of each half pair
+    pairs = (n, start, rows, cols, codes, bstart, transposed, np.ones(len(radius)), F, np.zeros((27, 3)))
     if shadowing == "beams":
         from .beams import beam_pattern, beam_view_factors     # here: beams.py imports this module
         pattern = beam_pattern(beam_rays)
@@ -732,7 +744,7 @@ def view_factors(positions, radii, *, surface_points=400, cutoff=None, box=None,
         timings["rows"] = time.perf_counter() - started
     owned = cols < n                                   # pairs to the image copies: only i's side is a row
     i_of, j_of = sorted_to_original[rows], sorted_to_original[cols]
-    matrix = scipy.sparse.csr_matrix((np.concatenate([F_ij, F_ji[owned]]),
+    matrix = scipy.sparse.csr_matrix((np.concatenate([F[:, 0], F[owned, 1]]),
                                       (np.concatenate([i_of, j_of[owned]]), np.concatenate([j_of, i_of[owned]]))),
                                      shape=(n, n))     # images summed
     matrix.eliminate_zeros()

@@ -1,4 +1,6 @@
 """View factors (5.10-5.26) against Monte-Carlo ray tracing (tests/raytrace.py)."""
+import math
+
 import numpy as np
 import pytest
 
@@ -115,8 +117,9 @@ def test_no_particle_emits_more_than_it_has_in_polydisperse_beds_and_between_wal
     n, L = len(r), np.array(scene.derived.box)
     cutoff = 3.0 * 2.0 * r.max()
     x, r, start, rows, cols, codes, transposed = _rows_of_pairs(x, r, cutoff)
-    F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-    pairs = (n, start, rows, cols, codes, *transposed, np.ones(n), F_ij, F_ji, np.zeros((27, 3)))
+    F = np.zeros((len(cols), 2))
+    F_ij, F_ji = F[:, 0], F[:, 1]
+    pairs = (n, start, rows, cols, codes, *transposed, np.ones(n), F, np.zeros((27, 3)))
     if shadowing == "points":
         points = equal_area_points(400)
         F_wall = row_view_factors(x, r, *pairs, points, *point_layout(points), cutoff, np.ones(2, dtype=np.int64), L[1],
@@ -154,6 +157,39 @@ def _rows_of_pairs(x, r, cutoff):
     start, cols, codes = nlist.start, nlist.partners[:nlist.n_pairs], nlist.images[:nlist.n_pairs]
     rows = half_pair_rows(start)
     return x, r, start, rows, cols, codes, transpose_pairs(n, start, rows, cols, codes)
+
+
+def test_a_lines_cube_cell_holds_it_whatever_its_length():
+    """cube_cell (the cap masks' cell of a direction), given lines of any length (the
+    walk no longer makes them unit vectors), against the cell's own centre as cap_masks
+    places it: within half a cell's diagonal of the direction (atan(sqrt(2) / CUBE) at a
+    face's centre, smaller towards its edges), and the same cell at any length. Random
+    directions, and the ties of the cube's edges and corners (which axis is largest,
+    decided by arithmetic on 0/1 weights)."""
+    from numba import njit
+    from radiation.view_factors import CUBE, cube_cell
+
+    @njit
+    def cells(u, scale):
+        return np.array([cube_cell(scale * u[k, 0], scale * u[k, 1], scale * u[k, 2]) for k in range(u.shape[0])])
+
+    rng = np.random.default_rng(8)
+    u = rng.normal(size=(20000, 3))
+    ties = np.array([[1, 1, 1], [1, 1, 0], [0, 1, 1], [1, 0, 1], [-1, 1, -1], [0, 0, 1], [0, -1, 0], [1, -1, 0]], float)
+    u = np.concatenate([u, ties, rng.choice([-1.0, 1.0], size=(200, 3)) * ties[rng.integers(0, len(ties), 200)]])
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    cell = cells(u, 1.0)
+    for scale in (1e-3, 0.37, 6.0, 1e4):
+        assert np.array_equal(cells(u, scale), cell)
+    face, ia, ib = cell // (CUBE * CUBE), cell // CUBE % CUBE, cell % CUBE
+    a, b = (ia + 0.5) / CUBE * 2.0 - 1.0, (ib + 0.5) / CUBE * 2.0 - 1.0
+    sign = np.where(face % 2 == 0, 1.0, -1.0)
+    centre = np.where((face // 2 == 0)[:, None], np.stack([sign, a, b], axis=1),
+                      np.where((face // 2 == 1)[:, None], np.stack([a, sign, b], axis=1), np.stack([a, b, sign], axis=1)))
+    centre /= np.linalg.norm(centre, axis=1)[:, None]
+    angle = np.arccos(np.clip(np.sum(centre * u, axis=1), -1.0, 1.0))
+    assert angle.max() <= math.atan(math.sqrt(2.0) / CUBE) + 1e-12
+    assert len(np.unique(cell)) > 0.9 * 6 * CUBE * CUBE          # and the cells are all in use
 
 
 def test_claim_bits_takes_a_lines_free_bits_and_counts_them():
@@ -200,11 +236,11 @@ def test_cap_masks_shadow_as_the_points_themselves(surface_points, mean, largest
     assert (masks.shape[1] == LINE_WORDS) == (surface_points <= 448)
     factors = []
     for table_of_caps in (masks, np.zeros((0, LINE_WORDS), dtype=np.uint64)):
-        F_ij, F_ji = np.zeros(len(cols)), np.zeros(len(cols))
-        row_view_factors(x, r, n, start, rows, cols, codes, *transposed, np.ones(n), F_ij, F_ji, np.zeros((27, 3)),
+        F = np.zeros((len(cols), 2))
+        row_view_factors(x, r, n, start, rows, cols, codes, *transposed, np.ones(n), F, np.zeros((27, 3)),
                          points, ring_start, ring_theta, table_of_caps, cutoff, np.zeros(2, dtype=np.int64), 0.0,
                          True, table())
-        factors.append(np.concatenate([F_ij, F_ji]))
+        factors.append(F.ravel())
     masked, scanned = factors
     touching = exact_view_factor(1.0, 0.5, 0.5)
     seen = (masked > 0) | (scanned > 0)
