@@ -542,8 +542,9 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
     pair_f = np.empty(longest)                         # per neighbour: the pair factor, -1 beyond the cutoff
     direction = np.empty((longest, 3))                 # and the line from i to it (a unit vector without masks)
     key = np.zeros(longest, dtype=np.uint64)           # the mask's row; unsigned, as `order` (the two: 0.94 paired)
-    seen = np.zeros(longest, dtype=np.int64)           # the neighbours that kept free points
-    seen_share = np.zeros(longest)                     # and the share of their caps' points they kept
+    seen = np.zeros(longest + 1, dtype=np.int64)       # the neighbours that kept free points
+    seen_share = np.zeros(longest + 1)                 # and how many of their caps' points they kept
+    seen_of = np.ones(longest + 1)                     # of how many
     for i in range(n_owned):
         m = row_partners(i, start, cols, codes, bstart, transposed, near_j, near_code, near_pair)
         # the planes within the cutoff of the centre, taken after the particles
@@ -637,17 +638,19 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
                                                 direction[e, 1], direction[e, 2], 1.0 - 2.0 * f)
                 of = 1.0
             untaken -= marked
-            if visible > 0.0:     # the hidden ones (most of the far ones) end here
-                seen[n_seen] = e
-                seen_share[n_seen] = visible / of
-                n_seen += 1
+            # kept if it kept points, without a branch: whether it did is a coin toss near
+            # the front of the walk (the hidden, most of the far ones, end here)
+            seen[n_seen] = e
+            seen_share[n_seen] = visible
+            seen_of[n_seen] = of
+            n_seen += 1 if visible > 0.0 else 0
         # the seen neighbours in gap order, each at most what the nearer ones left (the walk
         # ran on to the last free point: those after the one that took the rest get 0, as
         # if it had stopped there)
         for s in range(n_seen):
             e = seen[s]
             f = tabulated_view_factor_equal(dists[e], radius[i], column) if deferred else pair_f[e]
-            f = min(f * seen_share[s], left)
+            f = min(f * (seen_share[s] / seen_of[s]), left)
             if f == 0.0:
                 continue
             left -= f
