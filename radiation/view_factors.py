@@ -561,23 +561,30 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
         left = 1.0                                # of i's emission, what no nearer neighbour took
         # every neighbour's distance, gap, direction, pair factor and mask entry before the
         # walk, in the partners' order: one pass over the positions (each read once) and no
-        # reads through the sort's order (0.95 against doing them in gap order; LLVM keeps
-        # these loops scalar either way), so the walk can start the read of the mask a few
-        # neighbours ahead (each is a miss in the table)
-        lo, hi = math.inf, -math.inf
+        # reads through the sort's order (0.95 against doing them in gap order), so the
+        # walk can start the read of the mask a few neighbours ahead (each is a miss in the
+        # table). The gathers first, the square roots after them in a loop of their own,
+        # which LLVM makes vector operations (one at a time, they bound the pass)
         for e in range(m):
             j, c = near_j[e], near_code[e]
             dx = x[j, 0] + shift[c, 0] - x[i, 0]
             dy = x[j, 1] + shift[c, 1] - x[i, 1]
             dz = x[j, 2] + shift[c, 2] - x[i, 2]
-            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            direction[e, 0], direction[e, 1], direction[e, 2] = dx, dy, dz
+            dists[e] = dx * dx + dy * dy + dz * dz
+            gaps[e] = radius[j]
+        for e in range(m):
+            dist = math.sqrt(dists[e])
             dists[e] = dist
-            gap = dist - radius[i] - radius[j]
-            gaps[e] = gap
-            lo, hi = min(lo, gap), max(hi, gap)
-            # the masks' cells need only the line (cube_cell); the points' scan the unit vector
-            inv = 1.0 if use_masks else (1.0 / dist if dist > 0.0 else 0.0)
-            direction[e, 0], direction[e, 1], direction[e, 2] = dx * inv, dy * inv, dz * inv
+            gaps[e] = dist - radius[i] - gaps[e]
+        lo, hi = math.inf, -math.inf
+        for e in range(m):
+            lo, hi = min(lo, gaps[e]), max(hi, gaps[e])
+        if not use_masks:          # the masks' cells need only the line (cube_cell); the points' scan the unit vector
+            for e in range(m):
+                inv = 1.0 / dists[e] if dists[e] > 0.0 else 0.0
+                direction[e, 0], direction[e, 1], direction[e, 2] = (direction[e, 0] * inv, direction[e, 1] * inv,
+                                                                     direction[e, 2] * inv)
         order_by_gap_within(gaps, m, lo, hi, 2.0 * radius[i], order, bucket_fill, bucket)
         if deferred:                      # a level per neighbour, no pair factor yet (0: within the cutoff)
             for e in range(m):
