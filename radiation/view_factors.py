@@ -587,11 +587,12 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
                                                                      direction[e, 2] * inv)
         order_by_gap_within(gaps, m, lo, hi, 2.0 * radius[i], order, bucket_fill, bucket)
         if deferred:                      # a level per neighbour, no pair factor yet (0: within the cutoff)
+            for e in range(m):           # the cells apart: a loop without branches, vector operations
+                key[e] = cube_cell(direction[e, 0], direction[e, 1], direction[e, 2])
             for e in range(m):
                 dist = dists[e]
                 pair_f[e] = 0.0 if dist <= cutoff and dist > 0.0 else -1.0
-                key[e] = (equal_level(dist, radius[i], column, levels, per_bin) * CELLS
-                          + cube_cell(direction[e, 0], direction[e, 1], direction[e, 2]))
+                key[e] += equal_level(dist, radius[i], column, levels, per_bin) * CELLS
         elif equal:                         # one radius: the table's column
             for e in range(m):
                 dist = dists[e]
