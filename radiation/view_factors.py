@@ -543,8 +543,8 @@ def row_view_factors(x, radius, n_owned, start, rows, cols, codes, bstart, trans
     direction = np.empty((longest, 3))                 # and the line from i to it (a unit vector without masks)
     key = np.zeros(longest, dtype=np.uint64)           # the mask's row; unsigned, as `order` (the two: 0.94 paired)
     seen = np.zeros(longest + 1, dtype=np.int64)       # the neighbours that kept free points
-    seen_share = np.zeros(longest + 1)                 # and how many of their caps' points they kept
-    seen_of = np.ones(longest + 1)                     # of how many
+    seen_share = np.zeros(longest + 1)                 # and what they kept of their caps' points (a count
+    seen_of = np.ones(longest + 1)                     # of this many with the masks, a share of 1 without)
     for i in range(n_owned):
         m = row_partners(i, start, cols, codes, bstart, transposed, near_j, near_code, near_pair)
         # the planes within the cutoff of the centre, taken after the particles
