@@ -104,7 +104,7 @@ def test_sliding_contact_keeps_its_spring_across_a_slab_face(tmp_path):
                    f"7,{4 * d!r},{4 * d - 0.4999 * d!r},{z0!r},0.25,0.03,6.0,{d / 2!r}\n"
                    f"9,{4 * d!r},{4 * d + 0.4999 * d!r},{z0!r},-0.25,-0.03,6.0,{d / 2!r}\n")
     scene = tmp_path / "pair.toml"
-    scene.write_text(f"""
+    scene.write_text("""
 [particles]
 arrangement = "file"
 file = "pair.csv"
