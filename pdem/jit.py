@@ -33,7 +33,9 @@ def as_index(i):
 
 # Machine instructions numba does not expose, as LLVM intrinsics inlined into the
 # kernels that call them: a population count (one instruction on x86-64 and ARM, where
-# the bit-twiddling version took a dozen), a prefetch (a hint: it cannot fault or
+# the bit-twiddling version took a dozen), a count of trailing zeros (the lowest set
+# bit's place, one instruction: a scan over the set bits of a word costs a step per
+# set bit, not per bit), a prefetch (a hint: it cannot fault or
 # change a result, and it starts a read that would otherwise miss when it is needed),
 # and the claim of a 64-byte line of bits as vector operations.
 
@@ -46,6 +48,18 @@ def popcount(typingctx, word):
     def codegen(context, builder, signature, args):
         return builder.zext(builder.ctpop(args[0]), ir.IntType(64))
     return types.int64(types.uint64), codegen
+
+
+@intrinsic
+def trailing_zeros(typingctx, word):
+    """The place of the lowest set bit of a uint64 (undefined for 0: the callers ask only
+    of a word with a bit set)."""
+    if word != types.uint64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.cttz(args[0], ir.Constant(ir.IntType(1), 1))
+    return types.uint64(types.uint64), codegen
 
 
 def _prefetch_codegen(context, builder, signature, args):

@@ -12,7 +12,7 @@ the halo along the slab axis, which then does not wrap (ghosts are the images).
 import numpy as np
 
 from .box import minimum_image
-from .jit import as_index, inline, kernel
+from .jit import as_index, inline, kernel, trailing_zeros
 
 
 class Frame:
@@ -130,6 +130,9 @@ def _stencil(cell, ncell, periodic, box, offset, csx, run_first, run_last, code,
     return m
 
 
+SHORT_RUN = 8      # candidates of a run below which build_half_list appends each one (5-12 alike)
+
+
 @kernel
 def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box, periodic, offset,
                     csx, nbr_start, nbr_j, nbr_image):
@@ -138,9 +141,17 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
     incomplete and the caller grows nbr_j and retries. Partners are searched in
     copies of x and radius sorted by cell (contiguous runs, _stencil); the pairs
     and their order are those of a cell-by-cell search. A row with room for all of
-    its candidates appends without a branch (every candidate is written, the count
-    advances by the test): one in eight candidates is a pair, at random, and the
-    branch cost a quarter of the build."""
+    its candidates tests a run's candidates 64 at a time in a loop of their own, each
+    test a bit of one word (vector operations), and then appends the word's pairs by
+    their lowest set bit: a step per pair, not per candidate (one candidate in eight
+    to ten is a pair, at random). A run under SHORT_RUN candidates appends every one
+    without a branch, the count advanced by the test (the word's setup costs more than
+    it saves there). Against appending every candidate (the same pairs, in-process,
+    interleaved): the radiation's 3 d list (~94 candidates a run) in 0.45x the time,
+    the packing's (~13) in 0.81x, the DEM's (~4) in 0.94x. The copies stay one row
+    per candidate: by column the radiation's list took 0.36x but the DEM's 1.04-1.10x
+    (a short run read four cache lines instead of one); the tests' bytes read back as
+    words stalled on store forwarding (0.50x, 0.97x)."""
     capacity = nbr_j.shape[0]
     n_all = members.shape[0]
     xs = np.empty((n_all, 4))
@@ -188,17 +199,35 @@ def build_half_list(x, radius, skin, n_rows, cell_of, start, members, ncell, box
             sx, sy, sz = shift[s, 0], shift[s, 1], shift[s, 2]
             if unchecked:
                 image = code[s]
-                slot = as_index(count)
                 row = as_index(i)
-                for k in range(as_index(run_begin[s]), as_index(run_end[s])):
-                    j = members[k]
-                    dx = xi - xs[k, 0] - sx
-                    dy = yi - xs[k, 1] - sy
-                    dz = zi - xs[k, 2] - sz
-                    reach = ri + xs[k, 3]
-                    nbr_j[slot] = j
-                    nbr_image[slot] = image
-                    slot += as_index((as_index(j) > row) & (dx * dx + dy * dy + dz * dz < reach * reach))
+                slot = as_index(count)
+                if run_end[s] - run_begin[s] < SHORT_RUN:      # every candidate written, the count advanced by the test
+                    for k in range(as_index(run_begin[s]), as_index(run_end[s])):
+                        j = members[k]
+                        dx = xi - xs[k, 0] - sx
+                        dy = yi - xs[k, 1] - sy
+                        dz = zi - xs[k, 2] - sz
+                        reach = ri + xs[k, 3]
+                        nbr_j[slot] = j
+                        nbr_image[slot] = image
+                        slot += as_index((as_index(j) > row) & (dx * dx + dy * dy + dz * dz < reach * reach))
+                    count = np.int64(slot)
+                    continue
+                for b in range(as_index(run_begin[s]), as_index(run_end[s]), as_index(64)):
+                    length = min(as_index(run_end[s]) - b, as_index(64))
+                    word = np.uint64(0)
+                    for q in range(length):
+                        dx = xi - xs[b + q, 0] - sx
+                        dy = yi - xs[b + q, 1] - sy
+                        dz = zi - xs[b + q, 2] - sz
+                        reach = ri + xs[b + q, 3]
+                        near = (as_index(members[b + q]) > row) & (dx * dx + dy * dy + dz * dz < reach * reach)
+                        word |= as_index(near) << as_index(q)
+                    while word:
+                        nbr_j[slot] = members[b + trailing_zeros(word)]
+                        nbr_image[slot] = image
+                        slot += as_index(1)
+                        word &= word - np.uint64(1)
                 count = np.int64(slot)
                 continue
             for k in range(run_begin[s], run_end[s]):
