@@ -6,7 +6,7 @@ sort by (first, second) and unpack exactly.
 """
 import numpy as np
 
-from .jit import kernel
+from .jit import inline, kernel
 
 ID_BITS = 31
 ID_LIMIT = 2 ** ID_BITS
@@ -39,3 +39,47 @@ def split_pair_key(keys):
     """(first ids, second ids) of keys."""
     keys = np.asarray(keys, dtype=np.int64)
     return keys >> ID_BITS, keys & _LOW
+
+
+@kernel
+def id_buckets(sorted_ids):
+    """(lowest, shift, starts) for id_range over ascending ids: bucket b holds the ids in
+    [lowest + b << shift, lowest + (b + 1) << shift), from sorted_ids[starts[b]] on, with
+    at most as many buckets as ids (about one id each, whatever the ids' spread; a
+    rank's ids are any subset of the run's: O(n) memory, not O(largest id))."""
+    n = sorted_ids.shape[0]
+    if n == 0:
+        return np.int64(0), np.int64(0), np.zeros(1, dtype=np.int64)
+    lowest = np.int64(sorted_ids[0])
+    span = np.int64(sorted_ids[n - 1]) - lowest + 1
+    shift = np.int64(0)
+    while (span >> shift) > n:
+        shift += 1
+    count = (span >> shift) + 1
+    starts = np.empty(count + 1, dtype=np.int64)
+    k = 0
+    for b in range(count + 1):
+        edge = lowest + (np.int64(b) << shift)
+        while k < n and sorted_ids[k] < edge:
+            k += 1
+        starts[b] = k
+    return lowest, shift, starts
+
+
+@inline
+def id_range(v, sorted_ids, lowest, shift, starts):
+    """(searchsorted(sorted_ids, v), searchsorted(sorted_ids, v + 1)): where id v lies in
+    the ascending ids (an empty range if it is not there), from id_buckets' buckets in
+    about one step (binary searches took ~18 scattered reads each at 230,000 ids)."""
+    if v < lowest:
+        return 0, 0
+    b = (v - lowest) >> shift
+    if b >= starts.shape[0] - 1:
+        return sorted_ids.shape[0], sorted_ids.shape[0]
+    c, end = starts[b], starts[b + 1]
+    while c < end and sorted_ids[c] < v:
+        c += 1
+    first = c
+    while c < end and sorted_ids[c] == v:
+        c += 1
+    return first, c

@@ -20,7 +20,7 @@ from pdem.box import image_shifts, minimum_image
 from pdem.jit import as_index, kernel
 from pdem.neighbours import NeighbourList
 from pdem.errors import RunError
-from pdem.ids import split_pair_key, unordered_pair_keys_of
+from pdem.ids import id_buckets, id_range, split_pair_key, unordered_pair_keys_of
 from pdem.models import Declared, Model
 from thermal.kernels import region_weight
 
@@ -40,14 +40,15 @@ def _remap_pairs(lo, hi, af, sorted_ids, order, n_owned, x, radius, skin, box, p
     with an owned end (that end first) and its partner, owned or the ghost copy within
     reach (r_i + r_j + skin, as the list would have found it), with its image code."""
     count = lo.shape[0]
+    lowest, shift, starts = id_buckets(sorted_ids)
     rows = np.empty(count, dtype=np.int32)       # what a kept pair costs (see _keep_pairs)
     cols = np.empty(count, dtype=np.int32)
     codes = np.empty(count, dtype=np.int8)
     values = np.empty(count)
     m = 0
     for k in range(count):
-        a0, a1 = np.searchsorted(sorted_ids, lo[k]), np.searchsorted(sorted_ids, lo[k] + 1)
-        b0, b1 = np.searchsorted(sorted_ids, hi[k]), np.searchsorted(sorted_ids, hi[k] + 1)
+        a0, a1 = id_range(lo[k], sorted_ids, lowest, shift, starts)
+        b0, b1 = id_range(hi[k], sorted_ids, lowest, shift, starts)
         row = -1
         for c in range(a0, a1):
             if order[c] < n_owned:

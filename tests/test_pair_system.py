@@ -116,6 +116,39 @@ def test_the_pair_keys_kernel_is_the_key_of_the_ids():
     assert np.array_equal(unordered_pair_keys_of(ids, rows, cols), unordered_pair_key(ids[rows], ids[cols]))
 
 
+@pytest.mark.parametrize("spread", ["compact", "sparse", "one"])
+def test_id_range_is_where_searchsorted_puts_an_id(spread):
+    """id_range (the radiation's remap after a rebuild) against np.searchsorted for ids
+    that are there, repeated (a ghost beside its owned copy), absent, below and above
+    them all, for compact ids, ids spread over the whole id range, and a single one."""
+    from numba import njit
+    from pdem.ids import id_buckets, id_range
+    rng = np.random.default_rng({"compact": 1, "sparse": 2, "one": 3}[spread])
+    if spread == "compact":
+        ids = rng.integers(100, 6000, 5000)
+    elif spread == "sparse":
+        ids = np.concatenate([rng.choice(2 ** 31, size=3000, replace=False), [0, 2 ** 31 - 1]])
+    else:
+        ids = np.array([7])
+    ids = np.sort(np.concatenate([ids, ids[rng.integers(0, len(ids), len(ids) // 3)]])).astype(np.int64)
+    lowest, shift, starts = id_buckets(ids)
+    assert len(starts) <= len(ids) + 2           # O(ids), whatever their spread
+
+    @njit
+    def ranges(queries):
+        out = np.empty((len(queries), 2), dtype=np.int64)
+        for k in range(len(queries)):
+            out[k, 0], out[k, 1] = id_range(queries[k], ids, lowest, shift, starts)
+        return out
+
+    queries = np.concatenate([ids, ids + 1, ids - 1, [ids.min() - 5, ids.max() + 5, ids.max() + 2 ** 20],
+                              rng.integers(ids.min(), ids.max() + 1, 2000)]).astype(np.int64)
+    got = ranges(queries)
+    assert np.array_equal(got[:, 0], np.searchsorted(ids, queries))
+    assert np.array_equal(got[:, 1], np.searchsorted(ids, queries + 1))
+    assert np.any(got[:, 1] - got[:, 0] > 1) or spread == "one"      # repeated ids were asked for
+
+
 @pytest.mark.parametrize("tolerance", [1e-6, 1e-12])
 def test_the_pair_system_solve_meets_its_tolerance(tolerance):
     # diag x - W x = rhs with a strictly dominant diagonal (the radiosity's and the implicit
