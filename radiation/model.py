@@ -111,14 +111,13 @@ def taken_in_order(keys, values, order):
 
 
 @kernel
-def chord_conductances(pair_i, pair_j, AF, theta):
-    """s_ij = sigma AF (Theta_i + Theta_j)(Theta_i^2 + Theta_j^2) per pair, in one pass
-    (the numpy expression held six pair-sized temporaries at the run's memory peak)."""
-    out = np.empty(pair_i.shape[0])
+def chord_conductances(pair_i, pair_j, AF, theta, out):
+    """s_ij = sigma AF (Theta_i + Theta_j)(Theta_i^2 + Theta_j^2) per pair into out, in
+    one pass (the numpy expression held six pair-sized temporaries at the run's memory
+    peak)."""
     for k in range(pair_i.shape[0]):
         ti, tj = theta[as_index(pair_i[k])], theta[as_index(pair_j[k])]
         out[k] = SIGMA * AF[k] * (ti + tj) * (ti * ti + tj * tj)
-    return out
 
 
 @kernel
@@ -447,8 +446,14 @@ class RadiationModel(Model):
             # with chord conductances: AF (J_i - J_j) = s_ij (Theta_i - Theta_j) between surfaces,
             # eps A/(1-eps) (E_b - J) = k_i (T_i - Theta_i) through each grey surface
             theta = np.sqrt(np.sqrt(np.maximum(J, 0.0) / SIGMA))
+            # into the last update's array while the pairs are the same: a fresh one of
+            # this size is mapped anew by the allocator, and its first touch (page faults)
+            # took 4x the pass (27 of 34 ms on 5.2 million pairs)
+            chords = self.linearised[2] if self.linearised is not None else None
             self.linearised = None             # the last update's: not held beside the new ones
-            chords = chord_conductances(pi, pj, af, theta)
+            if chords is None or len(chords) != len(pi):
+                chords = np.empty(len(pi))
+            chord_conductances(pi, pj, af, theta, chords)
             if self.eps < 1.0:
                 t, th = T_surface[:n], theta[:n]
                 surface = self.eps * area[:n] / (1.0 - self.eps) * SIGMA * (t + th) * (t * t + th * th)
