@@ -80,24 +80,34 @@ def kept_by_row(rows, cols, values, codes, keep, n_rows):
     row (a counting sort: the pairs carried over a rebuild come in id-pair order), as
     int32 rows and partners, values and int8 image codes: what a pair costs while it
     is kept. One pass, where numpy's boolean and fancy indexing took ~0.7 s on 13
-    million pairs."""
+    million pairs. Pairs that already come by row (a fresh update's half list) are
+    copied without a branch, every one written and the slot advanced by keep: whether a
+    pair is kept is a coin toss (the hidden ones are not), and the branch took 0.16 s
+    of a 2.2 s update at 200,000 particles."""
     start = np.zeros(n_rows + 1, dtype=np.int64)
+    by_row = True
     for k in range(rows.shape[0]):
-        if keep[k]:
-            start[rows[k] + 1] += 1
+        start[rows[k] + 1] += keep[k]
+        by_row &= k == 0 or rows[k] >= rows[k - 1]
     for i in range(n_rows):
         start[i + 1] += start[i]
     count = start[n_rows]
-    out_rows = np.empty(count, dtype=np.int32)
-    out_cols = np.empty(count, dtype=np.int32)
-    out_values = np.empty(count)
-    out_codes = np.empty(count, dtype=np.int8)
-    for k in range(rows.shape[0]):
-        if keep[k]:
-            slot = start[rows[k]]
-            start[rows[k]] += 1
+    out_rows = np.empty(count + 1, dtype=np.int32)       # + 1: the branch-free copy writes past the last kept
+    out_cols = np.empty(count + 1, dtype=np.int32)
+    out_values = np.empty(count + 1)
+    out_codes = np.empty(count + 1, dtype=np.int8)
+    if by_row:
+        slot = as_index(0)
+        for k in range(rows.shape[0]):
             out_rows[slot], out_cols[slot], out_values[slot], out_codes[slot] = rows[k], cols[k], values[k], codes[k]
-    return out_rows, out_cols, out_values, out_codes
+            slot += as_index(keep[k])
+    else:
+        for k in range(rows.shape[0]):
+            if keep[k]:
+                slot = start[rows[k]]
+                start[rows[k]] += 1
+                out_rows[slot], out_cols[slot], out_values[slot], out_codes[slot] = rows[k], cols[k], values[k], codes[k]
+    return out_rows[:count], out_cols[:count], out_values[:count], out_codes[:count]
 
 
 @kernel

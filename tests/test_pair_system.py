@@ -92,10 +92,15 @@ def test_the_exchange_is_the_dense_one_and_its_flux_weighs_every_branch(by_row):
     assert np.array_equal(deferred.value, flux) and np.array_equal(deferred.value, flux)
 
 
-def test_kept_pairs_come_by_row_in_their_order_within_it():
+@pytest.mark.parametrize("come_by_row", [False, True])
+def test_kept_pairs_come_by_row_in_their_order_within_it(come_by_row):
+    """Pairs in any order (carried over a rebuild) and pairs already by row (a fresh
+    update's half list, copied without a branch) alike."""
     rng = np.random.default_rng(7)
     n_rows, count = 40, 500
     rows = rng.integers(0, n_rows, count).astype(np.int32)
+    if come_by_row:
+        rows = np.sort(rows)
     cols = rng.integers(0, 90, count).astype(np.int32)
     values = rng.uniform(0.0, 1.0, count)
     codes = rng.integers(0, 27, count).astype(np.int8)
