@@ -188,23 +188,26 @@ def test_a_first_build_of_a_long_reaching_list_is_sized_by_the_bed(monkeypatch):
     assert _pairs(nlist, order) == set(brute_force_pairs(state.x, state.radius, 2.0, box.lengths, box.periodic, 0.0))
 
 
-def test_a_long_reaching_list_with_runs_over_a_word_holds_the_brute_force_pairs():
+@pytest.mark.parametrize("boundary,offset_fraction", [("periodic", 0.0), ("lees_edwards", 0.37)])
+def test_a_long_reaching_list_with_runs_over_a_word_holds_the_brute_force_pairs(boundary, offset_fraction):
     """The build tests a run's candidates 64 at a time, a bit each: with a 3 d reach in a
     box of 5 cells per axis (one image per run: the direct path) a run of three cells
-    holds ~85 candidates, more than a word, and the list still holds every brute-force
-    pair once."""
+    (four across a sheared face) holds ~85 candidates, more than a word, and the list
+    still holds every brute-force pair once (the radiation's list of a sheared box)."""
     scene = scene_from({"particles": {"volume_fraction": 0.55, "diameter": 1.0, "density": 1.0, "seed": 7},
-                        "box": {"boundary": "periodic", "size_in_diameters": [16, 16, 16]},
+                        "box": {"boundary": boundary, "size_in_diameters": [16, 16, 16]},
                         "contact": {"stiffness": 1e4}})
-    box = Box(scene.derived.box, "periodic")
+    box = Box(scene.derived.box, boundary)
     state = initial_state(scene, box)
+    offset = offset_fraction * box.lengths[0]
+    offset -= box.lengths[0] * np.floor(offset / box.lengths[0] + 0.5)       # as Box.offset reduces it
     nlist = NeighbourList(Frame.whole_box(box), 1.0, 2.0)
     order = nlist.sort_order(state.x, len(state.x))
-    nlist.build(state.x[order], state.radius[order], len(state.x), box.lengths, 0.0)
+    nlist.build(state.x[order], state.radius[order], len(state.x), box.lengths, offset)
     from pdem.neighbours import cell_index
     assert np.all(nlist.ncell >= 4)            # the direct path
     cells = cell_index(state.x[order], len(state.x), nlist.frame.origin, nlist.frame.extent, nlist.ncell)
     assert 3 * np.median(np.bincount(cells)) > 64           # runs longer than a word
     listed = _pairs(nlist, order)
-    assert listed == set(brute_force_pairs(state.x, state.radius, 2.0, box.lengths, box.periodic, 0.0))
+    assert listed == set(brute_force_pairs(state.x, state.radius, 2.0, box.lengths, box.periodic, offset))
     assert nlist.n_pairs == len(listed)
