@@ -78,12 +78,12 @@ def _remap_pairs(lo, hi, af, sorted_ids, order, n_owned, x, radius, skin, box, p
 def kept_by_row(rows, cols, values, codes, keep, n_rows):
     """The pairs with keep set, by row (rows in [0, n_rows)) and in their order within a
     row (a counting sort: the pairs carried over a rebuild come in id-pair order), as
-    int32 rows and partners, values and int8 image codes: what a pair costs while it
-    is kept. One pass, where numpy's boolean and fancy indexing took ~0.7 s on 13
-    million pairs. Pairs that already come by row (a fresh update's half list) are
-    copied without a branch, every one written and the slot advanced by keep: whether a
-    pair is kept is a coin toss (the hidden ones are not), and the branch took 0.16 s
-    of a 2.2 s update at 200,000 particles."""
+    the rows' starts (row i's pairs in start[i]:start[i+1]), int32 partners, values and
+    int8 image codes: what a pair costs while it is kept. One pass, where numpy's
+    boolean and fancy indexing took ~0.7 s on 13 million pairs. Pairs that already come
+    by row (a fresh update's half list) are copied without a branch, every one written
+    and the slot advanced by keep: whether a pair is kept is a coin toss (the hidden
+    ones are not), and the branch took 0.16 s of a 2.2 s update at 200,000 particles."""
     start = np.zeros(n_rows + 1, dtype=np.int64)
     by_row = True
     for k in range(rows.shape[0]):
@@ -92,22 +92,22 @@ def kept_by_row(rows, cols, values, codes, keep, n_rows):
     for i in range(n_rows):
         start[i + 1] += start[i]
     count = start[n_rows]
-    out_rows = np.empty(count + 1, dtype=np.int32)       # + 1: the branch-free copy writes past the last kept
-    out_cols = np.empty(count + 1, dtype=np.int32)
+    out_cols = np.empty(count + 1, dtype=np.int32)       # + 1: the branch-free copy writes past the last kept
     out_values = np.empty(count + 1)
     out_codes = np.empty(count + 1, dtype=np.int8)
     if by_row:
         slot = as_index(0)
         for k in range(rows.shape[0]):
-            out_rows[slot], out_cols[slot], out_values[slot], out_codes[slot] = rows[k], cols[k], values[k], codes[k]
+            out_cols[slot], out_values[slot], out_codes[slot] = cols[k], values[k], codes[k]
             slot += as_index(keep[k])
     else:
+        fill = start[:-1].copy()
         for k in range(rows.shape[0]):
             if keep[k]:
-                slot = start[rows[k]]
-                start[rows[k]] += 1
-                out_rows[slot], out_cols[slot], out_values[slot], out_codes[slot] = rows[k], cols[k], values[k], codes[k]
-    return out_rows[:count], out_cols[:count], out_values[:count], out_codes[:count]
+                slot = fill[rows[k]]
+                fill[rows[k]] += 1
+                out_cols[slot], out_values[slot], out_codes[slot] = cols[k], values[k], codes[k]
+    return start, out_cols[:count], out_values[:count], out_codes[:count]
 
 
 @kernel
@@ -121,69 +121,60 @@ def taken_in_order(keys, values, order):
 
 
 @kernel
-def chord_conductances(pair_i, pair_j, AF, theta, out):
-    """s_ij = sigma AF (Theta_i + Theta_j)(Theta_i^2 + Theta_j^2) per pair into out, in
-    one pass (the numpy expression held six pair-sized temporaries at the run's memory
-    peak)."""
-    for k in range(pair_i.shape[0]):
-        ti, tj = theta[as_index(pair_i[k])], theta[as_index(pair_j[k])]
-        out[k] = SIGMA * AF[k] * (ti + tj) * (ti * ti + tj * tj)
+def chord_conductances(start, pair_j, AF, theta, out):
+    """s_ij = sigma AF (Theta_i + Theta_j)(Theta_i^2 + Theta_j^2) per pair (by row, as
+    gather_pairs takes them) into out, in one pass (the numpy expression held six
+    pair-sized temporaries at the run's memory peak)."""
+    for i in range(start.shape[0] - 1):
+        ti = theta[i]
+        for k in range(as_index(start[i]), as_index(start[i + 1])):
+            tj = theta[as_index(pair_j[k])]
+            out[k] = SIGMA * AF[k] * (ti + tj) * (ti * ti + tj * tj)
 
 
 @kernel
-def _exchange(pair_i, pair_j, AF, J, n_owned, q):
-    """Q = AF (J_j - J_i) into i for every pair, owned ends updated. As in gather_pairs, a
-    row's own heat is summed in a register (through memory, each pair waited for the last
-    one's store)."""
-    m = pair_i.shape[0]
-    if m == 0:
-        return
-    row = as_index(pair_i[0])
-    own = 0.0
-    J_i = J[row]
+def _exchange(start, pair_j, AF, J, n_owned, q):
+    """Q = AF (J_j - J_i) into i for every pair (by row, as gather_pairs takes them),
+    owned ends updated. As in gather_pairs, a row's own heat is summed in a register
+    (through memory, each pair waited for the last one's store)."""
     owned_rows = as_index(n_owned)
-    for k in range(m):
-        i, j = as_index(pair_i[k]), as_index(pair_j[k])
-        if i != row:
-            q[row] += own
-            own = 0.0
-            row = i
-            J_i = J[i]
-        heat = AF[k] * (J[j] - J_i)
-        own += heat
-        if j < owned_rows:
-            q[j] -= heat
-    q[row] += own
+    for i in range(n_owned):
+        begin, end = as_index(start[i]), as_index(start[i + 1])
+        if end == begin:
+            continue
+        own = 0.0
+        J_i = J[i]
+        for k in range(begin, end):
+            j = as_index(pair_j[k])
+            heat = AF[k] * (J[j] - J_i)
+            own += heat
+            if j < owned_rows:
+                q[j] -= heat
+        q[i] += own
 
 
 @kernel
-def _exchange_flux(pair_i, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo, b_hi, flux):
+def _exchange_flux(start, pair_j, AF, J, n_owned, x, shift, pair_code, height, b_lo, b_hi, flux):
     """The flux sum of (5.47) over region B of _exchange's heat, w Q_ij r_ij with w the
     branch's share inside B, halved for a ghost partner. Summed in registers, and what
     depends on i alone taken once per row. It reads every partner's position and weighs
     every branch: 3.7x the time of the heat alone (28.8 against 7.7 ms on 2.6 million
     pairs), so it runs only when something reads it (DeferredFlux)."""
-    m = pair_i.shape[0]
-    if m == 0:
-        return
-    row = as_index(pair_i[0])
     fx, fy, fz = 0.0, 0.0, 0.0
-    x_i, y_i, z_i, J_i = x[row, 0], x[row, 1], x[row, 2], J[row]
     owned_rows = as_index(n_owned)
-    for k in range(m):
-        i, j = as_index(pair_i[k]), as_index(pair_j[k])
-        if i != row:
-            row = i
-            x_i, y_i, z_i, J_i = x[i, 0], x[i, 1], x[i, 2], J[i]
-        heat = AF[k] * (J[j] - J_i)
-        c = as_index(pair_code[k])
-        dx = x_i - x[j, 0] - shift[c, 0]
-        dy = y_i - x[j, 1] - shift[c, 1]
-        dz = z_i - x[j, 2] - shift[c, 2]
-        w = region_weight(y_i, dy, height, b_lo, b_hi) * (1.0 if j < owned_rows else 0.5)
-        fx += w * heat * dx
-        fy += w * heat * dy
-        fz += w * heat * dz
+    for i in range(n_owned):
+        x_i, y_i, z_i, J_i = x[i, 0], x[i, 1], x[i, 2], J[i]
+        for k in range(as_index(start[i]), as_index(start[i + 1])):
+            j = as_index(pair_j[k])
+            heat = AF[k] * (J[j] - J_i)
+            c = as_index(pair_code[k])
+            dx = x_i - x[j, 0] - shift[c, 0]
+            dy = y_i - x[j, 1] - shift[c, 1]
+            dz = z_i - x[j, 2] - shift[c, 2]
+            w = region_weight(y_i, dy, height, b_lo, b_hi) * (1.0 if j < owned_rows else 0.5)
+            fx += w * heat * dx
+            fy += w * heat * dy
+            fz += w * heat * dz
     flux[0] += fx
     flux[1] += fy
     flux[2] += fz
@@ -343,8 +334,9 @@ class RadiationModel(Model):
         self._keep_pairs(sim, rows, cols, af, codes)
 
     @staticmethod
-    def _keys(ids, rows, cols):
-        return unordered_pair_keys_of(ids, rows, cols)
+    def _keys(ids, start, cols):
+        """The id-pair keys of pairs by row (kept_by_row's starts and partners)."""
+        return unordered_pair_keys_of(ids, half_pair_rows(start), cols)
 
     def _keep_pairs(self, sim, rows, cols, af, codes):
         st, box, domain = sim.state, sim.box, sim.domain
@@ -370,7 +362,7 @@ class RadiationModel(Model):
         J = emission.copy()
         if self.eps == 1.0:
             return J
-        pi, pj, af, _ = self.pairs
+        row_start, pj, af, _ = self.pairs
         eps = self.eps
         if self.reflection == "exact":
             # (A eps/(1-eps) + sum AF) J_i - sum_j AF_ij J_j = A eps E_b/(1-eps)
@@ -379,7 +371,7 @@ class RadiationModel(Model):
             # from the last update's radiosity, which the temperatures have moved little since
             # (a phi 0.58 bed: 5-6 iterations against 7 from the emission), else the emission
             start = self.radiosity if self.radiosity is not None and len(self.radiosity) == n else emission[:n]
-            J, self.iterations = solve_pair_system(domain, (pi, pj, af), diag, rhs,
+            J, self.iterations = solve_pair_system(domain, (row_start, pj, af), diag, rhs,
                                                    len(J), start, self.tolerance, "the grey radiosity")
             self.radiosity = J[:n].copy()
             return J
@@ -388,7 +380,7 @@ class RadiationModel(Model):
         J = eps * emission
         gathered = np.empty(len(J))
         domain.update_ghost_values(J)
-        gather_pairs(pi, pj, af, J, n, gathered)
+        gather_pairs(row_start, pj, af, J, n, gathered)
         gathered[:n] += self._from_walls(n)
         first = domain.max(float(np.max(np.abs(gathered[:n] - self.seen * J[:n]))) if n else 0.0)
         # a bed at one temperature exchanges nothing: judge bounces against round-off then
@@ -400,9 +392,9 @@ class RadiationModel(Model):
             J[:n] = eps * emission[:n] + (1.0 - eps) * G
             domain.update_ghost_values(J)
             change = J - before
-            gather_pairs(pi, pj, af, J, n, gathered)
+            gather_pairs(row_start, pj, af, J, n, gathered)
             gathered[:n] += self._from_walls(n)
-            gather_pairs(pi, pj, af, change, n, moved)          # the walls' radiosity does not change
+            gather_pairs(row_start, pj, af, change, n, moved)          # the walls' radiosity does not change
             largest = domain.max(float(np.max(np.abs(moved[:n] - self.seen * change[:n]))) if n else 0.0)
             if largest <= max(self.i_break * first, floor):
                 self.iterations = bounce
@@ -439,14 +431,14 @@ class RadiationModel(Model):
             elif rebuilt:
                 self._carried_pair_factors(sim)
             self.builds_seen = sim.nlist.builds
-            pi, pj, af, codes = self.pairs
+            row_start, pj, af, codes = self.pairs
             area = 4.0 * math.pi * st.radius ** 2
             J = self._radiosity(domain, SIGMA * T_surface ** 4, area, n)
             shift = np.empty((27, 3))
             image_shifts(box.lengths, sim.pair_offset, shift)
             self.q_rad = np.zeros(n)
-            _exchange(pi, pj, af, J, n, self.q_rad)
-            self.explicit_flux.defer(pi, pj, af, J, n, self._positions_now(sim), shift, codes, thermal.height,
+            _exchange(row_start, pj, af, J, n, self.q_rad)
+            self.explicit_flux.defer(row_start, pj, af, J, n, self._positions_now(sim), shift, codes, thermal.height,
                                      b_lo, b_hi)
             if self.walls:             # not in the flux of 5.47, which is between particles
                 from_walls = self._from_walls(n) - self.wall_af.sum(axis=1) * J[:n]
@@ -461,9 +453,9 @@ class RadiationModel(Model):
             # took 4x the pass (27 of 34 ms on 5.2 million pairs)
             chords = self.linearised[2] if self.linearised is not None else None
             self.linearised = None             # the last update's: not held beside the new ones
-            if chords is None or len(chords) != len(pi):
-                chords = np.empty(len(pi))
-            chord_conductances(pi, pj, af, theta, chords)
+            if chords is None or len(chords) != len(pj):
+                chords = np.empty(len(pj))
+            chord_conductances(row_start, pj, af, theta, chords)
             if self.eps < 1.0:
                 t, th = T_surface[:n], theta[:n]
                 surface = self.eps * area[:n] / (1.0 - self.eps) * SIGMA * (t + th) * (t * t + th * th)
@@ -473,7 +465,7 @@ class RadiationModel(Model):
             if self.walls:
                 th, tw = theta[:n, None], self.wall_T[None, :]
                 walls = SIGMA * self.wall_af * (th + tw) * (th * th + tw * tw)
-            self.linearised = (pi, pj, chords, surface, T_surface.copy(), walls)
+            self.linearised = (row_start, pj, chords, surface, T_surface.copy(), walls)
         self.updates += 1
         q += self.q_rad
 
@@ -489,22 +481,22 @@ class RadiationModel(Model):
         the solver leaves. With the exact radiosity the rates are then a linear M-matrix
         network at the new time, so no step, however long, takes a temperature outside
         the range of the old ones."""
-        pi, pj, s, k, T_ref, s_wall = self.linearised
+        row_start, pj, s, k, T_ref, s_wall = self.linearised
         domain = sim.domain
         n = len(trial_surface)
         sums = np.empty(n)
-        pair_weight_sums(pi, pj, s, n, sums)
+        pair_weight_sums(row_start, pj, s, n, sums)
         sums += s_wall.sum(axis=1)          # the walls: nodes of fixed temperature
         kappa = 1.0 / (response + 1.0 / k)
         theta, self.iterations_implicit = solve_pair_system(
-            domain, (pi, pj, s), kappa + sums, kappa * (trial_surface - T_ref[:n]), len(T_ref),
+            domain, (row_start, pj, s), kappa + sums, kappa * (trial_surface - T_ref[:n]), len(T_ref),
             trial_surface - T_ref[:n], 1e-12, "the implicit radiative step")
         # the increments pairwise, their flux (5.47) too when read: the series report the heat moved
         increment = np.zeros(n)
         shift = np.empty((27, 3))
         image_shifts(sim.box.lengths, sim.pair_offset, shift)
-        _exchange(pi, pj, s, theta, n, increment)
-        self.implicit_flux.defer(pi, pj, s, theta, n, self._positions_now(sim), shift, self.pairs[3], thermal.height,
+        _exchange(row_start, pj, s, theta, n, increment)
+        self.implicit_flux.defer(row_start, pj, s, theta, n, self._positions_now(sim), shift, self.pairs[3], thermal.height,
                                  b_lo, b_hi)
         self.wall_heat = 0.0
         if self.walls:

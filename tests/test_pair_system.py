@@ -15,8 +15,9 @@ from radiation.pair_system import gather_pairs, pair_weight_sums, solve_pair_sys
 from thermal.kernels import branch_share_in_region
 
 
-def random_network(seed, n_owned=60, n_ghosts=25, pairs_per_row=6, by_row=True):
-    """Distinct half pairs (i owned; j > i owned, or a ghost) with weights in (0, 1)."""
+def random_network(seed, n_owned=60, n_ghosts=25, pairs_per_row=6):
+    """Distinct half pairs (i owned; j > i owned, or a ghost) with weights in (0, 1), by
+    row (the last owned row has none)."""
     rng = np.random.default_rng(seed)
     n_total = n_owned + n_ghosts
     found = set()
@@ -24,10 +25,13 @@ def random_network(seed, n_owned=60, n_ghosts=25, pairs_per_row=6, by_row=True):
         for j in rng.choice(np.arange(i + 1, n_total), size=min(pairs_per_row, n_total - i - 1), replace=False):
             found.add((i, int(j)))
     pairs = np.array(sorted(found), dtype=np.int64)
-    if not by_row:
-        pairs = pairs[rng.permutation(len(pairs))]
     pi, pj = pairs[:, 0].astype(np.int32), pairs[:, 1].astype(np.int32)
     return pi, pj, rng.uniform(0.05, 1.0, len(pi)), n_owned, n_total
+
+
+def row_starts(pi, n_owned):
+    """The rows' starts of pairs by row (what kept_by_row gives the kernels)."""
+    return np.concatenate([[0], np.cumsum(np.bincount(pi, minlength=n_owned))]).astype(np.int64)
 
 
 def dense(pi, pj, w, n_owned, n_total):
@@ -40,18 +44,17 @@ def dense(pi, pj, w, n_owned, n_total):
     return W
 
 
-@pytest.mark.parametrize("by_row", [True, False])
-def test_the_pair_sums_are_the_dense_products(by_row):
-    # in row order the row's own sum is kept in a register; any other order must give the
-    # same sums (pairs carried over a rebuild come in id-pair order)
-    pi, pj, w, n, n_total = random_network(3, by_row=by_row)
+def test_the_pair_sums_are_the_dense_products():
+    # a row's own sum is kept in a register, the partners' ends added as they come; a row
+    # without pairs is left at zero
+    pi, pj, w, n, n_total = random_network(3)
     values = np.random.default_rng(4).uniform(-1.0, 2.0, n_total)
     W = dense(pi, pj, w, n, n_total)
     out = np.full(n_total, np.nan)
-    gather_pairs(pi, pj, w, values, n, out)
+    gather_pairs(row_starts(pi, n), pj, w, values, n, out)
     assert np.allclose(out[:n], W @ values, rtol=1e-13, atol=1e-13)
     sums = np.full(n, np.nan)
-    pair_weight_sums(pi, pj, w, n, sums)
+    pair_weight_sums(row_starts(pi, n), pj, w, n, sums)
     assert np.allclose(sums, W.sum(axis=1), rtol=1e-13, atol=0.0)
 
 
@@ -67,11 +70,11 @@ def reference_flux(pi, pj, AF, J, n_owned, x, shift, codes, height, b_lo, b_hi):
     return flux
 
 
-@pytest.mark.parametrize("by_row", [True, False])
-def test_the_exchange_is_the_dense_one_and_its_flux_weighs_every_branch(by_row):
+def test_the_exchange_is_the_dense_one_and_its_flux_weighs_every_branch():
     # positions across the whole height, some outside [0, H) (wrapped only at rebuilds),
     # region B in the middle: branches inside, outside, across its edges and across y = 0
-    pi, pj, AF, n, n_total = random_network(5, by_row=by_row)
+    pi, pj, AF, n, n_total = random_network(5)
+    starts = row_starts(pi, n)
     rng = np.random.default_rng(6)
     height, b_lo, b_hi = 10.0, 2.0, 8.0
     x = rng.uniform([0.0, -0.5, 0.0], [10.0, 10.5, 10.0], (n_total, 3))
@@ -80,15 +83,15 @@ def test_the_exchange_is_the_dense_one_and_its_flux_weighs_every_branch(by_row):
     codes = rng.integers(0, 27, len(pi)).astype(np.int8)
     J = rng.uniform(1.0, 3.0, n_total)
     q, flux = np.zeros(n), np.zeros(3)
-    _exchange(pi, pj, AF, J, n, q)
-    _exchange_flux(pi, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi, flux)
+    _exchange(starts, pj, AF, J, n, q)
+    _exchange_flux(starts, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi, flux)
     W = dense(pi, pj, AF, n, n_total)
     assert np.allclose(q, W @ J - W.sum(axis=1) * J[:n], rtol=1e-12, atol=1e-12)
     expected = reference_flux(pi, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi)
     assert np.allclose(flux, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
     # made when read, from the inputs left for it: the same sum
     deferred = DeferredFlux()
-    deferred.defer(pi, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi)
+    deferred.defer(starts, pj, AF, J, n, x, shift, codes, height, b_lo, b_hi)
     assert np.array_equal(deferred.value, flux) and np.array_equal(deferred.value, flux)
 
 
@@ -105,10 +108,11 @@ def test_kept_pairs_come_by_row_in_their_order_within_it(come_by_row):
     values = rng.uniform(0.0, 1.0, count)
     codes = rng.integers(0, 27, count).astype(np.int8)
     keep = rng.uniform(0.0, 1.0, count) > 0.3
-    got = kept_by_row(rows, cols, values, codes, keep, n_rows)
+    starts, *got = kept_by_row(rows, cols, values, codes, keep, n_rows)
     order = np.nonzero(keep)[0]
     order = order[np.argsort(rows[order], kind="stable")]
-    for array, out in zip((rows, cols, values, codes), got):
+    assert np.array_equal(starts, row_starts(rows[order], n_rows))
+    for array, out in zip((cols, values, codes), got):
         assert out.dtype == (np.float64 if array is values else array.dtype)
         assert np.array_equal(out, array[order])
 
@@ -163,7 +167,8 @@ def test_the_pair_system_solve_meets_its_tolerance(tolerance):
     diag = W.sum(axis=1) + np.random.default_rng(10).uniform(0.2, 2.0, n)
     rhs = np.random.default_rng(11).uniform(-1.0, 1.0, n)
     # one rank: the ghosts are fixed nodes at 0 (update_ghost_values leaves them)
-    x, iterations = solve_pair_system(SerialDomain(), (pi, pj, w), diag, rhs, n_total, np.zeros(n), tolerance, "test")
+    x, iterations = solve_pair_system(SerialDomain(), (row_starts(pi, n), pj, w), diag, rhs, n_total, np.zeros(n),
+                                      tolerance, "test")
     A = np.diag(diag) - W[:, :n]
     residual = np.linalg.norm(rhs - A @ x[:n])
     assert residual <= tolerance * np.linalg.norm(rhs)
