@@ -41,7 +41,7 @@ def _remap_pairs(lo, hi, af, sorted_ids, order, n_owned, x, radius, skin, box, p
     reach (r_i + r_j + skin, as the list would have found it), with its image code."""
     count = lo.shape[0]
     lowest, shift, starts = id_buckets(sorted_ids)
-    rows = np.empty(count, dtype=np.int32)       # what a kept pair costs (see _keep_pairs)
+    rows = np.empty(count, dtype=np.int32)       # int32 as the half list's (kept_by_row makes them starts)
     cols = np.empty(count, dtype=np.int32)
     codes = np.empty(count, dtype=np.int8)
     values = np.empty(count)

@@ -565,8 +565,8 @@ def test_pair_factors_outlive_a_rebuild_by_particle_ids():
     sim.thermal.step(sim)
 
     def by_ids():
-        pi, pj, af, _ = rad.pairs
-        keys = rad._keys(sim.state.ids, pi, pj)
+        start, pj, af, _ = rad.pairs
+        keys = rad._keys(sim.state.ids, start, pj)
         return dict(zip(keys.tolist(), af.tolist()))
 
     fresh = by_ids()
