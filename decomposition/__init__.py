@@ -91,4 +91,4 @@ def make_domain(scene, comm=None):
             f"halo ({d.halo_width:.4g} m); this scene runs on at most {allowed} ranks", rank)
     from .slab import SlabDomain
     return SlabDomain(comm, box, dec.axis, d.halo_width, dec.balance_interval, dec.balance_weight,
-                      contact_halo=d.contact_halo_width)
+                      contact_halo=d.contact_halo_width, ghost_transport=dec.ghost_transport)

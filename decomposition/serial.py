@@ -93,3 +93,6 @@ class SerialDomain:
 
     def abort(self, code=1):
         raise SystemExit(code)
+
+    def close(self):
+        pass

@@ -79,8 +79,55 @@ def unpack_ghosts(buf, lo, hi, first, x, v, omega):
                 omega[i, c] = buf[k, 6 + c]
 
 
+class SharedGhosts:
+    """A window shared by the ranks of one node (MPI_Win_allocate_shared): each rank's
+    segment holds, for two alternating updates and each direction, x, v and omega of
+    the contact ghosts it sends; a neighbour on the node copies them straight into its
+    ghosts' rows. One copy each side instead of MPI's four (measured on two ranks of
+    the project machine: 35 us against 57 us for the messages of a 50,000-particle box,
+    the reduction that follows included)."""
+
+    def __init__(self, node, directions, rows):
+        self.rows, self.directions, self.parity = rows, directions, 0
+        shape = (2, directions, 3, rows, 3)
+        self.window = MPI.Win.Allocate_shared(int(np.prod(shape)) * 8, 8, comm=node)
+        self.window.Lock_all(MPI.MODE_NOCHECK)        # one passive epoch: Sync orders the copies
+        self.mine = np.ndarray(buffer=self.window.tomemory(), dtype=np.float64, shape=shape)
+        self.theirs = {}
+        for q in range(node.Get_size()):
+            memory, _ = self.window.Shared_query(q)
+            self.theirs[q] = np.ndarray(buffer=memory, dtype=np.float64, shape=shape)
+
+    def write(self, parity, tag, state, rows):
+        out = self.mine[parity, tag]
+        count = len(state.radius[rows]) if isinstance(rows, slice) else len(rows)
+        for f, array in enumerate((state.x, state.v, state.omega)):
+            if isinstance(rows, slice):
+                out[f, :count] = array[rows]
+            else:
+                np.take(array, rows, axis=0, out=out[f, :count])
+
+    def publish(self):
+        self.window.Sync()
+
+    def read(self, parity, tag, source, state, rows, shift, axis):
+        got = self.theirs[source][parity, tag]
+        count = rows.stop - rows.start
+        for f, array in enumerate((state.x, state.v, state.omega)):
+            array[rows] = got[f, :count]
+        if shift:
+            state.x[rows, axis] += shift
+
+    def free(self):
+        """Collective over the node (a rebuild that needs more room)."""
+        self.theirs, self.mine = {}, None
+        self.window.Unlock_all()
+        self.window.Free()
+
+
 class SlabDomain:
-    def __init__(self, comm, box, axis, halo, balance_interval=0, balance_weight="count", contact_halo=None):
+    def __init__(self, comm, box, axis, halo, balance_interval=0, balance_weight="count", contact_halo=None,
+                 ghost_transport="auto"):
         self.comm = comm
         self.rank, self.size = comm.Get_rank(), comm.Get_size()
         self.is_root = self.rank == 0
@@ -106,6 +153,16 @@ class SlabDomain:
         self._persistent = []         # every live persistent request: freed at the next rebuild,
         weakref.finalize(self, _free_requests, self._persistent)   # or when the domain goes / at exit
         self._one, self._one_out = np.zeros(1), np.zeros(1)
+        # the contact ghosts' update between ranks of one node through a shared window
+        # (ghost_transport = "auto"; "messages": MPI messages between all ranks)
+        self._node = comm.Split_type(MPI.COMM_TYPE_SHARED) if ghost_transport == "auto" else None
+        self._node_rank = {}          # rank of comm -> rank in the node's communicator, for those on this node
+        if self._node is not None:
+            node_ranks = MPI.Group.Translate_ranks(comm.Get_group(), list(range(self.size)), self._node.Get_group())
+            self._node_rank = {r: q for r, q in enumerate(node_ranks) if q != MPI.UNDEFINED}
+        self._window = None           # SharedGhosts of the current capacity
+        self._shared_sends, self._shared_recvs, self._pending_shared = [], [], None
+        self._synced = False          # a reduction ran since the ghost update began
 
     # ----- geometry
     def _neighbours(self):
@@ -175,13 +232,27 @@ class SlabDomain:
             self._update_frame()
         self.migrated = int(accumulators["migrated"])
 
+    def close(self):
+        """Free the shared window and the node's communicator (collective: every rank at
+        the end of a run that succeeded; a failed one leaves them to MPI_Finalize, since a
+        rank that failed alone would wait here for the others)."""
+        if self._window is not None:
+            self._window.free()
+            self._window = None
+        if self._node is not None:
+            self._node.Free()
+            self._node = None
+        self._shared_sends, self._shared_recvs = [], []
+
     # ----- reductions
     def sum(self, value):
         if np.ndim(value):
             value = np.ascontiguousarray(value, dtype=np.float64)
             out = np.empty_like(value)
             self.comm.Allreduce(value, out, op=MPI.SUM)
+            self._synced = True
             return out
+        self._synced = True
         return self.comm.allreduce(value, op=MPI.SUM)
 
     def max(self, value):
@@ -192,9 +263,11 @@ class SlabDomain:
             value = np.asarray(value, dtype=np.float64)
             out = np.empty_like(value)
             self.comm.Allreduce(value, out, op=MPI.MAX)
+            self._synced = True
             return out.tolist()
         self._one[0] = value
         self.comm.Allreduce(self._one, self._one_out, op=MPI.MAX)
+        self._synced = True
         return float(self._one_out[0])
 
     def gather_objects(self, value):
@@ -350,7 +423,24 @@ class SlabDomain:
             self._direct_recv.append(got_direct)
             self._got_shift.append(got_shift)      # what the sender would have added: the receiver adds it
             first += count
+        self._size_window()
         self._make_updates(state)
+
+    def _shared(self, rank):
+        """Whether the contact ghosts to or from `rank` go through the shared window."""
+        return rank != MPI.PROC_NULL and rank != self.rank and rank in self._node_rank
+
+    def _size_window(self):
+        """A shared window with room for every direction's contact ghosts on every rank
+        (collective: at each rebuild; grown with room to spare, so rarely allocated)."""
+        if self._node is None:
+            return
+        rows = max([run[0][1] - run[0][0] for run in self._runs] + [0])
+        rows = int(self.comm.allreduce(rows, op=MPI.MAX))
+        if self._window is None or rows > self._window.rows:
+            if self._window is not None:
+                self._window.free()
+            self._window = SharedGhosts(self._node, len(self._runs), int(1.25 * rows) + 64)
 
     def _make_updates(self, state):
         """Persistent requests (MPI_Send_init / MPI_Recv_init) of the ghost update, for the
@@ -367,6 +457,17 @@ class SlabDomain:
         # the buffers only where some direction packs (offsets as if every direction did)
         self._send_all = np.empty((int(sent[-1]) if not all(self._direct_send) else 0, _GHOST_FIELDS))
         self._recv_all = np.empty((int(got[-1]) if not all(self._direct_recv) else 0, _GHOST_FIELDS))
+        self._shared_sends, self._shared_recvs = [], []
+        for tag, (dest, source, index, shift, first, count) in enumerate(self._send):
+            if self._window is None:
+                break
+            (lo, hi), (r_lo, r_hi) = self._runs[tag]
+            if self._shared(dest) and hi > lo:
+                rows = slice(int(index[lo]), int(index[lo]) + hi - lo) if self._direct_send[tag] else index[lo:hi]
+                self._shared_sends.append((tag, rows))
+            if self._shared(source) and r_hi > r_lo:
+                self._shared_recvs.append((tag, self._node_rank[source], slice(first + r_lo, first + r_hi),
+                                           self._got_shift[tag]))
         for deep in (False, True):
             requests, packed, pack_shift, unpacked, shifts, nbytes = [], [], [], [], [], 0
             for tag, (dest, source, index, shift, first, count) in enumerate(self._send):
@@ -374,7 +475,11 @@ class SlabDomain:
                 lo, hi = (0, len(index)) if deep else send_run
                 r_lo, r_hi = (0, count) if deep else recv_run
                 nbytes += (hi - lo) * _GHOST_FIELDS * 8
-                if self._direct_recv[tag]:
+                shared_send = not deep and self._window is not None and self._shared(dest)
+                shared_recv = not deep and self._window is not None and self._shared(source)
+                if shared_recv:
+                    pass
+                elif self._direct_recv[tag]:
                     into = slice(first + r_lo, first + r_hi)
                     for f, array in enumerate(self._bound):
                         requests.append(self.comm.Recv_init(array[into], source=source, tag=_GHOST_TAG + 3 * tag + f))
@@ -384,7 +489,9 @@ class SlabDomain:
                     unpacked.append((got[tag] + r_lo, got[tag] + r_hi))
                     requests.append(self.comm.Recv_init(self._recv_all[got[tag] + r_lo:got[tag] + r_hi],
                                                         source=source, tag=_GHOST_TAG + 3 * tag))
-                if self._direct_send[tag]:
+                if shared_send:
+                    pass
+                elif self._direct_send[tag]:
                     start = int(index[lo]) if hi > lo else 0
                     for f, array in enumerate(self._bound):
                         requests.append(self.comm.Send_init(array[start:start + hi - lo], dest=dest,
@@ -419,6 +526,17 @@ class SlabDomain:
             self._make_updates(state)
         self._pending = self._updates[deep]
         requests, (pack_lo, pack_hi), pack_shift, _, nbytes, _ = self._pending
+        self._pending_shared = None
+        if not deep and self._window is not None:
+            # double-buffered: a buffer is written again two updates later, after a
+            # reduction the reader entered only once it had read it
+            parity = self._window.parity
+            self._window.parity ^= 1
+            for tag, rows in self._shared_sends:
+                self._window.write(parity, tag, state, rows)
+            self._window.publish()
+            self._synced = False
+            self._pending_shared = parity
         if len(pack_lo):
             pack_ghosts(state.x, state.v, state.omega, self._ghost_index, pack_lo, pack_hi, pack_shift,
                         self.axis, self._send_all)
@@ -432,6 +550,13 @@ class SlabDomain:
             return
         requests, _, _, (unpack_lo, unpack_hi), _, shifts = self._pending
         self._pending = None
+        if self._pending_shared is not None:
+            if not self._synced:         # the step's reduction is the usual sync; otherwise one here
+                self.comm.Barrier()
+            self._window.publish()
+            for tag, source, rows, shift in self._shared_recvs:
+                self._window.read(self._pending_shared, tag, source, state, rows, shift, self.axis)
+            self._pending_shared = None
         MPI.Request.Waitall(requests)
         if len(unpack_lo):
             unpack_ghosts(self._recv_all, unpack_lo, unpack_hi, state.n_owned, state.x, state.v, state.omega)

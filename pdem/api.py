@@ -164,6 +164,8 @@ class Simulation:
             self.writer.add_group("run", {}, {"wall_seconds": wall,
                                               **{f"seconds_{k}": v for k, v in engine.timers.items()}})
             self.writer.close(success=success)
+        if success:
+            self.domain.close()
 
     def __enter__(self):
         return self

@@ -108,6 +108,9 @@ SCHEMA = {
                               "or the compute time each rank measured since the last balance (uneven or shared cores; the slabs "
                               "then follow timings, the results differ only in round-off)",
                               choices=("count", "pairs", "time")),
+        "ghost_transport": Key("str", "auto", "how the contact ghosts travel every step: auto (through a window shared by "
+                               "the ranks of one node, MPI messages between nodes) or messages (MPI messages between all ranks)",
+                               choices=("auto", "messages")),
         "snapshots": Key("str", "gathered", "gathered: one rank writes all particles; per_rank: one file per rank joined by an HDF5 virtual dataset",
                          choices=("gathered", "per_rank")),
     },

@@ -168,17 +168,27 @@ def case_ghost_update_forms(boundary):
     owners' x exactly (shifted by the box length across the periodic ends), after a deep
     update every ghost holds x, v and omega, and 150 steps with every message packed end
     where the direct messages end, to the bit (the same rows, the same arithmetic), as
-    do 150 steps with one direction packed and the other direct."""
-    from decomposition.slab import SlabDomain
+    do 150 steps with one direction packed and the other direct. The contact ghosts
+    travel through the node's shared window (ghost_transport = "auto", what two ranks of
+    one machine use) or as MPI messages ("messages"): the same to the bit, also when the
+    window has to grow at a rebuild."""
+    from decomposition.slab import SharedGhosts, SlabDomain
 
-    def run(height, depth, packed):
+    def run(height, depth, packed, transport="auto", grow=False):
         """packed: None (as the domain chooses), or the forms forced per direction (True:
         packed), alike on every rank, so each message's sender and receiver agree"""
         tables = scene(boundary, n_diameters=(8, 8, height))
         d = tables.derived
         domain = make_domain(tables)
-        domain = SlabDomain(domain.comm, domain.box, "z", depth * d.halo_width, contact_halo=d.contact_halo_width)
+        domain = SlabDomain(domain.comm, domain.box, "z", depth * d.halo_width, contact_halo=d.contact_halo_width,
+                            ghost_transport=transport)
         sim = Simulation(tables, domain)
+        shared = sum(len(rows) if not isinstance(rows, slice) else rows.stop - rows.start
+                     for _, rows in domain._shared_sends)
+        assert (shared > 0) == (transport == "auto"), (transport, shared)     # the path under test is taken
+        if grow:             # a window too small for the ghosts: the next rebuild must make a larger one
+            domain._window.free()
+            domain._window = SharedGhosts(domain._node, 2, 1)
         if packed:
             exchange = domain.exchange_ghosts
 
@@ -190,6 +200,8 @@ def case_ghost_update_forms(boundary):
                 domain._make_updates(state)
             domain.exchange_ghosts = exchange_packed
         sim.rebuild()
+        if grow:
+            assert domain._window.rows >= shared, (domain._window.rows, shared)
         forms = set(domain._direct_send) | set(domain._direct_recv)
         shifted = any(shifts for *_, shifts in domain._updates.values())
         for step in range(150):
@@ -200,6 +212,7 @@ def case_ghost_update_forms(boundary):
                 check_ghosts(sim, near_only=False)
         ids, x, v, omega, _ = sim.wrapped_owned()
         order = np.argsort(ids)
+        domain.close()
         return forms, shifted, ids[order], x[order], v[order], omega[order]
 
     def check_ghosts(sim, near_only):
@@ -238,7 +251,12 @@ def case_ghost_update_forms(boundary):
                 assert packed[0] == {False} if all(forced) else {False, True}, packed[0]
                 for a, b in zip(direct[2:], packed[2:]):
                     assert np.array_equal(a, b), forced
-        done.append(f"{height} d tall, halo x{depth:g}: {'direct and packed agree' if apart else 'packed'}")
+            for transport, grow in (("messages", False), ("auto", True)):
+                other = run(height, depth, None, transport, grow)
+                for a, b in zip(direct[2:], other[2:]):
+                    assert np.array_equal(a, b), (transport, grow)
+        done.append(f"{height} d tall, halo x{depth:g}: "
+                    f"{'direct, packed, shared and messages agree' if apart else 'packed'}")
     return "ghosts equal their owners; " + "; ".join(done)
 
 

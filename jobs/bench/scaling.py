@@ -112,6 +112,8 @@ def pdem_worker(ranks, data, box, args, concurrent=1, together=None):
         command += ["--start-with", together, str(concurrent)]
     if args.balance_interval:
         command += ["--balance-interval", str(args.balance_interval), "--balance-weight", args.balance_weight]
+    if args.ghost_transport != "auto":
+        command += ["--ghost-transport", args.ghost_transport]
     if ranks > 1:
         command = mpiexec().split() + ["-n", str(ranks)] + command
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -184,6 +186,8 @@ def main():
     parser.add_argument("--balance-interval", type=int, default=0,
                         help="decomposition.balance_interval of the runs (0: fixed equal slabs)")
     parser.add_argument("--balance-weight", default="time", help="decomposition.balance_weight (count, pairs, time)")
+    parser.add_argument("--ghost-transport", default="auto", choices=("auto", "messages"),
+                        help="decomposition.ghost_transport of the runs (auto: a shared window between ranks of a node)")
     parser.add_argument("--lammps", help="LAMMPS binary: run the peers' deck on the same rank counts")
     parser.add_argument("--lammps-mpiexec", help="mpiexec matching the LAMMPS build (default: ours)")
     parser.add_argument("--deck", help="the peers' in.shear.lammps")

@@ -17,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from throughput import SCENE  # noqa: E402  the peers' contact parameters
 
 
-def make_scene(n, stretch, data, box=None, balance_interval=0, balance_weight="count"):
+def make_scene(n, stretch, data, box=None, balance_interval=0, balance_weight="count", ghost_transport="auto"):
     from pdem.scene import load_scene
     if data:
         size = f"size = [{box}]" if box else ""      # LAMMPS data files carry their box
@@ -26,8 +26,9 @@ def make_scene(n, stretch, data, box=None, balance_interval=0, balance_weight="c
         edge = (n / stretch * 3.141592653589793 / 6 / 0.55) ** (1 / 3)   # phi = 0.55
         text = SCENE.format(particles=f"count = {n}\ndiameter = 1.0\nseed = 8723911",
                             box=f"size = [{edge!r}, {edge!r}, {edge * stretch!r}]")
+    text += f'\n[decomposition]\nghost_transport = "{ghost_transport}"\n'
     if balance_interval:
-        text += f'\n[decomposition]\nbalance_interval = {balance_interval}\nbalance_weight = "{balance_weight}"\n'
+        text += f'balance_interval = {balance_interval}\nbalance_weight = "{balance_weight}"\n'
     return load_scene(text=text)
 
 
@@ -75,6 +76,7 @@ def main():
     parser.add_argument("--warmup", type=int, default=200)
     parser.add_argument("--balance-interval", type=int, default=0)
     parser.add_argument("--balance-weight", default="count")
+    parser.add_argument("--ghost-transport", default="auto")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--start-with", nargs=2, metavar=("DIR", "K"),
                         help="start timing only once K runs given the same DIR are warm (scaling.py's capacity)")
@@ -82,7 +84,8 @@ def main():
 
     from decomposition import make_domain
     from pdem.simulation import Simulation
-    scene = make_scene(args.n, args.stretch, args.data, args.box, args.balance_interval, args.balance_weight)
+    scene = make_scene(args.n, args.stretch, args.data, args.box, args.balance_interval, args.balance_weight,
+                       args.ghost_transport)
     domain = make_domain(scene)
     sim = Simulation(scene, domain)
     sim.run(args.warmup)
