@@ -69,6 +69,8 @@ RECIPES = {
     ("decomposition.balance_weight", "count"): [{"decomposition": {"balance_interval": 1}}],
     ("decomposition.balance_weight", "pairs"): [{"decomposition": {"balance_interval": 1}}],
     ("decomposition.balance_weight", "time"): [{"decomposition": {"balance_interval": 1}}],
+    ("decomposition.ghost_transport", "auto"): [],
+    ("decomposition.ghost_transport", "messages"): [],
     ("decomposition.snapshots", "gathered"): [],
     ("decomposition.snapshots", "per_rank"): [],
     ("thermal.model", "none"): [],
