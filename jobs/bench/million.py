@@ -60,6 +60,8 @@ def main():
     parser.add_argument("--no-thermal", action="store_true")
     parser.add_argument("--no-radiation", action="store_true")
     parser.add_argument("--shadowing", default="points", choices=("points", "beams"))
+    parser.add_argument("--ghost-transport", default="auto", choices=("auto", "messages"),
+                        help="decomposition.ghost_transport (auto: a shared window between ranks of a node)")
     args = parser.parse_args()
     from mpi4py import MPI
     from decomposition import make_domain
@@ -71,7 +73,8 @@ def main():
     import radiation.model, thermal.model  # noqa: F401  the libraries a run imports, before its arrays
     rss_libraries = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     t0 = time.perf_counter()
-    scene = load_scene(text=scene_text(args.n, args.phi, thermal, radiation, args.coupling, args.shadowing))
+    scene = load_scene(text=scene_text(args.n, args.phi, thermal, radiation, args.coupling, args.shadowing)
+                       + f'[decomposition]\nghost_transport = "{args.ghost_transport}"\n')
     sim = Simulation(scene, make_domain(scene, comm))
     setup = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     rss_setup = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
