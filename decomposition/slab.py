@@ -13,6 +13,7 @@ import weakref
 import numpy as np
 from mpi4py import MPI
 
+from pdem.errors import RunError
 from pdem.ids import pair_key, split_pair_key
 from pdem.jit import kernel
 from pdem.models import Declared
@@ -90,7 +91,12 @@ class SharedGhosts:
     def __init__(self, node, directions, rows):
         self.rows, self.directions, self.parity = rows, directions, 0
         shape = (2, directions, 3, rows, 3)
-        self.window = MPI.Win.Allocate_shared(int(np.prod(shape)) * 8, 8, comm=node)
+        try:
+            self.window = MPI.Win.Allocate_shared(int(np.prod(shape)) * 8, 8, comm=node)
+        except MPI.Exception as error:       # no shared memory here (a container's small /dev/shm, say)
+            raise RunError(f"decomposition.ghost_transport = 'auto': the ranks of this node could not share a "
+                           f"window of {np.prod(shape) * 8 / 1e6:.3g} MB ({error.Get_error_string()}); "
+                           "set decomposition.ghost_transport = \"messages\"") from None
         self.window.Lock_all(MPI.MODE_NOCHECK)        # one passive epoch: Sync orders the copies
         self.mine = np.ndarray(buffer=self.window.tomemory(), dtype=np.float64, shape=shape)
         self.theirs = {}

@@ -83,6 +83,54 @@ def test_three_and_four_ranks_agree_with_one(tmp_path, ranks):
     assert_same_run(one, many)
 
 
+NO_SHARED_MEMORY = """
+import sys
+from mpi4py import MPI
+import decomposition.slab as slab
+
+
+class Refused:                      # MPI_Win_allocate_shared as on a node without shared memory
+    @staticmethod
+    def Allocate_shared(*args, **kwargs):
+        raise MPI.Exception(MPI.ERR_NO_MEM)
+
+
+class WithoutSharedWindows:
+    def __getattr__(self, name):
+        return Refused if name == "Win" else getattr(MPI, name)
+
+
+slab.MPI = WithoutSharedWindows()
+from pdem.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_node_without_shared_memory_gets_one_line_and_messages_still_run(tmp_path):
+    """decomposition.ghost_transport = "auto" shares a window between the ranks of a node;
+    where that cannot be allocated each rank says so in one line naming the key and the
+    fix, the job ends non-zero and no results file appears; with the fix ("messages")
+    the same node runs the scene."""
+    script = tmp_path / "no_shared_memory.py"
+    script.write_text(NO_SHARED_MEMORY)
+    scene = os.path.join(SCENES, "sheared_box.toml")
+
+    def run(out, *extra):
+        return subprocess.run([MPIEXEC, "-n", "2", sys.executable, str(script), "run", scene, "--out", str(out),
+                               "--steps", "5", *extra], capture_output=True, text=True, timeout=300)
+    refused = run(tmp_path / "refused.h5")
+    assert refused.returncode != 0
+    lines = [line for line in refused.stderr.splitlines() if line.startswith("pdem:")]
+    assert lines and all("decomposition.ghost_transport" in line and '"messages"' in line for line in lines), \
+        refused.stderr[-2000:]
+    assert "Traceback" not in refused.stderr
+    assert not (tmp_path / "refused.h5").exists()
+    fixed = run(tmp_path / "fixed.h5", "--set", 'decomposition.ghost_transport="messages"')
+    assert fixed.returncode == 0, fixed.stderr[-2000:]
+    with h5py.File(tmp_path / "fixed.h5") as f:
+        assert list(f["series/step"][()])[-1] == 5
+
+
 def test_too_many_ranks_is_refused_with_the_largest_allowed(tmp_path):
     out = tmp_path / "x.h5"
     result = pdem_run(4, os.path.join(SCENES, "sheared_box.toml"), out, "--steps", "10",
