@@ -84,9 +84,9 @@ class SharedGhosts:
     """A window shared by the ranks of one node (MPI_Win_allocate_shared): each rank's
     segment holds, for two alternating updates and each direction, x, v and omega of
     the contact ghosts it sends; a neighbour on the node copies them straight into its
-    ghosts' rows. One copy each side instead of MPI's four (measured on two ranks of
-    the project machine: 35 us against 57 us for the messages of a 50,000-particle box,
-    the reduction that follows included)."""
+    ghosts' rows: one copy each side, and the step's reduction no longer carries the
+    messages (two ranks of the project machine at 50,000 particles: the step in 0.91x
+    the time of the messages', jobs/bench/README.md)."""
 
     def __init__(self, node, directions, rows):
         self.rows, self.directions, self.parity = rows, directions, 0
@@ -105,10 +105,12 @@ class SharedGhosts:
             self.theirs[q] = np.ndarray(buffer=memory, dtype=np.float64, shape=shape)
 
     def write(self, parity, tag, state, rows):
+        """rows: a slice (the face's rows lie as one run) or the indices to gather."""
         out = self.mine[parity, tag]
-        count = len(state.radius[rows]) if isinstance(rows, slice) else len(rows)
+        run = isinstance(rows, slice)
+        count = rows.stop - rows.start if run else len(rows)
         for f, array in enumerate((state.x, state.v, state.omega)):
-            if isinstance(rows, slice):
+            if run:
                 out[f, :count] = array[rows]
             else:
                 np.take(array, rows, axis=0, out=out[f, :count])
@@ -484,7 +486,7 @@ class SlabDomain:
                 shared_send = not deep and self._window is not None and self._shared(dest)
                 shared_recv = not deep and self._window is not None and self._shared(source)
                 if shared_recv:
-                    pass
+                    pass                     # read from the source's window segment (finish_ghost_update)
                 elif self._direct_recv[tag]:
                     into = slice(first + r_lo, first + r_hi)
                     for f, array in enumerate(self._bound):
@@ -496,7 +498,7 @@ class SlabDomain:
                     requests.append(self.comm.Recv_init(self._recv_all[got[tag] + r_lo:got[tag] + r_hi],
                                                         source=source, tag=_GHOST_TAG + 3 * tag))
                 if shared_send:
-                    pass
+                    pass                     # copied into this rank's window segment (begin_ghost_update)
                 elif self._direct_send[tag]:
                     start = int(index[lo]) if hi > lo else 0
                     for f, array in enumerate(self._bound):
