@@ -89,7 +89,7 @@ class SharedGhosts:
     the time of the messages', jobs/bench/README.md)."""
 
     def __init__(self, node, directions, rows):
-        self.rows, self.directions, self.parity = rows, directions, 0
+        self.rows, self.parity = rows, 0
         shape = (2, directions, 3, rows, 3)
         try:
             self.window = MPI.Win.Allocate_shared(int(np.prod(shape)) * 8, 8, comm=node)
@@ -436,7 +436,7 @@ class SlabDomain:
 
     def _shared(self, rank):
         """Whether the contact ghosts to or from `rank` go through the shared window."""
-        return rank != MPI.PROC_NULL and rank != self.rank and rank in self._node_rank
+        return self._window is not None and rank != MPI.PROC_NULL and rank != self.rank and rank in self._node_rank
 
     def _size_window(self):
         """A shared window with room for every direction's contact ghosts on every rank
@@ -467,8 +467,6 @@ class SlabDomain:
         self._recv_all = np.empty((int(got[-1]) if not all(self._direct_recv) else 0, _GHOST_FIELDS))
         self._shared_sends, self._shared_recvs = [], []
         for tag, (dest, source, index, shift, first, count) in enumerate(self._send):
-            if self._window is None:
-                break
             (lo, hi), (r_lo, r_hi) = self._runs[tag]
             if self._shared(dest) and hi > lo:
                 rows = slice(int(index[lo]), int(index[lo]) + hi - lo) if self._direct_send[tag] else index[lo:hi]
@@ -483,9 +481,7 @@ class SlabDomain:
                 lo, hi = (0, len(index)) if deep else send_run
                 r_lo, r_hi = (0, count) if deep else recv_run
                 nbytes += (hi - lo) * _GHOST_FIELDS * 8
-                shared_send = not deep and self._window is not None and self._shared(dest)
-                shared_recv = not deep and self._window is not None and self._shared(source)
-                if shared_recv:
+                if not deep and self._shared(source):
                     pass                     # read from the source's window segment (finish_ghost_update)
                 elif self._direct_recv[tag]:
                     into = slice(first + r_lo, first + r_hi)
@@ -497,7 +493,7 @@ class SlabDomain:
                     unpacked.append((got[tag] + r_lo, got[tag] + r_hi))
                     requests.append(self.comm.Recv_init(self._recv_all[got[tag] + r_lo:got[tag] + r_hi],
                                                         source=source, tag=_GHOST_TAG + 3 * tag))
-                if shared_send:
+                if not deep and self._shared(dest):
                     pass                     # copied into this rank's window segment (begin_ghost_update)
                 elif self._direct_send[tag]:
                     start = int(index[lo]) if hi > lo else 0
