@@ -135,7 +135,7 @@ class SharedGhosts:
 
 class SlabDomain:
     def __init__(self, comm, box, axis, halo, balance_interval=0, balance_weight="count", contact_halo=None,
-                 ghost_transport="auto"):
+                 ghost_transport="auto", node=None):
         self.comm = comm
         self.rank, self.size = comm.Get_rank(), comm.Get_size()
         self.is_root = self.rank == 0
@@ -162,8 +162,13 @@ class SlabDomain:
         weakref.finalize(self, _free_requests, self._persistent)   # or when the domain goes / at exit
         self._one, self._one_out = np.zeros(1), np.zeros(1)
         # the contact ghosts' update between ranks of one node through a shared window
-        # (ghost_transport = "auto"; "messages": MPI messages between all ranks)
-        self._node = comm.Split_type(MPI.COMM_TYPE_SHARED) if ghost_transport == "auto" else None
+        # (ghost_transport = "auto"; "messages": MPI messages between all ranks). node: the
+        # ranks that share memory with this one (None: MPI_COMM_TYPE_SHARED); smaller groups
+        # run, on one machine, what ranks on different nodes of a cluster do
+        if ghost_transport != "auto":
+            self._node = None
+        else:
+            self._node = comm.Split_type(MPI.COMM_TYPE_SHARED) if node is None else node
         self._node_rank = {}          # rank of comm -> rank in the node's communicator, for those on this node
         if self._node is not None:
             node_ranks = MPI.Group.Translate_ranks(comm.Get_group(), list(range(self.size)), self._node.Get_group())

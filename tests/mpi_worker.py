@@ -160,6 +160,80 @@ def case_one_rank_without_ghosts(boundary):
     return f"owned {owned}, ghosts {ghosts}: matches one rank"
 
 
+def _ghost_run(boundary, height, depth, packed, transport="auto", grow=False, node=None, steps=150):
+    """`steps` steps on a slab domain of its own (halo `depth` times the scene's; a contact
+    halo as the scene's). packed: None (as the domain chooses), or the
+    forms forced per direction (True: packed), alike on every rank, so each message's
+    sender and receiver agree. node: the ranks taken as sharing memory (None: MPI's).
+    Returns the forms, whether a shifted ghost arrived, the directions sent and received
+    through the window, and the owned ids, x, v, omega in id order."""
+    from decomposition.slab import SharedGhosts, SlabDomain
+    tables = scene(boundary, n_diameters=(8, 8, height))
+    d = tables.derived
+    domain = make_domain(tables)
+    domain = SlabDomain(domain.comm, domain.box, "z", depth * d.halo_width, contact_halo=d.contact_halo_width,
+                        ghost_transport=transport, node=node)
+    sim = Simulation(tables, domain)
+    shared = sum(len(rows) if not isinstance(rows, slice) else rows.stop - rows.start
+                 for _, rows in domain._shared_sends)
+    assert (shared > 0) == (transport == "auto"), (transport, shared)     # the path under test is taken
+    if grow:             # a window too small for the ghosts: the next rebuild must make a larger one
+        domain._window.free()
+        domain._window = SharedGhosts(domain._node, 2, 1)
+    if packed:
+        exchange = domain.exchange_ghosts
+
+        def exchange_packed(state):
+            exchange(state)
+            domain._free_updates()
+            domain._direct_send = [not p for p in packed]
+            domain._direct_recv = [not p for p in packed]
+            domain._make_updates(state)
+        domain.exchange_ghosts = exchange_packed
+    sim.rebuild()
+    if grow:
+        assert domain._window.rows >= shared, (domain._window.rows, shared)
+    forms = set(domain._direct_send) | set(domain._direct_recv)
+    routes = (len(domain._shared_sends), len(domain._shared_recvs))     # directions through the window
+    builds = sim.nlist.builds
+    shifted = any(shifts for *_, shifts in domain._updates.values())
+    for step in range(steps):
+        sim.step()
+        if step % 10 == 0:
+            _check_ghosts(sim, near_only=True)
+            sim.domain.update_ghosts(sim.state, deep=True)
+            _check_ghosts(sim, near_only=False)
+    assert sim.nlist.builds > builds, "no rebuild in the steps: the update's routes were made once only"
+    ids, x, v, omega, _ = sim.wrapped_owned()
+    order = np.argsort(ids)
+    domain.close()
+    return forms, shifted, routes, ids[order], x[order], v[order], omega[order]
+
+
+def _check_ghosts(sim, near_only):
+    st, domain = sim.state, sim.domain
+    n, a = st.n_owned, domain.axis
+    lo, hi = domain.bounds[domain.rank], domain.bounds[domain.rank + 1]
+    owners = {}
+    for part in domain.comm.allgather((st.ids[:n], st.x[:n], st.v[:n], st.omega[:n])):
+        owners.update({int(i): (x, v, w) for i, x, v, w in zip(*part)})
+    checked = 0
+    for g in range(n, len(st.radius)):
+        # a contact ghost for sure: within the contact halo less what it may have moved since the rebuild
+        outside = max(lo - st.x[g, a], st.x[g, a] - hi)
+        if near_only and outside >= domain.contact_halo - 0.5 * sim.nlist.skin:
+            continue
+        x, v, w = owners[int(st.ids[g])]
+        shift = st.x[g, a] - x[a]
+        assert shift in (0.0, domain.length, -domain.length), shift
+        assert outside < domain.halo + sim.nlist.skin, (outside, domain.halo)     # in this rank's frame
+        assert st.x[g, a] == x[a] + shift and np.array_equal(np.delete(st.x[g], a), np.delete(x, a))
+        if not near_only:     # a step's closing half-kick changes v and omega after its update
+            assert np.array_equal(st.v[g], v) and np.array_equal(st.omega[g], w)
+        checked += 1
+    assert checked > 0
+
+
 def case_ghost_update_forms(boundary):
     """The ghost update sends a face's rows as they lie (order_for_ghosts makes them one
     run at each end; the receiver adds the periodic shift) or packs them. For slabs wider
@@ -172,92 +246,49 @@ def case_ghost_update_forms(boundary):
     travel through the node's shared window (ghost_transport = "auto", what two ranks of
     one machine use) or as MPI messages ("messages"): the same to the bit, also when the
     window has to grow at a rebuild."""
-    from decomposition.slab import SharedGhosts, SlabDomain
-
-    def run(height, depth, packed, transport="auto", grow=False):
-        """packed: None (as the domain chooses), or the forms forced per direction (True:
-        packed), alike on every rank, so each message's sender and receiver agree"""
-        tables = scene(boundary, n_diameters=(8, 8, height))
-        d = tables.derived
-        domain = make_domain(tables)
-        domain = SlabDomain(domain.comm, domain.box, "z", depth * d.halo_width, contact_halo=d.contact_halo_width,
-                            ghost_transport=transport)
-        sim = Simulation(tables, domain)
-        shared = sum(len(rows) if not isinstance(rows, slice) else rows.stop - rows.start
-                     for _, rows in domain._shared_sends)
-        assert (shared > 0) == (transport == "auto"), (transport, shared)     # the path under test is taken
-        if grow:             # a window too small for the ghosts: the next rebuild must make a larger one
-            domain._window.free()
-            domain._window = SharedGhosts(domain._node, 2, 1)
-        if packed:
-            exchange = domain.exchange_ghosts
-
-            def exchange_packed(state):
-                exchange(state)
-                domain._free_updates()
-                domain._direct_send = [not p for p in packed]
-                domain._direct_recv = [not p for p in packed]
-                domain._make_updates(state)
-            domain.exchange_ghosts = exchange_packed
-        sim.rebuild()
-        if grow:
-            assert domain._window.rows >= shared, (domain._window.rows, shared)
-        forms = set(domain._direct_send) | set(domain._direct_recv)
-        shifted = any(shifts for *_, shifts in domain._updates.values())
-        for step in range(150):
-            sim.step()
-            if step % 10 == 0:
-                check_ghosts(sim, near_only=True)
-                sim.domain.update_ghosts(sim.state, deep=True)
-                check_ghosts(sim, near_only=False)
-        ids, x, v, omega, _ = sim.wrapped_owned()
-        order = np.argsort(ids)
-        domain.close()
-        return forms, shifted, ids[order], x[order], v[order], omega[order]
-
-    def check_ghosts(sim, near_only):
-        st, domain = sim.state, sim.domain
-        n, a = st.n_owned, domain.axis
-        lo, hi = domain.bounds[domain.rank], domain.bounds[domain.rank + 1]
-        owners = {}
-        for part in domain.comm.allgather((st.ids[:n], st.x[:n], st.v[:n], st.omega[:n])):
-            owners.update({int(i): (x, v, w) for i, x, v, w in zip(*part)})
-        checked = 0
-        for g in range(n, len(st.radius)):
-            # a contact ghost for sure: within the contact halo less what it may have moved since the rebuild
-            outside = max(lo - st.x[g, a], st.x[g, a] - hi)
-            if near_only and outside >= domain.contact_halo - 0.5 * sim.nlist.skin:
-                continue
-            x, v, w = owners[int(st.ids[g])]
-            shift = st.x[g, a] - x[a]
-            assert shift in (0.0, domain.length, -domain.length), shift
-            assert outside < domain.halo + sim.nlist.skin, (outside, domain.halo)     # in this rank's frame
-            assert st.x[g, a] == x[a] + shift and np.array_equal(np.delete(st.x[g], a), np.delete(x, a))
-            if not near_only:     # a step's closing half-kick changes v and omega after its update
-                assert np.array_equal(st.v[g], v) and np.array_equal(st.omega[g], w)
-            checked += 1
-        assert checked > 0
-
     comm = world()[0]
     done = []
     for height, depth in ((12, 1.0), (20, 3.0), (12, 3.0)):
-        direct = run(height, depth, None)
+        direct = _ghost_run(boundary, height, depth, None)
         apart = height / comm.Get_size() >= 2.0 * depth * scene(boundary).derived.halo_width
         if apart:
             assert direct[0] == {True}, direct[0]
             assert comm.allreduce(int(direct[1])) > 0, "no rank received shifted ghosts: the shift went untested"
             for forced in ((True, True), (False, True)):      # all packed; one direction packed
-                packed = run(height, depth, forced)
+                packed = _ghost_run(boundary, height, depth, forced)
                 assert packed[0] == {False} if all(forced) else {False, True}, packed[0]
-                for a, b in zip(direct[2:], packed[2:]):
+                for a, b in zip(direct[3:], packed[3:]):
                     assert np.array_equal(a, b), forced
             for transport, grow in (("messages", False), ("auto", True)):
-                other = run(height, depth, None, transport, grow)
-                for a, b in zip(direct[2:], other[2:]):
+                other = _ghost_run(boundary, height, depth, None, transport, grow)
+                for a, b in zip(direct[3:], other[3:]):
                     assert np.array_equal(a, b), (transport, grow)
         done.append(f"{height} d tall, halo x{depth:g}: "
                     f"{'direct, packed, shared and messages agree' if apart else 'packed'}")
     return "ghosts equal their owners; " + "; ".join(done)
+
+
+def case_ranks_on_two_nodes(boundary):
+    """Four ranks taken as two nodes of two (node = comm.Split): each rank has one
+    neighbour on its node, whose contact ghosts go through the shared window, and one on
+    the other node, whose go as MPI messages, in the same update (what every slab face
+    between two nodes of a cluster does). 60 steps end where they end with every ghost
+    sent as a message and with all four ranks on one node, to the bit, with the ghosts
+    checked against their owners along the way; with the rows as they lie and packed."""
+    comm, size, rank = world()
+    assert size == 4, "run with mpiexec -n 4"
+    done = []
+    for height, depth in ((24, 1.0), (24, 3.0)):
+        messages = _ghost_run(boundary, height, depth, None, "messages", steps=60)
+        one_node = _ghost_run(boundary, height, depth, None, "auto", steps=60)
+        two_nodes = _ghost_run(boundary, height, depth, None, "auto", node=comm.Split(rank // 2, rank), steps=60)
+        assert one_node[2] == (2, 2), one_node[2]           # both neighbours through the window
+        assert two_nodes[2] == (1, 1), two_nodes[2]         # one through the window, one by messages
+        assert messages[2] == (0, 0), messages[2]
+        for a, b, c in zip(messages[3:], one_node[3:], two_nodes[3:]):
+            assert np.array_equal(a, b) and np.array_equal(a, c)
+        done.append(f"{height} d tall, halo x{depth:g} ({'direct' if messages[0] == {True} else 'packed'})")
+    return "window and messages mixed per face agree with either alone: " + "; ".join(done)
 
 
 def case_start_file_per_slab(boundary):

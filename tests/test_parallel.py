@@ -196,6 +196,17 @@ def test_inside_an_mpi_job(case, boundary):
     assert "pending" not in result.stderr, result.stderr[-3000:]
 
 
+@pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
+def test_ranks_on_different_nodes_use_the_window_and_messages_together(boundary):
+    """What a run across the nodes of a cluster does at each face between two nodes,
+    on one machine: four ranks taken as two nodes of two (mpi_worker.py)."""
+    result = subprocess.run([MPIEXEC, "-n", "4", sys.executable, WORKER, "ranks_on_two_nodes", boundary],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.startswith("ok"), result.stdout
+    assert "pending" not in result.stderr, result.stderr[-3000:]
+
+
 def test_per_rank_snapshot_files_join_into_the_gathered_layout(tmp_path):
     scene = os.path.join(SCENES, "sheared_box.toml")
     gathered, joined = tmp_path / "g.h5", tmp_path / "sub" / "j.h5"
