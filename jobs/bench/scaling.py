@@ -11,7 +11,9 @@ Lees-Edwards, slabs along z), printed as one JSON object.
 `runs` (strong scaling, fixed N) has per rank count: ranks, n_particles,
 particle_steps_per_second, speedup, capacity_particle_steps_per_second,
 efficiency_vs_capacity, comm_fraction, ghost_fraction, bytes_sent_per_step_per_rank,
-seconds_per_phase and step_sync_bound (the ranks' own compute seconds over the sum of
+seconds_per_phase, loss_by_phase (the k-rank run's seconds per phase less the
+concurrent one-rank runs', as shares of its wall time, with the untimed rest: they and the
+efficiency sum to 1) and step_sync_bound (the ranks' own compute seconds over the sum of
 each step's slowest rank: what a run that synchronises every step could reach were
 communication free; below 1 when the cores' speed varies from step to step), and
 ghost_exchange_seconds_per_step and reduction_seconds_per_step (a step's ghost update and
@@ -152,6 +154,25 @@ def lammps_run(lmp, lmp_mpiexec, deck, data, ranks, workdir, args, concurrent=1)
     return rate
 
 
+def loss_by_phase(row, parts):
+    """Where the k-rank run lost against its capacity, as shares of its wall time: each
+    timed phase's seconds (the ranks' mean) less the concurrent one-rank runs' (their
+    mean: each did what one rank does), `untimed` the same for the wall time outside the
+    phases, and `capacity_end_spread` (negative) what the capacity's span gained from its
+    runs not ending together. efficiency_vs_capacity and the shares sum to 1."""
+    wall = row["wall_seconds"]
+    phases = row["seconds_per_phase"]
+    theirs = {k: float(np.mean([p["seconds_per_phase"][k] for p in parts])) for k in phases}
+    their_wall = float(np.mean([p["wall_seconds"] for p in parts]))
+    span = max(p["wall_seconds"] for p in parts)
+    scale = row["n_particles"] / sum(p["n_particles"] for p in parts)    # k (N // k) may fall short of N
+    shares = {k: (phases[k] - theirs[k]) / wall for k in phases if phases[k] or theirs[k]}
+    shares["untimed"] = ((wall - sum(phases.values())) - (their_wall - sum(theirs.values()))) / wall
+    shares["capacity_end_spread"] = (their_wall - span) / wall
+    shares["untimed"] += (wall - scale * span) / wall - sum(shares.values())    # rounding of N // k only
+    return shares
+
+
 def summarise(reps):
     """One row for the repetitions of a rank count: the repetition of median efficiency
     (or rate) with every field it measured, the median rate, and each figure's spread."""
@@ -236,6 +257,7 @@ def main():
                     capacity = (sum(r["n_particles"] * r["steps"] for r in parts)
                                 / max(r["wall_seconds"] for r in parts))
                     row["capacity_sum_of_rates"] = sum(r["particle_steps_per_second"] for r in parts)
+                    row["loss_by_phase"] = loss_by_phase(row, parts)
                 else:
                     capacity = None
                 row["capacity_particle_steps_per_second"] = capacity
