@@ -57,6 +57,10 @@ class SerialDomain:
     def broadcast(self, value):
         return value
 
+    def stream_to_root(self, arrays, consume):
+        for k, array in enumerate(arrays):
+            consume(0, k, np.asarray(array))
+
     def imbalance(self, n_owned):
         return 1.0
 

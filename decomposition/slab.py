@@ -21,6 +21,7 @@ from pdem.neighbours import Frame
 from pdem.particles import ParticleState
 
 _GHOST_FIELDS = 9          # x, v, omega per ghost and step
+_STREAM_TAG = 15           # the arrays of stream_to_root (a checkpoint), in order
 _SCATTER_TAG = 16          # the pieces of a start-state file the root parsed
 _GHOST_TAG = 17            # first point-to-point tag of the ghost update (three per direction: x, v, omega)
 
@@ -290,6 +291,37 @@ class SlabDomain:
     def broadcast(self, value):
         """The root's `value` on every rank."""
         return self.comm.bcast(value, root=0)
+
+    def stream_to_root(self, arrays, consume):
+        """Every rank's `arrays` (a list of as many on every rank) to the root, one at a
+        time: the root calls consume(rank, k, array) for its own, then for each other
+        rank's in rank order, receiving the next array only once it consumed the last, so
+        it never holds more than one array of another rank (a checkpoint of N particles
+        does not gather N on the root). As buffers, not pickles. An exception of consume
+        is raised once everything has arrived: no sender is left waiting."""
+        shapes = self.comm.gather([(np.shape(a), np.asarray(a).dtype.str) for a in arrays], root=0)
+        if not self.is_root:
+            for a in arrays:
+                if np.size(a):
+                    self.comm.Send(np.ascontiguousarray(a), dest=0, tag=_STREAM_TAG)
+            return
+        failure = None
+        for rank in range(self.size):
+            for k, (shape, dtype) in enumerate(shapes[rank]):
+                if rank == 0:
+                    array = np.asarray(arrays[k])
+                else:
+                    array = np.empty(shape, dtype=dtype)
+                    if array.size:
+                        self.comm.Recv(array, source=rank, tag=_STREAM_TAG)
+                if failure is None:
+                    try:
+                        consume(rank, k, array)
+                    except Exception as error:      # keep receiving: the senders block until then
+                        failure = error
+                del array
+        if failure is not None:
+            raise failure
 
     def imbalance(self, n_owned):
         counts = self.comm.allgather(n_owned)

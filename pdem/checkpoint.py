@@ -7,9 +7,10 @@ rows) is a function of the declared state alone, and a resumed run rebuilds the 
 same layout. That makes the continuation bit for bit on the same rank count, since a
 run checkpointing at the same steps rebuilds at the same steps too.
 
-Gathered, not parallel: every rank sends its declarations to the root, which writes
-one file (h5py from PyPI has no MPI-IO; one file is readable on any rank count and
-is renamed into place atomically as a whole). Rows are stored in rank order with
+Gathered, not parallel: every rank streams its declarations to the root, one array at
+a time, and the root writes each into its place in one file (h5py from PyPI has no
+MPI-IO; one file is readable on any rank count and is renamed into place atomically as
+a whole); the root holds one array of another rank at a time. Rows are stored in rank order with
 their rank, so the same rank count gets back exactly its own rows in its own order;
 another rank count takes the particles by slab and the pair rows by id.
 
@@ -106,64 +107,52 @@ class Checkpointer:
             raise Stopped(stop, self.last_path, sim.step_count)
 
     def write(self, sim, writer):
-        """Collective: every rank rebuilds and sends its declarations; the root writes."""
+        """Collective: every rank rebuilds and streams its declarations to the root, one
+        array at a time (domain.stream_to_root: the root holds one array of another rank
+        at a time, not the whole state); the root writes them into their place."""
         sim.rebuild()
         declared = sim.declarations()
         st = sim.state
         n = st.n_owned
-        payload = ({name: getattr(st, name)[:n] for name in ParticleState.FIELDS},
-                   {model: (d.fields, d.pairs, d.accumulators) for model, d in declared.items()})
+        arrays, places = [], []                  # each array and where it goes in the file
+        for name in ParticleState.FIELDS:
+            arrays.append(getattr(st, name)[:n])
+            places.append(f"particles/{name}")
+        for model, d in declared.items():
+            for name, values in d.fields.items():
+                arrays.append(np.asarray(values))
+                places.append(f"fields/{model}/{name}")
+            for name, (keys, values) in d.pairs.items():
+                arrays += [np.asarray(keys, dtype=np.int64), np.asarray(values)]
+                places += [f"pairs/{model}/{name}/key", f"pairs/{model}/{name}/value"]
+        shapes = sim.domain.gather_objects(([np.shape(a) for a in arrays],
+                                            {model: d.accumulators for model, d in declared.items()}))
         scalars = {model: d.scalars for model, d in declared.items()}
-        parts = sim.domain.gather_objects(payload)
         path = checkpoint_path(self.results, sim.step_count)
-        failure = None
-        if parts is not None:
+        failure, file = None, None
+        if shapes is not None:
             try:
                 faults.check_disk()
                 series = writer.series_so_far() if writer is not None else {}
-                self._write_file(path, parts, scalars, series, sim)
-                self._prune(sim.step_count)
+                file = _CheckpointFile(path, self, arrays, places, shapes, scalars, series, sim)
             except OSError as err:
                 failure = f"cannot write checkpoint {path}: {err}"
+        try:
+            sim.domain.stream_to_root(arrays, file.put if file is not None else _ignore)
+            if file is not None:
+                file.finish()
+                self._prune(sim.step_count)
+        except OSError as err:
+            failure = f"cannot write checkpoint {path}: {err}"
+        finally:
+            if file is not None:
+                file.discard()
         failure = sim.domain.broadcast(failure)
         if failure:
             previous = f"; the last checkpoint {self.last_path} is intact" if self.last_path else ""
             raise OutputError(failure + previous, collective=True)
         self.last_path = path
         self.last_wall = time.monotonic()
-
-    def _write_file(self, path, parts, scalars, series, sim):
-        from . import __version__
-        tmp = path + ".tmp"
-        try:
-            with h5py.File(tmp, "w") as f:
-                f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "pdem_version": __version__,
-                                "scene": self.scene_text, "scene_dir": self.scene_dir, "results_file": self.results,
-                                "n_ranks": len(parts), "step": sim.step_count, "time": sim.time,
-                                "n_particles": sim.n_global})
-                counts = [len(p[0]["ids"]) for p in parts]
-                group = f.create_group("particles")
-                group["rank"] = np.repeat(np.arange(len(parts), dtype=np.int32), counts)
-                for name in ParticleState.FIELDS:
-                    group[name] = np.concatenate([p[0][name] for p in parts])
-                for model in parts[0][1]:
-                    _write_model(f, model, [p[1][model] for p in parts], scalars[model])
-                group = f.create_group("series")
-                for name, values in series.items():
-                    group[name] = values
-                f.attrs["complete"] = True           # last: a file without it was cut short
-            with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-            folder = os.open(os.path.dirname(path), os.O_RDONLY)
-            try:
-                os.fsync(folder)
-            finally:
-                os.close(folder)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
 
     def _prune(self, step):
         """Keep the newest `keep`; checkpoints beyond this step belong to a run this one
@@ -176,23 +165,74 @@ class Checkpointer:
             os.remove(path)
 
 
-def _write_model(f, model, per_rank, scalars):
-    """One model's declarations: fields and pair tables in rank order with their rank,
-    accumulators stacked over ranks, scalars (alike on every rank) as attributes."""
-    fields = f.require_group(f"fields/{model}")
-    for name in per_rank[0][0]:
-        fields[name] = np.concatenate([np.asarray(r[0][name]) for r in per_rank])
-    for name in per_rank[0][1]:
-        group = f.require_group(f"pairs/{model}/{name}")
-        group["key"] = np.concatenate([r[1][name][0] for r in per_rank]).astype(np.int64)
-        group["value"] = np.concatenate([r[1][name][1] for r in per_rank])
-        group["rank"] = np.repeat(np.arange(len(per_rank), dtype=np.int32), [len(r[1][name][0]) for r in per_rank])
-    accumulators = f.require_group(f"accumulators/{model}")
-    for name in per_rank[0][2]:
-        accumulators[name] = np.stack([np.asarray(r[2][name], dtype=np.float64) for r in per_rank])
-    group = f.require_group(f"scalars/{model}")
-    for name, value in scalars.items():
-        group.attrs[name] = value
+def _ignore(rank, k, array):
+    """What the root does with the arrays of a checkpoint it could not open."""
+
+
+class _CheckpointFile:
+    """The root's checkpoint being written: `<path>.tmp` with every dataset made at its
+    full size (rows in rank order, with their rank), filled array by array as the ranks'
+    arrive (put), then marked complete, flushed, fsynced and renamed into place
+    (finish); discard removes a file that was not finished."""
+
+    def __init__(self, path, checkpointer, arrays, places, shapes, scalars, series, sim):
+        from . import __version__
+        self.path, self.tmp, self.done = path, path + ".tmp", False
+        self.file = f = h5py.File(self.tmp, "w")
+        f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "pdem_version": __version__,
+                        "scene": checkpointer.scene_text, "scene_dir": checkpointer.scene_dir,
+                        "results_file": checkpointer.results, "n_ranks": len(shapes), "step": sim.step_count,
+                        "time": sim.time, "n_particles": sim.n_global})
+        # where rank r's k-th array starts in its dataset
+        rows = np.array([[shape[0] for shape in rank_shapes] for rank_shapes, _ in shapes], dtype=np.int64)
+        self.offsets = np.vstack([np.zeros((1, len(arrays)), dtype=np.int64), np.cumsum(rows, axis=0)])
+        self.datasets = []
+        for k, (place, array) in enumerate(zip(places, arrays)):
+            widest = shapes[int(np.argmax(rows[:, k]))][0][k]        # a rank without rows may hold (0,)
+            self.datasets.append(f.create_dataset(place, shape=(int(self.offsets[-1, k]),) + tuple(widest[1:]),
+                                                  dtype=array.dtype))
+            if place == "particles/ids" or place.endswith("/key"):       # each row's rank beside them
+                ranks = f.create_dataset(place.rsplit("/", 1)[0] + "/rank", shape=(int(self.offsets[-1, k]),),
+                                         dtype=np.int32)
+                for r in range(len(shapes)):
+                    if rows[r, k]:
+                        ranks[self.offsets[r, k]:self.offsets[r + 1, k]] = r
+        for model in shapes[0][1]:
+            group = f.require_group(f"accumulators/{model}")
+            for name in shapes[0][1][model]:
+                group[name] = np.stack([np.asarray(accumulators[model][name], dtype=np.float64)
+                                        for _, accumulators in shapes])
+            group = f.require_group(f"scalars/{model}")
+            for name, value in scalars[model].items():
+                group.attrs[name] = value
+        group = f.create_group("series")
+        for name, values in series.items():
+            group[name] = values
+
+    def put(self, rank, k, array):
+        if len(array):
+            self.datasets[k][self.offsets[rank, k]:self.offsets[rank + 1, k]] = array
+
+    def finish(self):
+        self.file.attrs["complete"] = True           # last: a file without it was cut short
+        self.file.close()
+        with open(self.tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(self.tmp, self.path)
+        self.done = True
+        folder = os.open(os.path.dirname(self.path), os.O_RDONLY)
+        try:
+            os.fsync(folder)
+        finally:
+            os.close(folder)
+
+    def discard(self):
+        if not self.done:
+            try:
+                self.file.close()
+            finally:
+                if os.path.exists(self.tmp):
+                    os.remove(self.tmp)
 
 
 class Checkpoint:
