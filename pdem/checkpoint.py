@@ -192,11 +192,12 @@ class _CheckpointFile:
             self.datasets.append(f.create_dataset(place, shape=(int(self.offsets[-1, k]),) + tuple(widest[1:]),
                                                   dtype=array.dtype))
             if place == "particles/ids" or place.endswith("/key"):       # each row's rank beside them
-                ranks = f.create_dataset(place.rsplit("/", 1)[0] + "/rank", shape=(int(self.offsets[-1, k]),),
-                                         dtype=np.int32)
+                group = place.rsplit("/", 1)[0]
+                ranks = f.create_dataset(group + "/rank", shape=(int(self.offsets[-1, k]),), dtype=np.int32)
                 for r in range(len(shapes)):
                     if rows[r, k]:
                         ranks[self.offsets[r, k]:self.offsets[r + 1, k]] = r
+                f[group].attrs["rank_starts"] = self.offsets[:, k]     # where each rank's rows begin
         for model in shapes[0][1]:
             group = f.require_group(f"accumulators/{model}")
             for name in shapes[0][1][model]:
@@ -236,7 +237,11 @@ class _CheckpointFile:
 
 
 class Checkpoint:
-    """A checkpoint read into memory (every rank reads it; one rank's rows are picked)."""
+    """A checkpoint, read per rank: the small parts (attributes, series, scalars,
+    accumulators) when opened, each rank's rows only when asked (particles, fields,
+    pairs): on the rank count that wrote it its own contiguous rows, on another its slab
+    (positions) and the pair rows with an end among its particles, scanned in chunks of
+    pdem.particles.CHUNK_ROWS rows, so no rank holds the whole state."""
 
     def __init__(self, path):
         self.path = os.path.abspath(path)
@@ -250,7 +255,10 @@ class Checkpoint:
                                           f"pdem reads version {FORMAT_VERSION}; resume it with the pdem that wrote it")
                 if not attrs.get("complete"):
                     raise CheckpointError(f"{path}: incomplete checkpoint (cut short while written)")
-                self.data = _read_group(f)
+                f.visititems(_read_last_row)        # a file cut short fails here, not in the run
+                self.series = _read_group(f["series"]) if "series" in f else {}
+                self.scalar_attrs = {model: dict(group.attrs) for model, group in f["scalars"].items()}
+                self.stacked = _read_group(f["accumulators"]) if "accumulators" in f else {}
         except CheckpointError:
             raise
         except (OSError, KeyError, ValueError, TypeError) as err:
@@ -259,44 +267,48 @@ class Checkpoint:
         self.results_file = str(attrs["results_file"])
         self.n_ranks, self.step, self.time = int(attrs["n_ranks"]), int(attrs["step"]), float(attrs["time"])
         self.n_particles = int(attrs["n_particles"])
-        self.series = self.data.get("series", {})
         self._rows = None
 
     def particles(self, domain):
         """This rank's particles: its own rows, in their order, on the same rank count;
         by slab otherwise."""
-        p = self.data["particles"]
-        self._rows = p["rank"] == domain.rank if domain.size == self.n_ranks else domain.owns(p["x"])
-        return ParticleState.from_fields({name: p[name][self._rows] for name in ParticleState.FIELDS})
+        with h5py.File(self.path, "r") as f:
+            p = f["particles"]
+            if domain.size == self.n_ranks:
+                self._rows = _rank_rows(p, domain.rank)
+            else:
+                self._rows = _chunks_where(p["x"], domain.owns)
+            return ParticleState.from_fields({name: _take(p[name], self._rows) for name in ParticleState.FIELDS})
 
     def fields(self):
-        return {(model, name): values[self._rows]
-                for model, group in self.data.get("fields", {}).items() for name, values in group.items()}
+        with h5py.File(self.path, "r") as f:
+            return {(model, name): _take(values, self._rows)
+                    for model, group in (f["fields"].items() if "fields" in f else ())
+                    for name, values in group.items()}
 
     def pairs(self, state, domain):
         """Each table's rows for this rank: its own on the same rank count; otherwise
         every row with an end among its particles (both ranks of a split pair get it)."""
         out = {}
-        ids = state.ids[:state.n_owned]
-        for model, tables in self.data.get("pairs", {}).items():
-            for name, table in tables.items():
-                keys = table["key"]
-                if domain.size == self.n_ranks:
-                    rows = table["rank"] == domain.rank
-                else:
-                    lo, hi = split_pair_key(keys)
-                    rows = np.isin(lo, ids) | np.isin(hi, ids)
-                out[(model, name)] = (keys[rows], table["value"][rows])
+        ids = np.sort(state.ids[:state.n_owned])
+        with h5py.File(self.path, "r") as f:
+            for model, tables in (f["pairs"].items() if "pairs" in f else ()):
+                for name, table in tables.items():
+                    if domain.size == self.n_ranks:
+                        rows = _rank_rows(table, domain.rank)
+                    else:
+                        rows = _chunks_where(table["key"], lambda keys: _has_end_in(keys, ids))
+                    out[(model, name)] = (_take(table["key"], rows), _take(table["value"], rows))
         return out
 
     def scalars(self, model):
-        return self.data["scalar_attrs"].get(model, {})
+        return self.scalar_attrs.get(model, {})
 
     def accumulators(self, model, domain):
         """This rank's share: its own on the same rank count; otherwise the sums over
         the old ranks on the root and zeros elsewhere (they are additive)."""
         out = {}
-        for name, stacked in self.data.get("accumulators", {}).get(model, {}).items():
+        for name, stacked in self.stacked.get(model, {}).items():
             if domain.size == self.n_ranks:
                 value = stacked[domain.rank]
             else:
@@ -305,12 +317,58 @@ class Checkpoint:
         return out
 
 
-def _read_group(f):
-    def read(group):
-        return {k: (read(v) if isinstance(v, h5py.Group) else v[()]) for k, v in group.items()}
-    data = {k: read(v) if isinstance(v, h5py.Group) else v[()] for k, v in f.items() if k != "scalars"}
-    data["scalar_attrs"] = {model: dict(group.attrs) for model, group in f["scalars"].items()}
-    return data
+def _read_last_row(name, item):
+    if isinstance(item, h5py.Dataset) and item.shape and item.shape[0]:
+        item[item.shape[0] - 1]
+
+
+def _read_group(group):
+    return {k: (_read_group(v) if isinstance(v, h5py.Group) else v[()]) for k, v in group.items()}
+
+
+def _chunk_starts(n):
+    from .particles import CHUNK_ROWS
+    return range(0, n, CHUNK_ROWS), CHUNK_ROWS
+
+
+def _rank_rows(group, rank):
+    """slice of the rows of `rank` in a group of datasets stored in rank order: from its
+    rank_starts attribute, or found in its rank column chunk by chunk (a file without)."""
+    if "rank_starts" in group.attrs:
+        starts = group.attrs["rank_starts"]
+        return slice(int(starts[rank]), int(starts[rank + 1]))
+    ranks = group["rank"]
+    starts, size = _chunk_starts(ranks.shape[0])
+    first = stop = None
+    for a in starts:
+        chunk = ranks[a:a + size]
+        hit = np.nonzero(chunk == rank)[0]
+        if len(hit):
+            first = a + int(hit[0]) if first is None else first
+            stop = a + int(hit[-1]) + 1
+        elif first is not None:
+            break
+    return slice(0, 0) if first is None else slice(first, stop)
+
+
+def _chunks_where(dataset, select):
+    """[(first row, rows of the chunk where select(chunk) holds)] over the dataset."""
+    starts, size = _chunk_starts(dataset.shape[0])
+    return [(a, np.nonzero(select(dataset[a:a + size]))[0]) for a in starts]
+
+
+def _take(dataset, rows):
+    """The rows of a dataset: a slice, or the chunks' rows of _chunks_where."""
+    if isinstance(rows, slice):
+        return dataset[rows]
+    _, size = _chunk_starts(dataset.shape[0])
+    parts = [dataset[a:a + size][hit] for a, hit in rows if len(hit)]
+    return np.concatenate(parts) if parts else np.zeros((0,) + dataset.shape[1:], dtype=dataset.dtype)
+
+
+def _has_end_in(keys, sorted_ids):
+    lo, hi = split_pair_key(keys)
+    return np.isin(lo, sorted_ids, assume_unique=False) | np.isin(hi, sorted_ids)
 
 
 def check_resume_scene(original, resumed):

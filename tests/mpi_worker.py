@@ -291,6 +291,70 @@ def case_ranks_on_two_nodes(boundary):
     return "window and messages mixed per face agree with either alone: " + "; ".join(done)
 
 
+def case_checkpoint_read_per_rank(boundary):
+    """A checkpoint of two ranks, resumed: each rank reads only its own rows of every
+    particle dataset and pair table on the rank count that wrote it (no read larger than
+    what it owns), and its slab in chunks of CHUNK_ROWS on another (taken as three ranks
+    here: no read beyond a chunk); both give it the same particles and springs, as does
+    a file without the rows' starts, whose rank columns are scanned."""
+    import tempfile
+    import h5py
+    import pdem.particles as particles
+    from pdem.checkpoint import Checkpoint, Checkpointer
+    comm, size, rank = world()
+    folder = comm.bcast(tempfile.mkdtemp() if rank == 0 else None)
+    tables = scene(boundary)
+    tables = load_scene(text=tomli_w.dumps({**tables.raw, "output": {"file": os.path.join(folder, "run.h5")}}))
+    sim = Simulation(tables, make_domain(tables))
+    sim.run(60)
+    writer = Checkpointer(tables, sim.domain)
+    writer.write(sim, None)
+    largest = {}
+    read = h5py.Dataset.__getitem__
+
+    def spied(self, key):
+        out = read(self, key)
+        kind = self.name.split("/")[1]
+        if kind in ("particles", "fields", "pairs") and np.ndim(out):
+            largest[kind] = max(largest.get(kind, 0), len(out))
+        return out
+    h5py.Dataset.__getitem__ = spied
+    try:
+        own = Checkpoint(writer.last_path)
+        state = own.particles(sim.domain)
+        springs = own.pairs(state, sim.domain)[("contacts", "springs")]
+        assert largest["particles"] <= state.n_owned and largest["pairs"] <= len(springs[0]), (largest, state.n_owned)
+        largest.clear()
+        particles.CHUNK_ROWS = 100
+        other = Checkpoint(writer.last_path)
+        other.n_ranks = 3                      # as if written on three ranks: read by slab
+        by_slab = other.particles(sim.domain)
+        slab_springs = other.pairs(by_slab, sim.domain)[("contacts", "springs")]
+        assert largest["particles"] <= 100 and largest["pairs"] <= 100, largest
+    finally:
+        h5py.Dataset.__getitem__ = read
+    assert np.array_equal(np.sort(state.ids), np.sort(by_slab.ids))
+    assert set(springs[0].tolist()) <= set(slab_springs[0].tolist())      # plus the split pairs' other end
+    # a file without the rows' starts (written before them): the rank columns are scanned
+    older = os.path.join(folder, "older.h5")
+    if rank == 0:
+        import shutil
+        shutil.copy(writer.last_path, older)
+        with h5py.File(older, "r+") as f:
+            for group in [f["particles"]] + [t for tables in f["pairs"].values() for t in tables.values()]:
+                del group.attrs["rank_starts"]
+    comm.Barrier()
+    scanned = Checkpoint(older)
+    again = scanned.particles(sim.domain)
+    assert np.array_equal(again.ids, state.ids) and np.array_equal(again.x, state.x)
+    assert np.array_equal(scanned.pairs(again, sim.domain)[("contacts", "springs")][1], springs[1])
+    mine = sim.state.ids[:sim.state.n_owned]
+    assert np.array_equal(np.sort(mine), np.sort(state.ids)) and len(springs[0]) > 0
+    total = comm.allreduce(state.n_owned)
+    assert total == sim.n_global and 0 < state.n_owned < total
+    return f"{total} particles: own rows read on two ranks, the slab in chunks of 100 on another count"
+
+
 def case_start_file_per_slab(boundary):
     """A particle file on two ranks: an HDF5 file is read by each rank in chunks of
     CHUNK_ROWS rows, keeping only its slab; a CSV file is parsed by the root alone (the

@@ -185,7 +185,8 @@ snapshot_interval = 30
 
 
 @pytest.mark.parametrize("case", ["ids_conserved", "ghost_partners", "balance", "balance_time",
-                                  "one_rank_without_ghosts", "start_file_per_slab", "ghost_update_forms"])
+                                  "one_rank_without_ghosts", "start_file_per_slab", "ghost_update_forms",
+                                  "checkpoint_read_per_rank"])
 @pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
 def test_inside_an_mpi_job(case, boundary):
     result = subprocess.run([MPIEXEC, "-n", "2", sys.executable, WORKER, case, boundary],
