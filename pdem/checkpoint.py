@@ -11,8 +11,8 @@ Gathered, not parallel: every rank streams its declarations to the root, one arr
 a time, and the root writes each into its place in one file (h5py from PyPI has no
 MPI-IO; one file is readable on any rank count and is renamed into place atomically as
 a whole); the root holds one array of another rank at a time. Rows are stored in rank order with
-their rank, so the same rank count gets back exactly its own rows in its own order;
-another rank count takes the particles by slab and the pair rows by id.
+their rank, so the same rank count reads back only its own rows, in their order;
+another rank count reads its particles by slab and its pair rows by id, in chunks.
 
 Written atomically: `<name>.tmp`, flush, fsync, rename, fsync of the folder; the
 older ones are pruned only after the new one is in place, so a kill -9 at any moment
