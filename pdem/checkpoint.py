@@ -176,9 +176,17 @@ class _CheckpointFile:
     (finish); discard removes a file that was not finished."""
 
     def __init__(self, path, checkpointer, arrays, places, shapes, scalars, series, sim):
-        from . import __version__
         self.path, self.tmp, self.done = path, path + ".tmp", False
-        self.file = f = h5py.File(self.tmp, "w")
+        self.file = h5py.File(self.tmp, "w")
+        try:
+            self._layout(checkpointer, arrays, places, shapes, scalars, series, sim)
+        except BaseException:
+            self.discard()
+            raise
+
+    def _layout(self, checkpointer, arrays, places, shapes, scalars, series, sim):
+        from . import __version__
+        f = self.file
         f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "pdem_version": __version__,
                         "scene": checkpointer.scene_text, "scene_dir": checkpointer.scene_dir,
                         "results_file": checkpointer.results, "n_ranks": len(shapes), "step": sim.step_count,
