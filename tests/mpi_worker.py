@@ -292,7 +292,8 @@ def case_ranks_on_two_nodes(boundary):
 
 
 def case_checkpoint_read_per_rank(boundary):
-    """A checkpoint of two ranks, resumed: each rank reads only its own rows of every
+    """A checkpoint of two ranks whose disk fills while the root writes it fails on every
+    rank and leaves no file behind; written again, and resumed: each rank reads only its own rows of every
     particle dataset and pair table on the rank count that wrote it (no read larger than
     what it owns), and its slab in chunks of CHUNK_ROWS on another (taken as three ranks
     here: no read beyond a chunk); both give it the same particles and springs, as does
@@ -308,6 +309,27 @@ def case_checkpoint_read_per_rank(boundary):
     sim = Simulation(tables, make_domain(tables))
     sim.run(60)
     writer = Checkpointer(tables, sim.domain)
+    # the disk fills while the root writes the third array: every rank gets the error
+    # (the root drained the other ranks' arrays first: no rank waits forever), no .tmp stays
+    import pdem.checkpoint as checkpoint
+    from pdem.errors import OutputError
+    put = checkpoint._CheckpointFile.put
+    written = []
+
+    def full_disk(self, rank, k, array):
+        written.append(k)
+        if len(written) == 3:
+            raise OSError(28, "No space left on device")
+        put(self, rank, k, array)
+    checkpoint._CheckpointFile.put = full_disk
+    try:
+        writer.write(sim, None)
+        raise AssertionError("the full disk went unnoticed")
+    except OutputError as error:
+        assert "No space left on device" in str(error), error
+    finally:
+        checkpoint._CheckpointFile.put = put
+    assert not [name for name in os.listdir(folder) if name.endswith(".tmp")], os.listdir(folder)
     writer.write(sim, None)
     largest = {}
     read = h5py.Dataset.__getitem__
