@@ -328,11 +328,22 @@ class SlabDomain:
         return max(counts) / max(np.mean(counts), 1e-300)
 
     def gather(self, arrays):
-        """Concatenated arrays of all ranks on the root (None elsewhere)."""
-        parts = self.comm.gather(arrays, root=0)
-        if not self.is_root:
-            return None
-        return tuple(np.concatenate([p[k] for p in parts]) for k in range(len(arrays)))
+        """Concatenated arrays of all ranks on the root (None elsewhere), each rank's
+        received straight into its rows (stream_to_root: no pickles, and no rank's
+        arrays held beside the joined ones: a gathered snapshot's peak on the root)."""
+        shapes = self.comm.gather([np.shape(a) for a in arrays], root=0)
+        joined = None
+        if self.is_root:
+            rows = np.array([[shape[0] for shape in rank_shapes] for rank_shapes in shapes], dtype=np.int64)
+            starts = np.vstack([np.zeros((1, len(arrays)), dtype=np.int64), np.cumsum(rows, axis=0)])
+            widest = [shapes[int(np.argmax(rows[:, k]))][k] for k in range(len(arrays))]   # not a rank without rows
+            joined = [np.empty((int(starts[-1, k]),) + tuple(widest[k][1:]), dtype=np.asarray(a).dtype)
+                      for k, a in enumerate(arrays)]
+
+        def place(rank, k, array):
+            joined[k][starts[rank, k]:starts[rank + 1, k]] = array
+        self.stream_to_root(arrays, place)
+        return tuple(joined) if self.is_root else None
 
     def abort(self, code=1):
         self.comm.Abort(code)
