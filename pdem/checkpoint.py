@@ -375,8 +375,14 @@ def _take(dataset, rows):
 
 
 def _has_end_in(keys, sorted_ids):
+    """Which pair keys have an end among the sorted ids (binary searches: np.isin would
+    sort the rank's ids again for every chunk)."""
     lo, hi = split_pair_key(keys)
-    return np.isin(lo, sorted_ids, assume_unique=False) | np.isin(hi, sorted_ids)
+    if not len(sorted_ids):
+        return np.zeros(len(keys), dtype=bool)
+    last = len(sorted_ids) - 1
+    return ((sorted_ids[np.minimum(np.searchsorted(sorted_ids, lo), last)] == lo)
+            | (sorted_ids[np.minimum(np.searchsorted(sorted_ids, hi), last)] == hi))
 
 
 def check_resume_scene(original, resumed):
