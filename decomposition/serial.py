@@ -57,9 +57,12 @@ class SerialDomain:
     def broadcast(self, value):
         return value
 
-    def stream_to_root(self, arrays, consume):
+    def stream_to_root(self, arrays, consume, prepare=None):
+        if prepare is not None:
+            prepare(np.array([[0] * len(arrays), [len(a) for a in arrays]], dtype=np.int64),
+                    [np.shape(a) for a in arrays])
         for k, array in enumerate(arrays):
-            consume(0, k, np.asarray(array))
+            consume(k, 0, np.asarray(array))
 
     def imbalance(self, n_owned):
         return 1.0

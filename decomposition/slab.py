@@ -14,7 +14,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pdem.errors import RunError
-from pdem.ids import pair_key, split_pair_key
+from pdem.ids import has_end_among, pair_key, split_pair_key
 from pdem.jit import kernel
 from pdem.models import Declared
 from pdem.neighbours import Frame
@@ -292,20 +292,31 @@ class SlabDomain:
         """The root's `value` on every rank."""
         return self.comm.bcast(value, root=0)
 
-    def stream_to_root(self, arrays, consume):
-        """Every rank's `arrays` (a list of as many on every rank) to the root, one at a
-        time: the root calls consume(rank, k, array) for its own, then for each other
-        rank's in rank order, receiving the next array only once it consumed the last, so
-        it never holds more than one array of another rank (a checkpoint of N particles
-        does not gather N on the root). As buffers, not pickles. An exception of consume
-        is raised once everything has arrived: no sender is left waiting."""
+    def stream_to_root(self, arrays, consume, prepare=None):
+        """Every rank's `arrays` (as many on every rank) joined on the root, one array at a
+        time: the root calls prepare(starts, shapes) once (starts[r, k]: the first row of
+        rank r's k-th array in the joined k-th array, whose shape is shapes[k]), then
+        consume(k, first row, array) for its own arrays and each other rank's in rank
+        order, receiving the next only once it consumed the last, so it never holds more
+        than one array of another rank (a checkpoint of N particles does not gather N on
+        the root). As buffers, not pickles. An exception of prepare or consume is raised
+        once everything has arrived: no sender is left waiting."""
         shapes = self.comm.gather([(np.shape(a), np.asarray(a).dtype.str) for a in arrays], root=0)
         if not self.is_root:
             for a in arrays:
                 if np.size(a):
                     self.comm.Send(np.ascontiguousarray(a), dest=0, tag=_STREAM_TAG)
             return
+        rows = np.array([[shape[0] for shape, _ in rank_shapes] for rank_shapes in shapes], dtype=np.int64)
+        starts = np.vstack([np.zeros((1, len(arrays)), dtype=np.int64), np.cumsum(rows, axis=0)])
+        # the trailing shape of a rank that has rows (one without may hold (0,))
+        joined = [(int(starts[-1, k]),) + tuple(shapes[int(np.argmax(rows[:, k]))][k][0][1:]) for k in range(len(arrays))]
         failure = None
+        try:
+            if prepare is not None:
+                prepare(starts, joined)
+        except Exception as error:                  # keep receiving: the senders block until then
+            failure = error
         for rank in range(self.size):
             for k, (shape, dtype) in enumerate(shapes[rank]):
                 if rank == 0:
@@ -316,34 +327,30 @@ class SlabDomain:
                         self.comm.Recv(array, source=rank, tag=_STREAM_TAG)
                 if failure is None:
                     try:
-                        consume(rank, k, array)
-                    except Exception as error:      # keep receiving: the senders block until then
+                        consume(k, int(starts[rank, k]), array)
+                    except Exception as error:
                         failure = error
                 del array
         if failure is not None:
             raise failure
 
-    def imbalance(self, n_owned):
-        counts = self.comm.allgather(n_owned)
-        return max(counts) / max(np.mean(counts), 1e-300)
-
     def gather(self, arrays):
         """Concatenated arrays of all ranks on the root (None elsewhere), each rank's
         received straight into its rows (stream_to_root: no pickles, and no rank's
         arrays held beside the joined ones: a gathered snapshot's peak on the root)."""
-        shapes = self.comm.gather([np.shape(a) for a in arrays], root=0)
-        joined = None
-        if self.is_root:
-            rows = np.array([[shape[0] for shape in rank_shapes] for rank_shapes in shapes], dtype=np.int64)
-            starts = np.vstack([np.zeros((1, len(arrays)), dtype=np.int64), np.cumsum(rows, axis=0)])
-            widest = [shapes[int(np.argmax(rows[:, k]))][k] for k in range(len(arrays))]   # not a rank without rows
-            joined = [np.empty((int(starts[-1, k]),) + tuple(widest[k][1:]), dtype=np.asarray(a).dtype)
-                      for k, a in enumerate(arrays)]
+        joined = []
 
-        def place(rank, k, array):
-            joined[k][starts[rank, k]:starts[rank + 1, k]] = array
-        self.stream_to_root(arrays, place)
+        def allocate(starts, shapes):
+            joined.extend(np.empty(shape, dtype=np.asarray(a).dtype) for shape, a in zip(shapes, arrays))
+
+        def place(k, first, array):
+            joined[k][first:first + len(array)] = array
+        self.stream_to_root(arrays, place, allocate)
         return tuple(joined) if self.is_root else None
+
+    def imbalance(self, n_owned):
+        counts = self.comm.allgather(n_owned)
+        return max(counts) / max(np.mean(counts), 1e-300)
 
     def abort(self, code=1):
         self.comm.Abort(code)
@@ -382,11 +389,10 @@ class SlabDomain:
         ends = {name: split_pair_key(keys) for name, (keys, _) in pair_tables.items()}
         for q in np.unique(dest[leaving]):
             sel = dest == q
-            ids = state.ids[sel]
+            ids = np.sort(state.ids[sel])
             tables = {}
             for name, (keys, values) in pair_tables.items():
-                lo, hi = ends[name]
-                rows = np.isin(lo, ids) | np.isin(hi, ids)
+                rows = has_end_among(*ends[name], ids)
                 tables[name] = (keys[rows], values[rows])
                 self.bytes_sent += int(rows.sum()) * (8 + values[0:1].nbytes)
             outgoing[q] = (state.fields(sel), {k: v[sel] for k, v in fields.items()}, tables)

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import faults
 from .errors import CheckpointError, OutputError
-from .ids import split_pair_key
+from .ids import has_end_among, split_pair_key
 from .particles import ParticleState
 
 FORMAT = "pdem-checkpoint"
@@ -109,7 +109,9 @@ class Checkpointer:
     def write(self, sim, writer):
         """Collective: every rank rebuilds and streams its declarations to the root, one
         array at a time (domain.stream_to_root: the root holds one array of another rank
-        at a time, not the whole state); the root writes them into their place."""
+        at a time, not the whole state); the root makes the file's layout, then writes
+        each into its place. A failure to write (a full disk) is every rank's, after the
+        stream has drained."""
         sim.rebuild()
         declared = sim.declarations()
         st = sim.state
@@ -125,28 +127,28 @@ class Checkpointer:
             for name, (keys, values) in d.pairs.items():
                 arrays += [np.asarray(keys, dtype=np.int64), np.asarray(values)]
                 places += [f"pairs/{model}/{name}/key", f"pairs/{model}/{name}/value"]
-        shapes = sim.domain.gather_objects(([np.shape(a) for a in arrays],
-                                            {model: d.accumulators for model, d in declared.items()}))
+        accumulators = sim.domain.gather_objects({model: d.accumulators for model, d in declared.items()})
         scalars = {model: d.scalars for model, d in declared.items()}
         path = checkpoint_path(self.results, sim.step_count)
-        failure, file = None, None
-        if shapes is not None:
-            try:
-                faults.check_disk()
-                series = writer.series_so_far() if writer is not None else {}
-                file = _CheckpointFile(path, self, arrays, places, shapes, scalars, series, sim)
-            except OSError as err:
-                failure = f"cannot write checkpoint {path}: {err}"
+        opened = []                               # the root's file, once its layout is made
+
+        def open_file(starts, shapes):
+            faults.check_disk()
+            series = writer.series_so_far() if writer is not None else {}
+            opened.append(_CheckpointFile(path, self, arrays, places, starts, shapes, accumulators, scalars,
+                                          series, sim))
+
+        failure = None
         try:
-            sim.domain.stream_to_root(arrays, file.put if file is not None else _ignore)
-            if file is not None:
-                file.finish()
+            sim.domain.stream_to_root(arrays, lambda k, first, array: opened[0].put(k, first, array), open_file)
+            if opened:
+                opened[0].finish()
                 self._prune(sim.step_count)
         except OSError as err:
             failure = f"cannot write checkpoint {path}: {err}"
         finally:
-            if file is not None:
-                file.discard()
+            if opened:
+                opened[0].discard()
         failure = sim.domain.broadcast(failure)
         if failure:
             previous = f"; the last checkpoint {self.last_path} is intact" if self.last_path else ""
@@ -165,52 +167,43 @@ class Checkpointer:
             os.remove(path)
 
 
-def _ignore(rank, k, array):
-    """What the root does with the arrays of a checkpoint it could not open."""
-
-
 class _CheckpointFile:
     """The root's checkpoint being written: `<path>.tmp` with every dataset made at its
     full size (rows in rank order, with their rank), filled array by array as the ranks'
     arrive (put), then marked complete, flushed, fsynced and renamed into place
     (finish); discard removes a file that was not finished."""
 
-    def __init__(self, path, checkpointer, arrays, places, shapes, scalars, series, sim):
+    def __init__(self, path, checkpointer, arrays, places, starts, shapes, accumulators, scalars, series, sim):
         self.path, self.tmp, self.done = path, path + ".tmp", False
         self.file = h5py.File(self.tmp, "w")
         try:
-            self._layout(checkpointer, arrays, places, shapes, scalars, series, sim)
+            self._layout(checkpointer, arrays, places, starts, shapes, accumulators, scalars, series, sim)
         except BaseException:
             self.discard()
             raise
 
-    def _layout(self, checkpointer, arrays, places, shapes, scalars, series, sim):
+    def _layout(self, checkpointer, arrays, places, starts, shapes, accumulators, scalars, series, sim):
+        """starts, shapes: domain.stream_to_root's (each rank's first row, the joined shapes)."""
         from . import __version__
         f = self.file
         f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "pdem_version": __version__,
                         "scene": checkpointer.scene_text, "scene_dir": checkpointer.scene_dir,
-                        "results_file": checkpointer.results, "n_ranks": len(shapes), "step": sim.step_count,
+                        "results_file": checkpointer.results, "n_ranks": len(starts) - 1, "step": sim.step_count,
                         "time": sim.time, "n_particles": sim.n_global})
-        # where rank r's k-th array starts in its dataset
-        rows = np.array([[shape[0] for shape in rank_shapes] for rank_shapes, _ in shapes], dtype=np.int64)
-        self.offsets = np.vstack([np.zeros((1, len(arrays)), dtype=np.int64), np.cumsum(rows, axis=0)])
         self.datasets = []
-        for k, (place, array) in enumerate(zip(places, arrays)):
-            widest = shapes[int(np.argmax(rows[:, k]))][0][k]        # a rank without rows may hold (0,)
-            self.datasets.append(f.create_dataset(place, shape=(int(self.offsets[-1, k]),) + tuple(widest[1:]),
-                                                  dtype=array.dtype))
+        for k, (place, array, shape) in enumerate(zip(places, arrays, shapes)):
+            self.datasets.append(f.create_dataset(place, shape=shape, dtype=array.dtype))
             if place == "particles/ids" or place.endswith("/key"):       # each row's rank beside them
                 group = place.rsplit("/", 1)[0]
-                ranks = f.create_dataset(group + "/rank", shape=(int(self.offsets[-1, k]),), dtype=np.int32)
-                for r in range(len(shapes)):
-                    if rows[r, k]:
-                        ranks[self.offsets[r, k]:self.offsets[r + 1, k]] = r
-                f[group].attrs["rank_starts"] = self.offsets[:, k]     # where each rank's rows begin
-        for model in shapes[0][1]:
+                ranks = f.create_dataset(group + "/rank", shape=shape[:1], dtype=np.int32)
+                for r in range(len(starts) - 1):
+                    if starts[r + 1, k] > starts[r, k]:
+                        ranks[starts[r, k]:starts[r + 1, k]] = r
+                f[group].attrs["rank_starts"] = starts[:, k]     # where each rank's rows begin
+        for model in accumulators[0]:
             group = f.require_group(f"accumulators/{model}")
-            for name in shapes[0][1][model]:
-                group[name] = np.stack([np.asarray(accumulators[model][name], dtype=np.float64)
-                                        for _, accumulators in shapes])
+            for name in accumulators[0][model]:
+                group[name] = np.stack([np.asarray(part[model][name], dtype=np.float64) for part in accumulators])
             group = f.require_group(f"scalars/{model}")
             for name, value in scalars[model].items():
                 group.attrs[name] = value
@@ -218,9 +211,9 @@ class _CheckpointFile:
         for name, values in series.items():
             group[name] = values
 
-    def put(self, rank, k, array):
+    def put(self, k, first, array):
         if len(array):
-            self.datasets[k][self.offsets[rank, k]:self.offsets[rank + 1, k]] = array
+            self.datasets[k][first:first + len(array)] = array
 
     def finish(self):
         self.file.attrs["complete"] = True           # last: a file without it was cut short
@@ -305,7 +298,7 @@ class Checkpoint:
                     if domain.size == self.n_ranks:
                         rows = _rank_rows(table, domain.rank)
                     else:
-                        rows = _chunks_where(table["key"], lambda keys: _has_end_in(keys, ids))
+                        rows = _chunks_where(table["key"], lambda keys: has_end_among(*split_pair_key(keys), ids))
                     out[(model, name)] = (_take(table["key"], rows), _take(table["value"], rows))
         return out
 
@@ -372,17 +365,6 @@ def _take(dataset, rows):
     _, size = _chunk_starts(dataset.shape[0])
     parts = [dataset[a:a + size][hit] for a, hit in rows if len(hit)]
     return np.concatenate(parts) if parts else np.zeros((0,) + dataset.shape[1:], dtype=dataset.dtype)
-
-
-def _has_end_in(keys, sorted_ids):
-    """Which pair keys have an end among the sorted ids (binary searches: np.isin would
-    sort the rank's ids again for every chunk)."""
-    lo, hi = split_pair_key(keys)
-    if not len(sorted_ids):
-        return np.zeros(len(keys), dtype=bool)
-    last = len(sorted_ids) - 1
-    return ((sorted_ids[np.minimum(np.searchsorted(sorted_ids, lo), last)] == lo)
-            | (sorted_ids[np.minimum(np.searchsorted(sorted_ids, hi), last)] == hi))
 
 
 def check_resume_scene(original, resumed):

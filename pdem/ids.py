@@ -41,6 +41,16 @@ def split_pair_key(keys):
     return keys >> ID_BITS, keys & _LOW
 
 
+def has_end_among(lo, hi, sorted_ids):
+    """Which pairs (ids lo, hi: split_pair_key) have an end among the ascending ids, by
+    binary search (np.isin sorts the ids again at every call)."""
+    if not len(sorted_ids):
+        return np.zeros(len(lo), dtype=bool)
+    last = len(sorted_ids) - 1
+    return ((sorted_ids[np.minimum(np.searchsorted(sorted_ids, lo), last)] == lo)
+            | (sorted_ids[np.minimum(np.searchsorted(sorted_ids, hi), last)] == hi))
+
+
 @kernel
 def id_buckets(sorted_ids):
     """(lowest, shift, starts) for id_range over ascending ids: bucket b holds the ids in

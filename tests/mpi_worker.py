@@ -316,11 +316,11 @@ def case_checkpoint_read_per_rank(boundary):
     put = checkpoint._CheckpointFile.put
     written = []
 
-    def full_disk(self, rank, k, array):
+    def full_disk(self, k, first, array):
         written.append(k)
         if len(written) == 3:
             raise OSError(28, "No space left on device")
-        put(self, rank, k, array)
+        put(self, k, first, array)
     checkpoint._CheckpointFile.put = full_disk
     try:
         writer.write(sim, None)

@@ -349,11 +349,10 @@ def test_ranks_that_own_nothing(tmp_path, ranks):
 
 
 def test_pair_rows_of_a_slab_are_those_with_an_end_among_its_ids():
-    """A resume on another rank count keeps the pair rows with an end among the rank's ids
-    (found chunk by chunk by binary search): exactly np.isin's rows, for no ids, one id,
+    """A resume on another rank count (and a migration) keeps the pair rows with an end
+    among the rank's ids (pdem.ids.has_end_among, by binary search): exactly np.isin's rows, for no ids, one id,
     and ids that end pairs at either end, repeated or not."""
-    from pdem.checkpoint import _has_end_in
-    from pdem.ids import split_pair_key, unordered_pair_key
+    from pdem.ids import has_end_among, split_pair_key, unordered_pair_key
     rng = np.random.default_rng(3)
     for n_ids in (0, 1, 7, 1000):
         ids = np.sort(rng.choice(100_000, n_ids, replace=False))
@@ -363,5 +362,5 @@ def test_pair_rows_of_a_slab_are_those_with_an_end_among_its_ids():
         keys = unordered_pair_key(a, b)
         lo, hi = split_pair_key(keys)
         wanted = np.isin(lo, ids) | np.isin(hi, ids)
-        assert np.array_equal(_has_end_in(keys, ids), wanted), n_ids
+        assert np.array_equal(has_end_among(lo, hi, ids), wanted), n_ids
         assert wanted.sum() >= (80 if n_ids > 1 else 40 if n_ids else 0)

@@ -167,9 +167,10 @@ def loss_by_phase(row, parts):
     span = max(p["wall_seconds"] for p in parts)
     scale = row["n_particles"] / sum(p["n_particles"] for p in parts)    # k (N // k) may fall short of N
     shares = {k: (phases[k] - theirs[k]) / wall for k in phases if phases[k] or theirs[k]}
-    shares["untimed"] = ((wall - sum(phases.values())) - (their_wall - sum(theirs.values()))) / wall
     shares["capacity_end_spread"] = (their_wall - span) / wall
-    shares["untimed"] += (wall - scale * span) / wall - sum(shares.values())    # rounding of N // k only
+    # the rest of the loss, (wall - span) / wall: the time outside the phases, theirs
+    # subtracted (and the shortfall of k (N // k) particles, if any)
+    shares["untimed"] = (wall - scale * span) / wall - sum(shares.values())
     return shares
 
 
