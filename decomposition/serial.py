@@ -5,6 +5,8 @@ import numpy as np
 from pdem.models import Declared
 from pdem.neighbours import Frame
 
+from .key_order import PART_ROWS, key_edges, sorted_bounds
+
 
 class SerialDomain:
     rank = 0
@@ -63,6 +65,19 @@ class SerialDomain:
                     [np.shape(a) for a in arrays])
         for k, array in enumerate(arrays):
             consume(k, 0, np.asarray(array))
+
+    def stream_in_key_order(self, keys, arrays, consume, prepare=None, part_rows=PART_ROWS):
+        """As SlabDomain.stream_in_key_order: the rows in key order, one part at a time."""
+        keys = np.asarray(keys)
+        if prepare is not None:
+            prepare([np.shape(a) for a in arrays], [np.asarray(a).dtype for a in arrays])
+        if not len(keys):
+            return
+        order, bounds = sorted_bounds(keys, key_edges(keys.min(), keys.max(), len(keys), part_rows))
+        for first, end in zip(bounds[:-1], bounds[1:]):
+            if end > first:
+                rows = order[first:end]
+                consume(int(first), [np.asarray(a)[rows] for a in arrays])
 
     def imbalance(self, n_owned):
         return 1.0

@@ -20,7 +20,10 @@ from pdem.models import Declared
 from pdem.neighbours import Frame
 from pdem.particles import ParticleState
 
+from .key_order import PART_ROWS, key_edges, sorted_bounds
+
 _GHOST_FIELDS = 9          # x, v, omega per ghost and step
+_KEY_ORDER_TAG = 14        # the parts of stream_in_key_order (a snapshot in id order), in order
 _STREAM_TAG = 15           # the arrays of stream_to_root (a checkpoint), in order
 _SCATTER_TAG = 16          # the pieces of a start-state file the root parsed
 _GHOST_TAG = 17            # first point-to-point tag of the ghost update (three per direction: x, v, omega)
@@ -44,6 +47,18 @@ def _kept_then_arrived(rows, keep, arrived):
         out[count:count + len(piece)] = piece
         count += len(piece)
     return out
+
+
+def _kept_failure(failure, call, *args):
+    """call(*args) (None: nothing to call) unless an earlier call failed; returns the
+    first exception, kept rather than raised: the root of a stream goes on receiving,
+    since the senders block until it has (a full disk fails one rank, not the job)."""
+    if failure is None and call is not None:
+        try:
+            call(*args)
+        except Exception as error:
+            return error
+    return failure
 
 
 def _free_requests(requests):
@@ -311,12 +326,7 @@ class SlabDomain:
         starts = np.vstack([np.zeros((1, len(arrays)), dtype=np.int64), np.cumsum(rows, axis=0)])
         # the trailing shape of a rank that has rows (one without may hold (0,))
         joined = [(int(starts[-1, k]),) + tuple(shapes[int(np.argmax(rows[:, k]))][k][0][1:]) for k in range(len(arrays))]
-        failure = None
-        try:
-            if prepare is not None:
-                prepare(starts, joined)
-        except Exception as error:                  # keep receiving: the senders block until then
-            failure = error
+        failure = _kept_failure(None, prepare, starts, joined)
         for rank in range(self.size):
             for k, (shape, dtype) in enumerate(shapes[rank]):
                 if rank == 0:
@@ -325,11 +335,7 @@ class SlabDomain:
                     array = np.empty(shape, dtype=dtype)
                     if array.size:
                         self.comm.Recv(array, source=rank, tag=_STREAM_TAG)
-                if failure is None:
-                    try:
-                        consume(k, int(starts[rank, k]), array)
-                    except Exception as error:
-                        failure = error
+                failure = _kept_failure(failure, consume, k, int(starts[rank, k]), array)
                 del array
         if failure is not None:
             raise failure
@@ -337,7 +343,8 @@ class SlabDomain:
     def gather(self, arrays):
         """Concatenated arrays of all ranks on the root (None elsewhere), each rank's
         received straight into its rows (stream_to_root: no pickles, and no rank's
-        arrays held beside the joined ones: a gathered snapshot's peak on the root)."""
+        arrays held beside the joined ones). Small arrays only (per_rank snapshots' row
+        counts): it joins everything on the root; snapshots go by stream_in_key_order."""
         joined = []
 
         def allocate(starts, shapes):
@@ -347,6 +354,69 @@ class SlabDomain:
             joined[k][first:first + len(array)] = array
         self.stream_to_root(arrays, place, allocate)
         return tuple(joined) if self.is_root else None
+
+    def stream_in_key_order(self, keys, arrays, consume, prepare=None, part_rows=PART_ROWS):
+        """Every rank's rows (keys: int64, unique over the ranks; arrays: a value per row
+        each) joined on the root in key order, one part of the key range at a time
+        (key_edges: about part_rows rows a part where the keys are dense): the root calls
+        prepare(shapes, dtypes) once (the joined arrays'), then consume(first row,
+        arrays) for every part in order, each part's rows gathered from the ranks that
+        hold some, so the root holds one part, not the whole (a gathered snapshot of N
+        particles). As buffers, not pickles. An exception of prepare or consume is raised
+        once everything has arrived: no sender is left waiting."""
+        keys = np.asarray(keys, dtype=np.int64)
+        n = len(keys)
+        lowest = self.comm.allreduce(int(keys.min()) if n else np.iinfo(np.int64).max, op=MPI.MIN)
+        highest = self.comm.allreduce(int(keys.max()) if n else np.iinfo(np.int64).min, op=MPI.MAX)
+        total = self.comm.allreduce(n, op=MPI.SUM)
+        edges = key_edges(lowest, highest, total, part_rows) if total else np.zeros(1, dtype=np.int64)
+        order, bounds = sorted_bounds(keys, edges)
+        layout = self.comm.gather(([(np.shape(a), np.asarray(a).dtype.str) for a in arrays], np.diff(bounds)),
+                                  root=0)
+
+        def rows_of(part):
+            return order[bounds[part]:bounds[part + 1]]
+        if not self.is_root:
+            for part in np.nonzero(np.diff(bounds))[0]:
+                rows = rows_of(part)
+                for a in (keys,) + tuple(arrays):
+                    self.comm.Send(np.ascontiguousarray(np.asarray(a)[rows]), dest=0, tag=_KEY_ORDER_TAG)
+            return
+        counts = np.array([rank_counts for _, rank_counts in layout], dtype=np.int64).reshape(self.size, -1)
+        shapes = []
+        for k in range(len(arrays)):
+            rows = [int(np.sum(counts[r])) for r in range(self.size)]
+            tail = layout[int(np.argmax(rows))][0][k][0][1:]      # a rank without rows may hold (0,)
+            shapes.append((total,) + tuple(tail))
+        dtypes = [np.dtype(layout[0][0][k][1]) for k in range(len(arrays))]
+        failure = _kept_failure(None, prepare, shapes, dtypes)
+        first = 0
+        for part in range(len(edges) - 1):
+            pieces = []
+            for rank in np.nonzero(counts[:, part])[0]:
+                if rank == 0:
+                    rows = rows_of(part)
+                    pieces.append([keys[rows]] + [np.asarray(a)[rows] for a in arrays])
+                    continue
+                got = []
+                for k in range(len(arrays) + 1):
+                    shape = (int(counts[rank, part]),) + (shapes[k - 1][1:] if k else ())
+                    got.append(np.empty(shape, dtype=dtypes[k - 1] if k else np.int64))
+                    self.comm.Recv(got[-1], source=int(rank), tag=_KEY_ORDER_TAG)
+                pieces.append(got)
+            if not pieces:
+                continue
+            if len(pieces) == 1:
+                joined = pieces[0][1:]
+            else:                                   # ranks' rows interleave in key order: merge them
+                merged = np.argsort(np.concatenate([p[0] for p in pieces]), kind="stable")
+                joined = [np.concatenate([p[k] for p in pieces])[merged] for k in range(1, len(arrays) + 1)]
+            del pieces
+            failure = _kept_failure(failure, consume, first, joined)
+            first += len(joined[0]) if joined else 0
+            del joined
+        if failure is not None:
+            raise failure
 
     def imbalance(self, n_owned):
         counts = self.comm.allgather(n_owned)

@@ -186,9 +186,6 @@ class _MemorySeries:
     def append_series(self, row):
         self.rows.append(row)
 
-    def snapshot(self, step, time, fields):
-        pass
-
     def series_so_far(self):
         if not self.rows:
             return {}

@@ -134,16 +134,10 @@ class ResultsWriter:
             self.pending = []
             self.file.flush()
 
-    def snapshot(self, step, time, fields):
-        """fields: id, x, v, omega, radius (+ model fields such as T), written in id order."""
-        order = np.argsort(fields["id"])
-        with _writing(self.partial):
-            group = self.snapshots.create_group(str(step))
-            group.attrs["time"] = time
-            for name, value in fields.items():
-                group[name] = value[order]
-            self.file.flush()          # a kill -9 later leaves the file readable up to here
-        self.snapshot_times.append((step, time, len(order)))
+    def snapshot_rows(self, step, time, names):
+        """A snapshot written as its rows arrive in id order (domain.stream_in_key_order):
+        fields named `names` (id, x, v, omega, radius, + model fields such as T)."""
+        return SnapshotRows(self, step, time, names)
 
     def close(self, success=True):
         """success: flush and rename into place; otherwise keep what is there as .partial."""
@@ -159,6 +153,43 @@ class ResultsWriter:
             self.file.close()
             os.replace(self.partial, self.path)
             write_xdmf(self.path, self.snapshot_times, self.xdmf_scalars)
+
+
+class SnapshotRows:
+    """/snapshots/<step> made at its full size (prepare), filled part by part in id order
+    (consume), then flushed (finish); a snapshot that failed half way is removed
+    (discard), so the file never holds a half-written one."""
+
+    def __init__(self, writer, step, time, names):
+        self.writer, self.step, self.time, self.names = writer, step, time, list(names)
+        self.group = None
+        self.rows = 0
+
+    def prepare(self, shapes, dtypes):
+        with _writing(self.writer.partial):
+            self.group = self.writer.snapshots.create_group(str(self.step))
+            self.group.attrs["time"] = self.time
+            for name, shape, dtype in zip(self.names, shapes, dtypes):
+                self.group.create_dataset(name, shape=shape, dtype=dtype)
+            self.rows = shapes[0][0] if shapes else 0
+
+    def consume(self, first, arrays):
+        with _writing(self.writer.partial):
+            for name, array in zip(self.names, arrays):
+                self.group[name][first:first + len(array)] = array
+
+    def finish(self):
+        with _writing(self.writer.partial):
+            self.writer.file.flush()          # a kill -9 later leaves the file readable up to here
+        self.writer.snapshot_times.append((self.step, self.time, self.rows))
+
+    def discard(self):
+        if self.group is not None:
+            try:
+                del self.writer.snapshots[str(self.step)]
+            except (OSError, KeyError):
+                pass
+            self.group = None
 
 
 def write_xdmf(h5_path, snapshots, scalars=()):

@@ -505,9 +505,19 @@ class Simulation:
         if snapshot and getattr(writer, "keeps_snapshots", True):     # an in-memory series keeps none
             fields = self.snapshot_fields()
             if self.rank_snapshots is None:
-                gathered = self.domain.gather(tuple(fields.values()))
-                if writer is not None:
-                    writer.snapshot(self.step_count, self.time, dict(zip(fields, gathered)))
+                # in id order, part by part: the root holds one part of the rows, not all
+                rows = writer.snapshot_rows(self.step_count, self.time, fields) if writer is not None else None
+                try:
+                    if rows is not None or self.domain.size > 1:       # the others send though the root has no file
+                        self.domain.stream_in_key_order(fields["id"], tuple(fields.values()),
+                                                        rows.consume if rows else lambda first, arrays: None,
+                                                        rows.prepare if rows else None)
+                except Exception:
+                    if rows is not None:
+                        rows.discard()
+                    raise
+                if rows is not None:
+                    rows.finish()
             else:
                 self.rank_snapshots.write(self.step_count, self.time, fields)
                 counts = self.domain.gather((np.array([len(fields["id"])]),))

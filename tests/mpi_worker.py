@@ -436,6 +436,62 @@ def case_start_file_per_slab(boundary):
     return f"{len(state.radius)} particles from HDF5 in reads of <= {largest[0]} rows, CSV parsed once"
 
 
+def case_snapshot_rows_in_id_order(boundary):
+    """A gathered snapshot's rows reach the root in id order one part at a time
+    (stream_in_key_order): with dense ids spread over both ranks, every part holds at
+    most part_rows rows and comes merged from both; ids clumped at the two ends of their
+    range, or all on one rank, still come whole and in order; and a failure on the root
+    (a full disk) is raised there once the other rank has sent everything, after which
+    the ranks go on together. The snapshots of a run on two ranks are checked against
+    one rank's in test_parallel.py."""
+    from pdem.ids import ID_LIMIT
+    sim_scene = scene(boundary)
+    domain = make_domain(sim_scene)
+    comm, size, rank = domain.comm, domain.size, domain.rank
+    rng = np.random.default_rng(11)
+
+    def streamed(keys, part_rows, fail_at=None):
+        parts = []
+
+        def consume(first, arrays):
+            if fail_at is not None and len(parts) == fail_at:
+                raise OSError("disk full")
+            parts.append((first, arrays))
+        domain.stream_in_key_order(keys, (keys, np.column_stack([keys, -keys]).astype(float)), consume,
+                                   lambda shapes, dtypes: None, part_rows)
+        return parts
+
+    def check(parts, every_key, part_rows=None):
+        if rank != 0:
+            return
+        joined = np.concatenate([p[1][0] for p in parts])
+        assert np.array_equal(joined, np.sort(every_key)), "rows lost, repeated or out of id order"
+        assert np.array_equal(np.concatenate([p[1][1] for p in parts])[:, 1], -joined.astype(float))
+        assert [p[0] for p in parts] == list(np.cumsum([0] + [len(p[1][0]) for p in parts])[:-1])
+        if part_rows is not None:
+            assert max(len(p[1][0]) for p in parts) <= part_rows, [len(p[1][0]) for p in parts]
+
+    n = 2000
+    dense = rng.permutation(n).astype(np.int64)
+    mine = dense[rank::size]
+    parts = streamed(mine, 50)
+    check(parts, dense, part_rows=50)
+    if rank == 0:
+        assert len(parts) == n // 50
+    clumped = np.concatenate([np.arange(40), ID_LIMIT - 1 - np.arange(40), [ID_LIMIT // 2]]).astype(np.int64)
+    check(streamed(clumped[rank::size], 7), clumped)
+    check(streamed(clumped if rank == size - 1 else np.zeros(0, dtype=np.int64), 7), clumped)
+    failed = None
+    try:
+        streamed(mine, 50, fail_at=3)
+    except OSError as err:
+        failed = str(err)
+    assert (failed == "disk full") == (rank == 0), failed
+    assert comm.allreduce(1) == size                 # nothing left in flight: the ranks go on together
+    check(streamed(mine, 50), dense, part_rows=50)
+    return f"{n} rows in {len(parts)} parts of <= 50, clumped ids and a failure on the root"
+
+
 if __name__ == "__main__":
     case, boundary = sys.argv[1], sys.argv[2]
     comm, size, rank = world()

@@ -197,6 +197,16 @@ def test_inside_an_mpi_job(case, boundary):
     assert "pending" not in result.stderr, result.stderr[-3000:]
 
 
+def test_gathered_snapshot_rows_reach_the_root_in_id_order_part_by_part():
+    """The root of a gathered snapshot holds one part of its rows, not all of them
+    (mpi_worker.py snapshot_rows_in_id_order; the key range does not depend on the
+    boundary, so it runs once)."""
+    result = subprocess.run([MPIEXEC, "-n", "2", sys.executable, WORKER, "snapshot_rows_in_id_order", "lees_edwards"],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.startswith("ok"), result.stdout
+
+
 @pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
 def test_ranks_on_different_nodes_use_the_window_and_messages_together(boundary):
     """What a run across the nodes of a cluster does at each face between two nodes,

@@ -1,0 +1,55 @@
+"""Rows joined in id order one part at a time (decomposition.key_order, and the serial
+domain's stream_in_key_order; the two-rank form runs in tests/mpi_worker.py
+snapshot_rows_in_id_order): every row once, in key order, and parts of about part_rows
+rows where the ids are dense."""
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from decomposition.key_order import key_edges, sorted_bounds
+from decomposition.serial import SerialDomain
+from pdem.ids import ID_LIMIT
+
+
+def _streamed(keys, arrays, part_rows):
+    parts, prepared = [], []
+    SerialDomain().stream_in_key_order(keys, arrays, lambda first, got: parts.append((first, got)),
+                                       lambda shapes, dtypes: prepared.append((shapes, dtypes)), part_rows)
+    return parts, prepared
+
+
+def test_dense_ids_come_in_parts_of_at_most_part_rows_in_id_order():
+    rng = np.random.default_rng(3)
+    n = 1000
+    keys = rng.permutation(n).astype(np.int64)
+    x = rng.uniform(size=(n, 3))
+    parts, prepared = _streamed(keys, (keys, x), 64)
+    assert prepared == [([(n,), (n, 3)], [np.dtype(np.int64), np.dtype(np.float64)])]
+    assert len(parts) == -(-n // 64)
+    assert all(len(got[0]) <= 64 for _, got in parts)
+    firsts = [first for first, _ in parts]
+    assert firsts == list(np.cumsum([0] + [len(got[0]) for _, got in parts])[:-1])
+    joined_keys = np.concatenate([got[0] for _, got in parts])
+    assert np.array_equal(joined_keys, np.arange(n))
+    assert np.array_equal(np.concatenate([got[1] for _, got in parts]), x[np.argsort(keys)])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(0, ID_LIMIT - 1), min_size=0, max_size=300, unique=True), st.integers(1, 50))
+def test_any_unique_ids_come_whole_and_in_order(ids, part_rows):
+    """Sparse or clumped ids (a particle file's): every row once, in id order, the
+    parts' first rows consecutive."""
+    keys = np.array(ids, dtype=np.int64)
+    values = keys * 2.0 + 1.0
+    parts, _ = _streamed(keys, (values,), part_rows)
+    got = np.concatenate([g[0] for _, g in parts]) if parts else np.zeros(0)
+    assert np.array_equal(got, np.sort(keys) * 2.0 + 1.0)
+    assert [first for first, _ in parts] == list(np.cumsum([0] + [len(g[0]) for _, g in parts])[:-1])
+
+
+def test_edges_cover_the_key_range_without_overflow():
+    top = np.iinfo(np.int64).max - 1
+    edges = key_edges(top - 10 ** 6, top - 1, 10 ** 6, 1000)
+    assert edges[0] == top - 10 ** 6 and edges[-1] == top and np.all(np.diff(edges) > 0)
+    keys = np.array([5, 7, 9, 1000], dtype=np.int64)
+    order, bounds = sorted_bounds(keys, key_edges(5, 1000, 4, 2))
+    assert bounds[0] == 0 and bounds[-1] == 4 and np.array_equal(keys[order], np.sort(keys))
