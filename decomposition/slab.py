@@ -61,6 +61,19 @@ def _kept_failure(failure, call, *args):
     return failure
 
 
+def _part_views(buffer, count, kinds):
+    """The arrays of `count` rows that a part's buffer holds one after the other, one for
+    each (trailing shape, dtype) of `kinds`, each started on 8 bytes (buffer None: only
+    its size in bytes)."""
+    views, start = [], 0
+    for tail, dtype in kinds:
+        size = count * int(np.prod(tail, dtype=np.int64)) * np.dtype(dtype).itemsize
+        if buffer is not None:
+            views.append(buffer[start:start + size].view(dtype).reshape((count,) + tuple(tail)))
+        start += -(-size // 8) * 8
+    return views if buffer is not None else start
+
+
 def _free_requests(requests):
     """Free persistent requests (MPI warns at finalize about any left) and forget them."""
     for request in requests:
@@ -357,60 +370,62 @@ class SlabDomain:
 
     def stream_in_key_order(self, keys, arrays, consume, prepare=None, part_rows=PART_ROWS):
         """Every rank's rows (keys: int64, unique over the ranks; arrays: a value per row
-        each) joined on the root in key order, one part of the key range at a time
-        (key_edges: about part_rows rows a part where the keys are dense): the root calls
-        prepare(shapes, dtypes) once (the joined arrays'), then consume(first row,
-        arrays) for every part in order, each part's rows gathered from the ranks that
-        hold some, so the root holds one part, not the whole (a gathered snapshot of N
-        particles). As buffers, not pickles. An exception of prepare or consume is raised
-        once everything has arrived: no sender is left waiting."""
+        each) joined on the root in key order, one part of the key range at a time: the
+        root calls prepare(shapes, dtypes) once (the joined arrays'), then consume(first
+        row, arrays) for every part in order, each part's rows gathered from the ranks
+        that hold some and merged, so the root holds one part, not the whole (a gathered
+        snapshot of N particles). A part holds about part_rows rows where the keys are
+        dense (key_edges). Each rank sends a part's rows as one buffer, all arrays in it,
+        so however the ids are spread over the ranks (mixed over a long run) the root
+        receives at most one message per rank and part (1e8 particles on 400 ranks: 6e5,
+        against the 18 GB they carry). An exception of prepare or consume is raised once
+        everything has arrived: no sender is left waiting."""
         keys = np.asarray(keys, dtype=np.int64)
+        arrays = [np.asarray(a) for a in arrays]
         n = len(keys)
-        lowest = self.comm.allreduce(int(keys.min()) if n else np.iinfo(np.int64).max, op=MPI.MIN)
-        highest = self.comm.allreduce(int(keys.max()) if n else np.iinfo(np.int64).min, op=MPI.MAX)
+        ends = np.array([keys.min(), -keys.max()] if n else [np.iinfo(np.int64).max] * 2, dtype=np.int64)
+        self.comm.Allreduce(MPI.IN_PLACE, ends, op=MPI.MIN)          # the lowest and the highest key
         total = self.comm.allreduce(n, op=MPI.SUM)
-        edges = key_edges(lowest, highest, total, part_rows) if total else np.zeros(1, dtype=np.int64)
+        edges = key_edges(ends[0], -ends[1], total, part_rows) if total else np.zeros(1, dtype=np.int64)
         order, bounds = sorted_bounds(keys, edges)
-        layout = self.comm.gather(([(np.shape(a), np.asarray(a).dtype.str) for a in arrays], np.diff(bounds)),
-                                  root=0)
+        layout = self.comm.gather(([(a.shape, a.dtype.str) for a in arrays], np.diff(bounds)), root=0)
 
         def rows_of(part):
             return order[bounds[part]:bounds[part + 1]]
         if not self.is_root:
+            kinds = [(a.shape[1:], a.dtype) for a in [keys] + arrays]
             for part in np.nonzero(np.diff(bounds))[0]:
                 rows = rows_of(part)
-                for a in (keys,) + tuple(arrays):
-                    self.comm.Send(np.ascontiguousarray(np.asarray(a)[rows]), dest=0, tag=_KEY_ORDER_TAG)
+                buffer = np.empty(_part_views(None, len(rows), kinds), dtype=np.uint8)
+                for view, a in zip(_part_views(buffer, len(rows), kinds), [keys] + arrays):
+                    np.take(a, rows, axis=0, out=view)          # straight into the buffer: no second copy
+                self.comm.Send(buffer, dest=0, tag=_KEY_ORDER_TAG)
             return
         counts = np.array([rank_counts for _, rank_counts in layout], dtype=np.int64).reshape(self.size, -1)
-        shapes = []
-        for k in range(len(arrays)):
-            rows = [int(np.sum(counts[r])) for r in range(self.size)]
-            tail = layout[int(np.argmax(rows))][0][k][0][1:]      # a rank without rows may hold (0,)
-            shapes.append((total,) + tuple(tail))
+        held = np.argmax(counts.sum(axis=1))                 # a rank without rows may hold (0,)
+        tails = [tuple(layout[held][0][k][0][1:]) for k in range(len(arrays))]
         dtypes = [np.dtype(layout[0][0][k][1]) for k in range(len(arrays))]
-        failure = _kept_failure(None, prepare, shapes, dtypes)
+        kinds = [((), np.dtype(np.int64))] + list(zip(tails, dtypes))      # a buffer: the keys, then each array
+        failure = _kept_failure(None, prepare, [(total,) + tail for tail in tails], dtypes)
         first = 0
         for part in range(len(edges) - 1):
             pieces = []
             for rank in np.nonzero(counts[:, part])[0]:
                 if rank == 0:
                     rows = rows_of(part)
-                    pieces.append([keys[rows]] + [np.asarray(a)[rows] for a in arrays])
+                    pieces.append([keys[rows]] + [a[rows] for a in arrays])
                     continue
-                got = []
-                for k in range(len(arrays) + 1):
-                    shape = (int(counts[rank, part]),) + (shapes[k - 1][1:] if k else ())
-                    got.append(np.empty(shape, dtype=dtypes[k - 1] if k else np.int64))
-                    self.comm.Recv(got[-1], source=int(rank), tag=_KEY_ORDER_TAG)
-                pieces.append(got)
+                count = int(counts[rank, part])
+                buffer = np.empty(_part_views(None, count, kinds), dtype=np.uint8)
+                self.comm.Recv(buffer, source=int(rank), tag=_KEY_ORDER_TAG)
+                pieces.append(_part_views(buffer, count, kinds))
             if not pieces:
                 continue
             if len(pieces) == 1:
                 joined = pieces[0][1:]
             else:                                   # ranks' rows interleave in key order: merge them
                 merged = np.argsort(np.concatenate([p[0] for p in pieces]), kind="stable")
-                joined = [np.concatenate([p[k] for p in pieces])[merged] for k in range(1, len(arrays) + 1)]
+                joined = [np.concatenate([p[k] for p in pieces])[merged] for k in range(1, len(kinds))]
             del pieces
             failure = _kept_failure(failure, consume, first, joined)
             first += len(joined[0]) if joined else 0

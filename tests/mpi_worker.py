@@ -439,11 +439,13 @@ def case_start_file_per_slab(boundary):
 def case_snapshot_rows_in_id_order(boundary):
     """A gathered snapshot's rows reach the root in id order one part at a time
     (stream_in_key_order): with dense ids spread over both ranks, every part holds at
-    most part_rows rows and comes merged from both; ids clumped at the two ends of their
+    most part_rows rows and comes merged from both, its arrays of mixed widths in one
+    buffer; ids clumped at the two ends of their
     range, or all on one rank, still come whole and in order; and a failure on the root
     (a full disk) is raised there once the other rank has sent everything, after which
     the ranks go on together. The snapshots of a run on two ranks are checked against
     one rank's in test_parallel.py."""
+    from decomposition.key_order import PART_ROWS
     from pdem.ids import ID_LIMIT
     sim_scene = scene(boundary)
     domain = make_domain(sim_scene)
@@ -457,8 +459,9 @@ def case_snapshot_rows_in_id_order(boundary):
             if fail_at is not None and len(parts) == fail_at:
                 raise OSError("disk full")
             parts.append((first, arrays))
-        domain.stream_in_key_order(keys, (keys, np.column_stack([keys, -keys]).astype(float)), consume,
-                                   lambda shapes, dtypes: None, part_rows)
+        # an int8 column between the others: each part travels as one buffer of mixed widths
+        domain.stream_in_key_order(keys, (keys, (keys % 3).astype(np.int8), np.column_stack([keys, -keys]).astype(float)),
+                                   consume, lambda shapes, dtypes: None, part_rows)
         return parts
 
     def check(parts, every_key, part_rows=None):
@@ -466,7 +469,8 @@ def case_snapshot_rows_in_id_order(boundary):
             return
         joined = np.concatenate([p[1][0] for p in parts])
         assert np.array_equal(joined, np.sort(every_key)), "rows lost, repeated or out of id order"
-        assert np.array_equal(np.concatenate([p[1][1] for p in parts])[:, 1], -joined.astype(float))
+        assert np.array_equal(np.concatenate([p[1][1] for p in parts]), (joined % 3).astype(np.int8))
+        assert np.array_equal(np.concatenate([p[1][2] for p in parts])[:, 1], -joined.astype(float))
         assert [p[0] for p in parts] == list(np.cumsum([0] + [len(p[1][0]) for p in parts])[:-1])
         if part_rows is not None:
             assert max(len(p[1][0]) for p in parts) <= part_rows, [len(p[1][0]) for p in parts]
@@ -478,6 +482,10 @@ def case_snapshot_rows_in_id_order(boundary):
     check(parts, dense, part_rows=50)
     if rank == 0:
         assert len(parts) == n // 50
+    whole = streamed(mine, PART_ROWS)        # a part of the default size holds them all
+    check(whole, dense)
+    if rank == 0:
+        assert len(whole) == 1
     clumped = np.concatenate([np.arange(40), ID_LIMIT - 1 - np.arange(40), [ID_LIMIT // 2]]).astype(np.int64)
     check(streamed(clumped[rank::size], 7), clumped)
     check(streamed(clumped if rank == size - 1 else np.zeros(0, dtype=np.int64), 7), clumped)
