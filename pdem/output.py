@@ -192,6 +192,29 @@ class SnapshotRows:
             self.group = None
 
 
+def write_snapshot_in_id_order(domain, writer, step, time, fields, **part):
+    """A gathered snapshot: every rank's `fields` (id first) streamed to the root's
+    `writer` (None on the other ranks) in id order, part by part (stream_in_key_order;
+    `part`: its part_rows), so the root holds one part of the rows, not all; a snapshot
+    that fails half way is removed from the file before the error goes on."""
+    rows = writer.snapshot_rows(step, time, fields) if writer is not None else None
+    if rows is None and domain.size == 1:
+        return
+    try:        # the other ranks send though the root has no file
+        domain.stream_in_key_order(fields["id"], tuple(fields.values()),
+                                   rows.consume if rows else _ignore_rows, rows.prepare if rows else None, **part)
+    except Exception:
+        if rows is not None:
+            rows.discard()
+        raise
+    if rows is not None:
+        rows.finish()
+
+
+def _ignore_rows(first, arrays):
+    pass
+
+
 def write_xdmf(h5_path, snapshots, scalars=()):
     """A temporal collection of polyvertex grids over /snapshots/<step>; `scalars`
     names further per-particle fields (e.g. T_surface) to show."""

@@ -22,7 +22,7 @@ from .integrator import kick, kick_drift
 from .models import Declared, Model, Timers
 from .neighbours import NeighbourList
 from .packing import block_faces, block_ranges, blocked_packing, lattice_positions, random_packing
-from .output import add_virtual_snapshot
+from .output import add_virtual_snapshot, write_snapshot_in_id_order
 from .particles import ParticleState, listing, overlap_message, overlapping_pairs
 from radiation.model import RadiationModel
 from thermal.model import ThermalModel
@@ -505,19 +505,7 @@ class Simulation:
         if snapshot and getattr(writer, "keeps_snapshots", True):     # an in-memory series keeps none
             fields = self.snapshot_fields()
             if self.rank_snapshots is None:
-                # in id order, part by part: the root holds one part of the rows, not all
-                rows = writer.snapshot_rows(self.step_count, self.time, fields) if writer is not None else None
-                try:
-                    if rows is not None or self.domain.size > 1:       # the others send though the root has no file
-                        self.domain.stream_in_key_order(fields["id"], tuple(fields.values()),
-                                                        rows.consume if rows else lambda first, arrays: None,
-                                                        rows.prepare if rows else None)
-                except Exception:
-                    if rows is not None:
-                        rows.discard()
-                    raise
-                if rows is not None:
-                    rows.finish()
+                write_snapshot_in_id_order(self.domain, writer, self.step_count, self.time, fields)
             else:
                 self.rank_snapshots.write(self.step_count, self.time, fields)
                 counts = self.domain.gather((np.array([len(fields["id"])]),))

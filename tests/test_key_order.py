@@ -53,3 +53,36 @@ def test_edges_cover_the_key_range_without_overflow():
     keys = np.array([5, 7, 9, 1000], dtype=np.int64)
     order, bounds = sorted_bounds(keys, key_edges(5, 1000, 4, 2))
     assert bounds[0] == 0 and bounds[-1] == 4 and np.array_equal(keys[order], np.sort(keys))
+
+
+def test_a_snapshot_that_fails_half_way_leaves_none_behind(tmp_path, monkeypatch):
+    """A full disk while the second part of a snapshot is written: the error reaches the
+    caller, the half-written snapshot is removed, the one before it stays whole; a
+    snapshot written in parts equals its rows sorted by id."""
+    import h5py
+    from pdem import output
+    rng = np.random.default_rng(5)
+    keys = rng.permutation(100).astype(np.int64)
+    fields = {"id": keys, "x": rng.uniform(size=(100, 3))}
+    writer = output.ResultsWriter(str(tmp_path / "r.h5"), "", "test", 1)
+    output.write_snapshot_in_id_order(SerialDomain(), writer, 0, 0.0, fields, part_rows=30)
+    consume, parts = output.SnapshotRows.consume, []
+
+    def disk_fills(self, first, arrays):
+        if len(parts) == 1:
+            raise OSError("No space left on device")
+        parts.append(first)
+        consume(self, first, arrays)
+    monkeypatch.setattr(output.SnapshotRows, "consume", disk_fills)
+    try:
+        output.write_snapshot_in_id_order(SerialDomain(), writer, 10, 1.0, fields, part_rows=30)
+    except OSError:
+        pass
+    else:
+        raise AssertionError("the full disk went unnoticed")
+    assert parts == [0]
+    writer.close(success=False)
+    with h5py.File(tmp_path / "r.h5.partial", "r") as f:
+        assert sorted(f["snapshots"]) == ["0"]
+        assert np.array_equal(f["snapshots/0/id"][()], np.arange(100))
+        assert np.array_equal(f["snapshots/0/x"][()], fields["x"][np.argsort(keys)])
