@@ -32,6 +32,12 @@ from .view_factors import equal_area_points, half_pair_rows, point_layout, row_v
 
 SIGMA = 5.670374419e-8
 MAX_BOUNCES = 10000      # successive reflections before the iteration gives up
+# The implicit step's solve, to this residual. Not a knob: its bound on the temperatures
+# holds only for a converged solve. With Pi2 = 1e6 and steps 1,000x the explicit limit,
+# 1e-6 stayed within the range, and 1e-5 or looser left it by orders of magnitude within
+# five steps. In an ordinary bed, from its warm start, it takes 4-5 iterations at 1e-12
+# and 2 at 1e-6 (twenty-second session).
+IMPLICIT_TOLERANCE = 1e-12
 
 
 @kernel
@@ -372,7 +378,8 @@ class RadiationModel(Model):
             # (a phi 0.58 bed: 5-6 iterations against 7 from the emission), else the emission
             start = self.radiosity if self.radiosity is not None and len(self.radiosity) == n else emission[:n]
             J, self.iterations = solve_pair_system(domain, (row_start, pj, af), diag, rhs,
-                                                   len(J), start, self.tolerance, "the grey radiosity")
+                                                   len(J), start, self.tolerance, "the grey radiosity",
+                                                   "raise radiation.radiosity_tolerance")
             self.radiosity = J[:n].copy()
             return J
         # successive reflections from J = eps E_b: each bounce reflects (1 - eps) of what
@@ -490,7 +497,8 @@ class RadiationModel(Model):
         kappa = 1.0 / (response + 1.0 / k)
         theta, self.iterations_implicit = solve_pair_system(
             domain, (row_start, pj, s), kappa + sums, kappa * (trial_surface - T_ref[:n]), len(T_ref),
-            trial_surface - T_ref[:n], 1e-12, "the implicit radiative step")
+            trial_surface - T_ref[:n], IMPLICIT_TOLERANCE, "the implicit radiative step",
+            "lower thermal.coupling_interval (shorter thermal steps condition it better)")
         # the increments pairwise, their flux (5.47) too when read: the series report the heat moved
         increment = np.zeros(n)
         shift = np.empty((27, 3))

@@ -80,11 +80,11 @@ def cg_direction(work, r, diag, beta, n):
         work[i] = r[i] / diag[i] + beta * work[i]
 
 
-def solve_pair_system(domain, pairs, diag, rhs, n_total, x0, tolerance, what, max_iterations=1000):
+def solve_pair_system(domain, pairs, diag, rhs, n_total, x0, tolerance, what, remedy, max_iterations=1000):
     """x (owned then ghosts, ghosts refreshed) with diag x - W x = rhs on the owned
     rows, to a residual below `tolerance` times that of x = 0 (preconditioned CG).
     pairs: (row starts, pair_j, w) as gather_pairs takes them. Raises RunError naming
-    `what` if it does not converge.
+    `what`, with `remedy` (the scene key that helps), if it does not converge.
     An iteration is one product (gather_pairs), three passes over the owned rows
     (system_product, cg_update, cg_direction: no temporaries) and two reductions, the
     residual's two norms in one: at 500,000 rows per rank the numpy expressions and a
@@ -119,4 +119,4 @@ def solve_pair_system(domain, pairs, diag, rhs, n_total, x0, tolerance, what, ma
         rz, rr = domain.sum(np.array(cg_update(x, r, work, q, diag, alpha, n)))
         cg_direction(work, r, diag, rz / rz_old, n)
     raise RunError(f"{what} did not converge to {tolerance:g} in {max_iterations} iterations; "
-                   "raise radiation.radiosity_tolerance", collective=True)     # reduced residuals: alike on every rank
+                   f"{remedy}", collective=True)     # reduced residuals: alike on every rank

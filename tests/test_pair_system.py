@@ -168,7 +168,7 @@ def test_the_pair_system_solve_meets_its_tolerance(tolerance):
     rhs = np.random.default_rng(11).uniform(-1.0, 1.0, n)
     # one rank: the ghosts are fixed nodes at 0 (update_ghost_values leaves them)
     x, iterations = solve_pair_system(SerialDomain(), (row_starts(pi, n), pj, w), diag, rhs, n_total, np.zeros(n),
-                                      tolerance, "test")
+                                      tolerance, "test", "raise radiation.radiosity_tolerance")
     A = np.diag(diag) - W[:, :n]
     residual = np.linalg.norm(rhs - A @ x[:n])
     assert residual <= tolerance * np.linalg.norm(rhs)
@@ -176,3 +176,4 @@ def test_the_pair_system_solve_meets_its_tolerance(tolerance):
     exact = np.linalg.solve(A, rhs)
     assert np.max(np.abs(x[:n] - exact)) <= 10.0 * tolerance * np.max(np.abs(exact)) + 1e-15
     assert math.isfinite(float(np.sum(x)))
+

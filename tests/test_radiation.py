@@ -430,6 +430,25 @@ def test_extreme_radiation_stays_bounded_at_any_step(model, emissivity):
     assert 1.0 < row["mean_temperature"] < 2000.0
 
 
+@pytest.mark.parametrize("emissivity, solve, remedy", [
+    (0.5, "the grey radiosity", "raise radiation.radiosity_tolerance"),
+    (1.0, "the implicit radiative step", "lower thermal.coupling_interval")])     # black: no radiosity solve
+def test_a_radiation_solve_that_does_not_converge_says_what_helps(monkeypatch, emissivity, solve, remedy):
+    """The implicit step's tolerance is fixed (radiation.model.IMPLICIT_TOLERANCE: its
+    bound on the temperatures needs a converged solve), so its failure points to
+    shorter thermal steps, not to the radiosity's tolerance."""
+    import radiation.model as model
+    from pdem.errors import RunError
+    solve_pair_system = model.solve_pair_system
+    monkeypatch.setattr(model, "solve_pair_system", lambda *a, **k: solve_pair_system(*a, **{**k, "max_iterations": 0}))
+    sim = _hot_bed("lumped", emissivity, 1000.0, 300.0, 1.0)
+    n = sim.state.n_owned
+    sim.thermal.T[:] = np.random.default_rng(5).uniform(300.0, 1000.0, size=(n, 1))   # from one temperature
+    sim.thermal.T_surface[:n] = sim.thermal.T[:, -1]                                  # both start converged
+    with pytest.raises(RunError, match=f"{solve} did not converge to .* in 0 iterations; {remedy}"):
+        sim.thermal.step(sim)
+
+
 def test_metre_sized_hot_particles_with_thin_shells_stay_bounded():
     """4 sigma T^3 A far above what a surface shell of R/10 conducts: explicit, the
     capacity-free surface node would overshoot; implicit it stays within [T_bot, T_top]."""
