@@ -127,15 +127,25 @@ def taken_in_order(keys, values, order):
 
 
 @kernel
-def chord_conductances(start, pair_j, AF, theta, out):
+def chord_conductances(start, pair_j, AF, theta, out, sums):
     """s_ij = sigma AF (Theta_i + Theta_j)(Theta_i^2 + Theta_j^2) per pair (by row, as
     gather_pairs takes them) into out, in one pass (the numpy expression held six
-    pair-sized temporaries at the run's memory peak)."""
+    pair-sized temporaries at the run's memory peak), and in the same pass sums_i =
+    sum_j s_ij over both ends of every pair (the ghosts' rows hold what nothing reads):
+    what pair_weight_sums would give, to the bit (the same additions in the same order),
+    for the implicit step's diagonal, without a product of its own every thermal step."""
+    sums[:] = 0.0
     for i in range(start.shape[0] - 1):
         ti = theta[i]
+        own = 0.0
         for k in range(as_index(start[i]), as_index(start[i + 1])):
-            tj = theta[as_index(pair_j[k])]
-            out[k] = SIGMA * AF[k] * (ti + tj) * (ti * ti + tj * tj)
+            j = as_index(pair_j[k])
+            tj = theta[j]
+            s = SIGMA * AF[k] * (ti + tj) * (ti * ti + tj * tj)
+            out[k] = s
+            own += s
+            sums[j] += s
+        sums[i] += own
 
 
 @kernel
@@ -264,7 +274,8 @@ class RadiationModel(Model):
         self.pairs = None
         self.stored = None               # the last pair factors by id pair
         self.iterations = 0              # of the last reflection solve
-        self.linearised = None           # pairs, chord conductances s_ij and k_i, surface temperatures of the update
+        self.linearised = None           # pairs, chord conductances s_ij and k_i, surface temperatures of the update,
+                                         # the walls' chords, the pairs' chords summed per particle
         self.iterations_implicit = 0     # CG iterations of the last implicit step
 
     def _pair_list(self, sim):
@@ -462,7 +473,8 @@ class RadiationModel(Model):
             self.linearised = None             # the last update's: not held beside the new ones
             if chords is None or len(chords) != len(pj):
                 chords = np.empty(len(pj))
-            chord_conductances(row_start, pj, af, theta, chords)
+            chord_sums = np.empty(len(theta))
+            chord_conductances(row_start, pj, af, theta, chords, chord_sums)
             if self.eps < 1.0:
                 t, th = T_surface[:n], theta[:n]
                 surface = self.eps * area[:n] / (1.0 - self.eps) * SIGMA * (t + th) * (t * t + th * th)
@@ -472,7 +484,7 @@ class RadiationModel(Model):
             if self.walls:
                 th, tw = theta[:n, None], self.wall_T[None, :]
                 walls = SIGMA * self.wall_af * (th + tw) * (th * th + tw * tw)
-            self.linearised = (row_start, pj, chords, surface, T_surface.copy(), walls)
+            self.linearised = (row_start, pj, chords, surface, T_surface.copy(), walls, chord_sums[:n])
         self.updates += 1
         q += self.q_rad
 
@@ -488,12 +500,10 @@ class RadiationModel(Model):
         the solver leaves. With the exact radiosity the rates are then a linear M-matrix
         network at the new time, so no step, however long, takes a temperature outside
         the range of the old ones."""
-        row_start, pj, s, k, T_ref, s_wall = self.linearised
+        row_start, pj, s, k, T_ref, s_wall, chord_sums = self.linearised
         domain = sim.domain
         n = len(trial_surface)
-        sums = np.empty(n)
-        pair_weight_sums(row_start, pj, s, n, sums)
-        sums += s_wall.sum(axis=1)          # the walls: nodes of fixed temperature
+        sums = chord_sums + s_wall.sum(axis=1)          # the walls: nodes of fixed temperature
         kappa = 1.0 / (response + 1.0 / k)
         theta, self.iterations_implicit = solve_pair_system(
             domain, (row_start, pj, s), kappa + sums, kappa * (trial_surface - T_ref[:n]), len(T_ref),

@@ -10,7 +10,7 @@ from numba import njit
 
 from decomposition.serial import SerialDomain
 from pdem.ids import unordered_pair_key, unordered_pair_keys_of
-from radiation.model import DeferredFlux, _exchange, _exchange_flux, kept_by_row
+from radiation.model import SIGMA, DeferredFlux, _exchange, _exchange_flux, chord_conductances, kept_by_row
 from radiation.pair_system import gather_pairs, pair_weight_sums, solve_pair_system
 from thermal.kernels import branch_share_in_region
 
@@ -177,3 +177,20 @@ def test_the_pair_system_solve_meets_its_tolerance(tolerance):
     assert np.max(np.abs(x[:n] - exact)) <= 10.0 * tolerance * np.max(np.abs(exact)) + 1e-15
     assert math.isfinite(float(np.sum(x)))
 
+
+def test_chord_conductances_and_their_sums_per_particle():
+    """s_ij = sigma AF (T_i + T_j)(T_i^2 + T_j^2) for every pair, and their sums per
+    owned particle over both ends of its pairs equal pair_weight_sums of s to the bit
+    (what the implicit step's diagonal had taken a product for every thermal step)."""
+    pi, pj, af, n, n_total = random_network(12)
+    theta = np.random.default_rng(13).uniform(300.0, 1500.0, n_total)
+    start = row_starts(pi, n)
+    chords, sums = np.empty(len(pj)), np.full(n_total, np.nan)
+    chord_conductances(start, pj, af, theta, chords, sums)
+    ti, tj = theta[pi], theta[pj]
+    assert np.allclose(chords, SIGMA * af * (ti + tj) * (ti * ti + tj * tj), rtol=1e-14, atol=0.0)
+    expected = np.empty(n)
+    pair_weight_sums(start, pj, chords, n, expected)
+    assert np.array_equal(sums[:n], expected)
+    both_ends = np.bincount(pi, chords, n_total) + np.bincount(pj, chords, n_total)
+    assert np.allclose(sums[:n], both_ends[:n], rtol=1e-13, atol=0.0)
