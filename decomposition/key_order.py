@@ -13,7 +13,6 @@ def key_edges(lowest, highest, total, part_rows=PART_ROWS):
     never more than all of them."""
     parts = max(1, -(-int(total) // int(part_rows)))
     span = int(highest) - int(lowest) + 1
-    parts = min(parts, max(span, 1))
     # Python integers: span * p overflows int64 for ids near the top of their range
     return np.array([int(lowest) + span * p // parts for p in range(parts + 1)], dtype=np.int64)
 

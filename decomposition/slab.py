@@ -404,7 +404,7 @@ class SlabDomain:
         counts = np.array([rank_counts for _, rank_counts in layout], dtype=np.int64).reshape(self.size, -1)
         held = np.argmax(counts.sum(axis=1))                 # a rank without rows may hold (0,)
         tails = [tuple(layout[held][0][k][0][1:]) for k in range(len(arrays))]
-        dtypes = [np.dtype(layout[0][0][k][1]) for k in range(len(arrays))]
+        dtypes = [a.dtype for a in arrays]
         kinds = [((), np.dtype(np.int64))] + list(zip(tails, dtypes))      # a buffer: the keys, then each array
         failure = _kept_failure(None, prepare, [(total,) + tail for tail in tails], dtypes)
         first = 0

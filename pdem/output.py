@@ -134,11 +134,6 @@ class ResultsWriter:
             self.pending = []
             self.file.flush()
 
-    def snapshot_rows(self, step, time, names):
-        """A snapshot written as its rows arrive in id order (domain.stream_in_key_order):
-        fields named `names` (id, x, v, omega, radius, + model fields such as T)."""
-        return SnapshotRows(self, step, time, names)
-
     def close(self, success=True):
         """success: flush and rename into place; otherwise keep what is there as .partial."""
         if not success:
@@ -197,7 +192,7 @@ def write_snapshot_in_id_order(domain, writer, step, time, fields, **part):
     `writer` (None on the other ranks) in id order, part by part (stream_in_key_order;
     `part`: its part_rows), so the root holds one part of the rows, not all; a snapshot
     that fails half way is removed from the file before the error goes on."""
-    rows = writer.snapshot_rows(step, time, fields) if writer is not None else None
+    rows = SnapshotRows(writer, step, time, fields) if writer is not None else None
     if rows is None and domain.size == 1:
         return
     try:        # the other ranks send though the root has no file
