@@ -5,7 +5,7 @@ import numpy as np
 from pdem.models import Declared
 from pdem.neighbours import Frame
 
-from .key_order import PART_ROWS, key_edges, sorted_bounds
+from .key_order import PART_ROWS, key_parts
 
 
 class SerialDomain:
@@ -73,7 +73,7 @@ class SerialDomain:
             prepare([np.shape(a) for a in arrays], [np.asarray(a).dtype for a in arrays])
         if not len(keys):
             return
-        order, bounds = sorted_bounds(keys, key_edges(keys.min(), keys.max(), len(keys), part_rows))
+        order, _, bounds = key_parts(keys, keys.min(), keys.max(), len(keys), part_rows)
         for first, end in zip(bounds[:-1], bounds[1:]):
             if end > first:
                 rows = order[first:end]

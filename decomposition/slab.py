@@ -20,7 +20,7 @@ from pdem.models import Declared
 from pdem.neighbours import Frame
 from pdem.particles import ParticleState
 
-from .key_order import PART_ROWS, key_edges, sorted_bounds
+from .key_order import PART_ROWS, key_parts
 
 _GHOST_FIELDS = 9          # x, v, omega per ghost and step
 _KEY_ORDER_TAG = 14        # the parts of stream_in_key_order (a snapshot in id order), in order
@@ -374,8 +374,8 @@ class SlabDomain:
         root calls prepare(shapes, dtypes) once (the joined arrays'), then consume(first
         row, arrays) for every part in order, each part's rows gathered from the ranks
         that hold some and merged, so the root holds one part, not the whole (a gathered
-        snapshot of N particles). A part holds about part_rows rows where the keys are
-        dense (key_edges). Each rank sends a part's rows as one buffer, all arrays in it,
+        snapshot of N particles). A part holds at most part_rows rows, however sparse or
+        clumped the keys (key_parts). Each rank sends a part's rows as one buffer, all arrays in it,
         so however the ids are spread over the ranks (mixed over a long run) the root
         receives at most one message per rank and part (1e8 particles on 400 ranks: 6e5,
         against the 18 GB they carry). An exception of prepare or consume is raised once
@@ -386,8 +386,13 @@ class SlabDomain:
         ends = np.array([keys.min(), -keys.max()] if n else [np.iinfo(np.int64).max] * 2, dtype=np.int64)
         self.comm.Allreduce(MPI.IN_PLACE, ends, op=MPI.MIN)          # the lowest and the highest key
         total = self.comm.allreduce(n, op=MPI.SUM)
-        edges = key_edges(ends[0], -ends[1], total, part_rows) if total else np.zeros(1, dtype=np.int64)
-        order, bounds = sorted_bounds(keys, edges)
+        if total:
+            def summed(counts):
+                self.comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.SUM)
+                return counts
+            order, edges, bounds = key_parts(keys, ends[0], -ends[1], total, part_rows, summed)
+        else:
+            order, edges, bounds = np.zeros(0, dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
         layout = self.comm.gather(([(a.shape, a.dtype.str) for a in arrays], np.diff(bounds)), root=0)
 
         def rows_of(part):

@@ -111,7 +111,7 @@ SCHEMA = {
         "ghost_transport": Key("str", "auto", "how the contact ghosts travel every step: auto (through a window shared by "
                                "the ranks of one node, MPI messages between nodes) or messages (MPI messages between all ranks)",
                                choices=("auto", "messages")),
-        "snapshots": Key("str", "gathered", "gathered: one rank writes all particles in id order, as parts of 2^16 ids arrive from the ranks; per_rank: one file per rank joined by an HDF5 virtual dataset",
+        "snapshots": Key("str", "gathered", "gathered: one rank writes all particles in id order, as parts of at most 2^16 particles arrive from the ranks (however sparse the ids); per_rank: one file per rank joined by an HDF5 virtual dataset",
                          choices=("gathered", "per_rank")),
     },
     "thermal": {

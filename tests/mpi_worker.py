@@ -441,7 +441,8 @@ def case_snapshot_rows_in_id_order(boundary):
     (stream_in_key_order): with dense ids spread over both ranks, every part holds at
     most part_rows rows and comes merged from both, its arrays of mixed widths in one
     buffer; ids clumped at the two ends of their
-    range, or all on one rank, still come whole and in order; and a failure on the root
+    range, or all on one rank, come whole and in order in parts of at most part_rows
+    (the crowded ranges cut again with the counts summed over the ranks); and a failure on the root
     (a full disk) is raised there once the other rank has sent everything, after which
     the ranks go on together. The snapshots of a run on two ranks are checked against
     one rank's in test_parallel.py."""
@@ -487,8 +488,8 @@ def case_snapshot_rows_in_id_order(boundary):
     if rank == 0:
         assert len(whole) == 1
     clumped = np.concatenate([np.arange(40), ID_LIMIT - 1 - np.arange(40), [ID_LIMIT // 2]]).astype(np.int64)
-    check(streamed(clumped[rank::size], 7), clumped)
-    check(streamed(clumped if rank == size - 1 else np.zeros(0, dtype=np.int64), 7), clumped)
+    check(streamed(clumped[rank::size], 7), clumped, part_rows=7)
+    check(streamed(clumped if rank == size - 1 else np.zeros(0, dtype=np.int64), 7), clumped, part_rows=7)
     failed = None
     try:
         streamed(mine, 50, fail_at=3)

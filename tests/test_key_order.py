@@ -1,11 +1,11 @@
 """Rows joined in id order one part at a time (decomposition.key_order, and the serial
 domain's stream_in_key_order; the two-rank form runs in tests/mpi_worker.py
-snapshot_rows_in_id_order): every row once, in key order, and parts of about part_rows
-rows where the ids are dense."""
+snapshot_rows_in_id_order): every row once, in key order, in parts of at most part_rows
+rows however the ids are spread."""
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from decomposition.key_order import key_edges, sorted_bounds
+from decomposition.key_order import key_edges, key_parts
 from decomposition.serial import SerialDomain
 from pdem.ids import ID_LIMIT
 
@@ -37,13 +37,33 @@ def test_dense_ids_come_in_parts_of_at_most_part_rows_in_id_order():
 @given(st.lists(st.integers(0, ID_LIMIT - 1), min_size=0, max_size=300, unique=True), st.integers(1, 50))
 def test_any_unique_ids_come_whole_and_in_order(ids, part_rows):
     """Sparse or clumped ids (a particle file's): every row once, in id order, the
-    parts' first rows consecutive."""
+    parts' first rows consecutive, none over part_rows, and no more parts than
+    2 N / part_rows + 1 (neighbours that fit in one are joined)."""
     keys = np.array(ids, dtype=np.int64)
     values = keys * 2.0 + 1.0
     parts, _ = _streamed(keys, (values,), part_rows)
     got = np.concatenate([g[0] for _, g in parts]) if parts else np.zeros(0)
     assert np.array_equal(got, np.sort(keys) * 2.0 + 1.0)
     assert [first for first, _ in parts] == list(np.cumsum([0] + [len(g[0]) for _, g in parts])[:-1])
+    sizes = [len(g[0]) for _, g in parts]
+    assert max(sizes, default=0) <= part_rows, sizes
+    assert len(parts) <= 2 * len(keys) / part_rows + 1, sizes
+
+
+def test_clumped_ids_are_cut_into_parts_of_at_most_part_rows():
+    """Two files' ids merged, clumps at the two ends of the id range with a few strays
+    between: equal widths alone put each clump in one part (the root then holds half
+    the snapshot); the crowded ranges are cut again until every part fits."""
+    clumps = np.concatenate([np.arange(50_000), ID_LIMIT - 1 - np.arange(30_000), [ID_LIMIT // 3, ID_LIMIT // 2]])
+    keys = np.random.default_rng(2).permutation(clumps).astype(np.int64)
+    equal = np.diff(np.searchsorted(np.sort(keys), key_edges(keys.min(), keys.max(), len(keys), 1000)))
+    assert equal.max() >= 30_000                     # what the equal widths alone would do
+    order, edges, bounds = key_parts(keys, keys.min(), keys.max(), len(keys), 1000)
+    sizes = np.diff(bounds)
+    assert sizes.max() <= 1000 and sizes.sum() == len(keys)
+    assert np.all(np.diff(keys[order]) > 0) and np.all(np.diff(edges) > 0)
+    assert len(sizes) <= 2 * len(keys) / 1000 + 1
+    assert edges[0] == keys.min() and edges[-1] == keys.max() + 1
 
 
 def test_edges_cover_the_key_range_without_overflow():
@@ -51,8 +71,12 @@ def test_edges_cover_the_key_range_without_overflow():
     edges = key_edges(top - 10 ** 6, top - 1, 10 ** 6, 1000)
     assert edges[0] == top - 10 ** 6 and edges[-1] == top and np.all(np.diff(edges) > 0)
     keys = np.array([5, 7, 9, 1000], dtype=np.int64)
-    order, bounds = sorted_bounds(keys, key_edges(5, 1000, 4, 2))
+    order, edges, bounds = key_parts(keys, 5, 1000, 4, 2)
     assert bounds[0] == 0 and bounds[-1] == 4 and np.array_equal(keys[order], np.sort(keys))
+    assert np.diff(bounds).max() <= 2
+    top_keys = top - 1 - np.arange(0, 3000, 3, dtype=np.int64)
+    _, edges, bounds = key_parts(top_keys, top_keys.min(), top_keys.max(), 1000, 100)
+    assert edges[-1] == top and np.diff(bounds).max() <= 100 and bounds[-1] == 1000
 
 
 def test_a_snapshot_that_fails_half_way_leaves_none_behind(tmp_path, monkeypatch):
