@@ -13,7 +13,7 @@ import weakref
 import numpy as np
 from mpi4py import MPI
 
-from pdem.errors import RunError
+from pdem.errors import RunError, SceneError
 from pdem.ids import has_end_among, pair_key, split_pair_key
 from pdem.jit import kernel
 from pdem.models import Declared
@@ -26,6 +26,7 @@ _GHOST_FIELDS = 9          # x, v, omega per ghost and step
 _KEY_ORDER_TAG = 14        # the parts of stream_in_key_order (a snapshot in id order), in order
 _STREAM_TAG = 15           # the arrays of stream_to_root (a checkpoint), in order
 _SCATTER_TAG = 16          # the pieces of a start-state file the root parsed
+_BLOCK_TAG = 1000          # first tag of packed_in_blocks' face layers (+ the face's index)
 _GHOST_TAG = 17            # first point-to-point tag of the ghost update (three per direction: x, v, omega)
 
 
@@ -250,6 +251,65 @@ class SlabDomain:
         for r in range(1, self.size):        # one piece at a time: the root holds the file and one piece
             self.comm.send(state.rows(owner == r), dest=r, tag=_SCATTER_TAG)
         return state.rows(owner == 0)
+
+    def packed_in_blocks(self, job):
+        """A random packing's generation blocks (pdem.packing.PackingBlocks) shared among
+        the ranks: block b is packed by the rank whose slab holds its centre, face k is
+        healed by the packer of the block below it (the block above sends it its layer
+        and gets it back healed), and then every particle goes to the rank that owns
+        it. The same particles as one process's blocked_packing, since every step
+        depends on its own blocks alone. A rank packs about count/K blocks (none where
+        the ranks outnumber the blocks) and holds only those, instead of every block
+        within reach of its slab. Returns this rank's x, radius, ids (ids ascending). A
+        packing or a face that fails on one rank raises its SceneError on every rank."""
+        count = job.count
+        packer = self.owner(np.array([job.centre(b) for b in range(count)]))
+        mine = self._agreed(lambda: {b: job.pack(b) for b in range(count) if packer[b] == self.rank})
+        faces = [(k, k - 1, k % count) for k in range(1, count + 1)] if count > 1 else []
+        sent, layer_rows = [], {}
+        for k, below, above in faces:        # the layers above faces healed elsewhere, to their healers
+            if packer[above] == self.rank and packer[below] != self.rank:
+                rows = layer_rows[k] = job.upper_rows(mine[above], k)
+                sent.append(self.comm.isend((mine[above][0][rows], mine[above][1][rows]), dest=int(packer[below]),
+                                            tag=_BLOCK_TAG + k))
+
+        def heal_mine():
+            for k, below, above in faces:
+                if packer[below] != self.rank:
+                    continue
+                if packer[above] == self.rank:
+                    job.heal_blocks(k, mine[below], mine[above])
+                    continue
+                rows = job.lower_rows(mine[below], k)
+                lower = (mine[below][0][rows], mine[below][1][rows])
+                upper = self.comm.recv(source=int(packer[above]), tag=_BLOCK_TAG + k)
+                job.heal(k, lower, upper)
+                mine[below][0][rows] = lower[0]
+                sent.append(self.comm.isend(upper[0], dest=int(packer[above]), tag=_BLOCK_TAG + k))
+        self._agreed(heal_mine)
+        for k, below, above in faces:        # and back, healed
+            if packer[above] == self.rank and packer[below] != self.rank:
+                mine[above][0][layer_rows[k]] = self.comm.recv(source=int(packer[below]), tag=_BLOCK_TAG + k)
+        MPI.Request.Waitall(sent)
+        x, radius, ids = job.joined(mine, 0.0, job.box[2])
+        owner = self.owner(x[:, 2])
+        pieces = self.comm.alltoall([(x[owner == r], radius[owner == r], ids[owner == r]) for r in range(self.size)])
+        ids = np.concatenate([p[2] for p in pieces])
+        order = np.argsort(ids, kind="stable")
+        return np.concatenate([p[0] for p in pieces])[order], np.concatenate([p[1] for p in pieces])[order], ids[order]
+
+    def _agreed(self, step):
+        """step()'s result, or the SceneError it raised on any rank raised on every rank
+        (a packing that fails on one rank would leave the others waiting for its face)."""
+        result, failure = None, None
+        try:
+            result = step()
+        except SceneError as err:
+            failure = (err.key, err.value, err.allowed)
+        failures = [f for f in self.comm.allgather(failure) if f is not None]
+        if failures:
+            raise SceneError(*failures[0])
+        return result
 
     def repeated_ids(self, ids):
         """The ids (sorted) held by more than one particle over all ranks, on every rank:

@@ -684,9 +684,10 @@ def block_ranges(diameters, faces):
 def _heal_interface(lower, upper, face, box, walls, d_max, tolerance):
     """Remove the overlaps across one block face: `lower` and `upper` are (x, radius) of
     the blocks below and above it (each packed periodic in z on its own, so they do not
-    fit each other). Particles within INTERFACE_REACH of the face move, those within
-    the context beyond hold still, by the same sweeps as the packing; x are changed in
-    place. Depends on these two blocks only: the same on every rank that builds them."""
+    fit each other), or of their layers within INTERFACE_REACH + INTERFACE_CONTEXT of it
+    (the same result: only those are read). Particles within INTERFACE_REACH of the face
+    move, those within the context beyond hold still, by the same sweeps as the packing;
+    x are changed in place. Depends on these two blocks only: the same on every rank."""
     reach, depth = INTERFACE_REACH * d_max, (INTERFACE_REACH + INTERFACE_CONTEXT) * d_max
     below = np.nonzero(lower[0][:, 2] > face - depth)[0]
     above = np.nonzero(upper[0][:, 2] < face + depth)[0]
@@ -715,50 +716,102 @@ def _heal_interface(lower, upper, face, box, walls, d_max, tolerance):
     upper[0][above] = back[len(below):]
 
 
+class PackingBlocks:
+    """The generation blocks of a random packing along z (block_faces) and the steps that
+    make it, each depending on its own blocks alone, so that any process, or any rank
+    of many sharing the blocks (decomposition's packed_in_blocks), gets the same
+    particles:
+    - pack(b): block b packs its own contiguous range of the sizes (block_ranges) from its
+      own stream of the seed, periodic in z over its thickness;
+    - face k (1..count) at faces[k] joins block k - 1 below to block k % count above (the
+      last, z = Lz, is periodic: block 0 seen one box up); upper_rows / lower_rows pick
+      a block's layer that the face's healing reads (within INTERFACE_REACH +
+      INTERFACE_CONTEXT of it), heal(k, lower, upper) heals the face on those two layers
+      in place. The faces of a block are independent (reach + reach + context <=
+      BLOCK_THICKNESS), so they may be healed in any order;
+    - joined(blocks, lo, hi): the particles of the blocks given that end in lo <= z < hi."""
+
+    def __init__(self, diameters, box_lengths, walls, tolerance, seed):
+        self.box = np.asarray(box_lengths, dtype=np.float64)
+        self.diameters = np.asarray(diameters, dtype=np.float64)
+        self.walls, self.tolerance, self.seed = walls, tolerance, seed
+        self.d_max = float(self.diameters.max())
+        self.faces = block_faces(self.box[2], self.d_max)
+        self.count = len(self.faces) - 1
+        self.ranges = block_ranges(self.diameters, self.faces)
+        self.depth = (INTERFACE_REACH + INTERFACE_CONTEXT) * self.d_max
+        self.margin = INTERFACE_REACH * self.d_max + self.d_max    # how far a healed particle can end up outside
+
+    def centre(self, b):
+        return 0.5 * (self.faces[b] + self.faces[b + 1])
+
+    def wanted(self, b, lo, hi):
+        """Whether block b can hold particles that end in lo <= z < hi."""
+        a, c = self.faces[b] - self.margin, self.faces[b + 1] + self.margin
+        length = self.box[2]
+        return any(a < hi + shift and c > lo + shift for shift in (-length, 0.0, length))
+
+    def pack(self, b):
+        """(x, radius, ids) of block b, packed on its own."""
+        rng = np.random.default_rng([self.seed, 1, b])
+        first, end = self.ranges[b], self.ranges[b + 1]
+        x, radius = random_packing(self.diameters[first:end],
+                                   [self.box[0], self.box[1], self.faces[b + 1] - self.faces[b]],
+                                   self.walls, self.tolerance, rng)
+        x[:, 2] += self.faces[b]
+        return x, radius, first + np.arange(end - first, dtype=np.int64)
+
+    def _lift(self, k):
+        return self.box[2] if k == self.count else 0.0
+
+    def lower_rows(self, block, k):
+        """Rows of block k - 1 (x, radius, ids) that the healing of face k reads."""
+        return np.nonzero(block[0][:, 2] > self.faces[k] - self.depth)[0]
+
+    def upper_rows(self, block, k):
+        """Rows of block k % count that the healing of face k reads."""
+        return np.nonzero(block[0][:, 2] + self._lift(k) < self.faces[k] + self.depth)[0]
+
+    def heal(self, k, lower, upper):
+        """Heal face k on the layers lower = (x, radius) of block k - 1's lower_rows and
+        upper = (x, radius) of block k % count's upper_rows (x changed in place)."""
+        lift = self._lift(k)
+        upper[0][:, 2] += lift
+        _heal_interface(lower, upper, self.faces[k], self.box, self.walls, self.d_max, self.tolerance)
+        upper[0][:, 2] -= lift
+
+    def heal_blocks(self, k, lower, upper):
+        """Heal face k between the whole blocks lower (k - 1) and upper (k % count)."""
+        below, above = self.lower_rows(lower, k), self.upper_rows(upper, k)
+        lower_layer, upper_layer = (lower[0][below], lower[1][below]), (upper[0][above], upper[1][above])
+        self.heal(k, lower_layer, upper_layer)
+        lower[0][below], upper[0][above] = lower_layer[0], upper_layer[0]
+
+    def joined(self, blocks, lo, hi):
+        """x, radius, ids of the blocks {b: (x, radius, ids)} (in block order, so ids
+        ascending) wrapped into the box, of those ending in lo <= z < hi."""
+        if not blocks:
+            return np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64)
+        x = np.concatenate([blocks[b][0] for b in sorted(blocks)])
+        radius = np.concatenate([blocks[b][1] for b in sorted(blocks)])
+        ids = np.concatenate([blocks[b][2] for b in sorted(blocks)])
+        x[:, 2] -= np.floor(x[:, 2] / self.box[2]) * self.box[2]
+        keep = (x[:, 2] >= lo) & (x[:, 2] < hi)
+        return x[keep], radius[keep], ids[keep]
+
+
 def blocked_packing(diameters, box_lengths, walls, tolerance, seed, z_range=None):
-    """A random packing built in blocks along z (block_faces): block b packs its own
-    contiguous range of the sizes (block_ranges) from its own stream of the seed,
-    periodic in z over its thickness, and every face between two blocks is healed
-    (_heal_interface). z_range = (lo, hi): only the blocks that can hold particles
-    ending in lo <= z < hi are built, and only those particles are returned, so a rank
-    holds O(N/K + two blocks); None: the whole box. Returns x, radius, ids; the same
-    particles, ids and positions whatever z_range cuts them into."""
-    box = np.asarray(box_lengths, dtype=np.float64)
-    diameters = np.asarray(diameters, dtype=np.float64)
-    d_max = float(diameters.max())
-    faces = block_faces(box[2], d_max)
-    count = len(faces) - 1
-    ranges = block_ranges(diameters, faces)
-    lo, hi = (0.0, box[2]) if z_range is None else z_range
-    margin = INTERFACE_REACH * d_max + d_max          # how far a healed particle can end up outside its block
-
-    def wanted(b):
-        a, c = faces[b] - margin, faces[b + 1] + margin
-        return any(a < hi + shift and c > lo + shift for shift in (-box[2], 0.0, box[2]))
-
-    blocks = {}
-    for b in range(count):
-        if not wanted(b):
-            continue
-        rng = np.random.default_rng([seed, 1, b])
-        x, radius = random_packing(diameters[ranges[b]:ranges[b + 1]], [box[0], box[1], faces[b + 1] - faces[b]],
-                                   walls, tolerance, rng)
-        x[:, 2] += faces[b]
-        blocks[b] = (x, radius, ranges[b] + np.arange(len(radius), dtype=np.int64))
-    if count > 1:
+    """A random packing built in blocks along z (PackingBlocks): every block packed on
+    its own, then every face between two blocks healed. z_range = (lo, hi): only the
+    blocks that can hold particles ending in lo <= z < hi are built, and only those
+    particles are returned, so a process holds O(N/K + two blocks); None: the whole box.
+    Returns x, radius, ids; the same particles, ids and positions whatever z_range cuts
+    them into (and as ranks sharing the blocks get: decomposition's packed_in_blocks)."""
+    job = PackingBlocks(diameters, box_lengths, walls, tolerance, seed)
+    lo, hi = (0.0, job.box[2]) if z_range is None else z_range
+    blocks = {b: job.pack(b) for b in range(job.count) if job.wanted(b, lo, hi)}
+    if job.count > 1:
         for b in sorted(blocks):
-            above = (b + 1) % count
-            if above not in blocks:
-                continue
-            lift = box[2] if above == 0 else 0.0          # the periodic face z = Lz: block 0 seen one box up
-            blocks[above][0][:, 2] += lift
-            _heal_interface(blocks[b], blocks[above], faces[b + 1], box, walls, d_max, tolerance)
-            blocks[above][0][:, 2] -= lift
-    if not blocks:
-        return np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64)
-    x = np.concatenate([blocks[b][0] for b in sorted(blocks)])
-    radius = np.concatenate([blocks[b][1] for b in sorted(blocks)])
-    ids = np.concatenate([blocks[b][2] for b in sorted(blocks)])
-    x[:, 2] -= np.floor(x[:, 2] / box[2]) * box[2]
-    keep = (x[:, 2] >= lo) & (x[:, 2] < hi)
-    return x[keep], radius[keep], ids[keep]
+            if (b + 1) % job.count in blocks:
+                job.heal_blocks(b + 1, blocks[b], blocks[(b + 1) % job.count])
+    return job.joined(blocks, lo, hi)

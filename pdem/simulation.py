@@ -21,7 +21,7 @@ from .health import CHECKPOINT, MEASURE, NEAR, STOP, Health
 from .integrator import kick, kick_drift
 from .models import Declared, Model, Timers
 from .neighbours import NeighbourList
-from .packing import block_faces, block_ranges, blocked_packing, lattice_positions, random_packing
+from .packing import PackingBlocks, block_faces, block_ranges, blocked_packing, lattice_positions, random_packing
 from .output import add_virtual_snapshot, write_snapshot_in_id_order
 from .particles import ParticleState, listing, overlap_message, overlapping_pairs
 from radiation.model import RadiationModel
@@ -31,12 +31,14 @@ PHASES = ("neighbour", "force", "integrate", "communicate", "thermal", "radiatio
           "checkpoint")
 
 
-def initial_state(scene, box, z_range=None):
+def initial_state(scene, box, z_range=None, shared_blocks=None):
     """Particles of the start state, inside the box, with the initial velocity profile.
     z_range = (lo, hi): only those with lo <= z < hi; a lattice, and a random packing
     too large for one generation block, are then built only where they lie
     (pdem.packing.lattice_positions, blocked_packing: memory O(N/K), the same particles
-    for any number of ranks)."""
+    for any number of ranks). shared_blocks (with z_range: the ranks' domain's
+    packed_in_blocks): such a packing's blocks are shared among the ranks instead, each
+    packed once, and z_range must be this rank's slab."""
     p, d = scene.particles, scene.derived
     rng = np.random.default_rng([p.seed, 1])    # positions and velocities (sizes: stream 0)
     walls = scene.box.boundary == "walls"
@@ -51,7 +53,10 @@ def initial_state(scene, box, z_range=None):
         radius = 0.5 * diameters[ids]
         stream = 4                   # velocities per z plane of sites
     elif len(faces) > 2:
-        x, radius, ids = blocked_packing(diameters, d.box, walls, p.overlap_tolerance, p.seed, z_range)
+        if shared_blocks is not None and z_range is not None:
+            x, radius, ids = shared_blocks(PackingBlocks(diameters, d.box, walls, p.overlap_tolerance, p.seed))
+        else:
+            x, radius, ids = blocked_packing(diameters, d.box, walls, p.overlap_tolerance, p.seed, z_range)
         ranges, stream = block_ranges(diameters, faces), 2    # per generation block
     else:
         x, radius = random_packing(diameters, d.box, walls, p.overlap_tolerance, rng)
@@ -133,7 +138,8 @@ class Simulation:
             self.n_global, self.checking_start = d.n_particles, True
         elif checkpoint is None:
             # a rank builds only its slab of a generated start state (see initial_state)
-            full = state if state is not None else initial_state(scene, self.box, domain.start_range())
+            full = state if state is not None else initial_state(scene, self.box, domain.start_range(),
+                                                                  getattr(domain, "packed_in_blocks", None))
             self.n_global = len(full) if state is not None else d.n_particles
             self.state = domain.owned_part(full)
         else:

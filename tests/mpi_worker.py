@@ -501,6 +501,56 @@ def case_snapshot_rows_in_id_order(boundary):
     return f"{n} rows in {len(parts)} parts of <= 50, clumped ids and a failure on the root"
 
 
+def case_blocks_shared_among_ranks(boundary):
+    """A random packing's blocks shared among the ranks (SlabDomain.packed_in_blocks):
+    every block packed by one rank only, the faces between ranks healed on layers sent
+    back and forth, and every rank's particles the ones of its slab in blocked_packing
+    on one process, bit for bit: four blocks on three ranks (one packs two and heals
+    the face between them itself), two blocks on three (one rank packs none, the two
+    others share both faces, one each way). A block that fails on one rank raises its
+    scene error on every rank, and the ranks go on together."""
+    from pdem.errors import SceneError
+    from pdem.packing import PackingBlocks, blocked_packing
+    comm, size, rank = world()
+    walls = boundary == "walls"
+    told = []
+    for height, blocks_packed in ((70, [[0], [1, 2], [3]]), (34, [[0], [], [1]])):
+        sim_scene = scene(boundary, n_diameters=(8, 8, height), volume_fraction=0.58)
+        domain = make_domain(sim_scene)
+        d = sim_scene.derived
+        job = PackingBlocks(sim_scene.diameters, d.box, walls, 1e-3, 5)
+        packed, pack = [], job.pack
+
+        def spied(b):
+            packed.append(b)
+            return pack(b)
+        job.pack = spied
+        x, radius, ids = domain.packed_in_blocks(job)
+        assert job.count == len(np.concatenate(blocks_packed)) and size == 3, (job.count, size)
+        assert packed == blocks_packed[rank], (rank, packed)
+        wx, wr, wids = blocked_packing(sim_scene.diameters, d.box, walls, 1e-3, 5)
+        lo, hi = domain.start_range()
+        here = (wx[:, 2] >= lo) & (wx[:, 2] < hi)
+        assert np.array_equal(ids, wids[here]) and np.array_equal(radius, wr[here]), rank
+        assert np.array_equal(x, wx[here]), f"rank {rank}: positions differ from one process's"
+        assert comm.allreduce(len(ids)) == len(sim_scene.diameters)
+        told.append(f"{job.count} blocks")
+
+    def fails(b):
+        if b == 1:
+            raise SceneError("particles.volume_fraction", 0.58, "block 1 did not converge")
+        return pack(b)
+    job.pack = fails
+    try:
+        domain.packed_in_blocks(job)
+    except SceneError as err:
+        assert "block 1 did not converge" in str(err), err
+    else:
+        raise AssertionError(f"rank {rank}: a block that failed elsewhere went unnoticed")
+    assert comm.allreduce(1) == size                 # the ranks go on together
+    return ", ".join(told) + " on 3 ranks as on one, a failure on one rank raised on all"
+
+
 if __name__ == "__main__":
     case, boundary = sys.argv[1], sys.argv[2]
     comm, size, rank = world()

@@ -306,6 +306,16 @@ def test_a_start_state_built_per_slab_is_the_one_rank_state(tmp_path):
     assert_same_run(one, two)
 
 
+@pytest.mark.parametrize("boundary", ["lees_edwards", "walls"])
+def test_packing_blocks_shared_among_three_ranks_give_the_one_process_state(boundary):
+    """Each block of a random packing packed once, on the rank whose slab holds its
+    centre (mpi_worker.py blocks_shared_among_ranks)."""
+    result = subprocess.run([MPIEXEC, "-n", "3", sys.executable, WORKER, "blocks_shared_among_ranks", boundary],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.startswith("ok"), result.stdout
+
+
 FILE_SCENE = """
 [particles]
 arrangement = "file"
