@@ -654,7 +654,7 @@ def lattice_positions(diameters, box_lengths, walls, seed, z_range=None):
     return np.concatenate(xs), np.concatenate(ids), ranges
 
 
-# ----- start states built block by block (each rank only the blocks of its slab)
+# ----- start states built block by block (the blocks shared among the ranks, or those of one slab)
 BLOCK_THICKNESS = 16.0   # generation blocks along z, at least this many largest diameters thick
 INTERFACE_REACH = 3.0    # particles within this (largest diameters) of a block face move to heal it
 # (faces of 100 x 100 d, four of them: 3 d healed in 0.85x the time of 4 d, 5 d in 1.05x, 2.5 d
