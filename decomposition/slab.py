@@ -264,7 +264,12 @@ class SlabDomain:
         packing or a face that fails on one rank raises its SceneError on every rank."""
         count = job.count
         packer = self.owner(np.array([job.centre(b) for b in range(count)]))
-        mine = self._agreed(lambda: {b: job.pack(b) for b in range(count) if packer[b] == self.rank})
+        mine, failure = {}, None
+        try:
+            mine = {b: job.pack(b) for b in range(count) if packer[b] == self.rank}
+        except SceneError as err:
+            failure = err
+        self._raise_from_any(failure)           # before any message: nobody waits for a missing block
         faces = [(k, k - 1, k % count) for k in range(1, count + 1)] if count > 1 else []
         sent, layer_rows = [], {}
         for k, below, above in faces:        # the layers above faces healed elsewhere, to their healers
@@ -272,12 +277,12 @@ class SlabDomain:
                 rows = layer_rows[k] = job.upper_rows(mine[above], k)
                 sent.append(self.comm.isend((mine[above][0][rows], mine[above][1][rows]), dest=int(packer[below]),
                                             tag=_BLOCK_TAG + k))
-
-        def heal_mine():
-            for k, below, above in faces:
-                if packer[below] != self.rank:
-                    continue
-                if packer[above] == self.rank:
+        for k, below, above in faces:
+            if packer[below] != self.rank:
+                continue
+            remote = packer[above] != self.rank
+            try:
+                if not remote:
                     job.heal_blocks(k, mine[below], mine[above])
                     continue
                 rows = job.lower_rows(mine[below], k)
@@ -285,12 +290,16 @@ class SlabDomain:
                 upper = self.comm.recv(source=int(packer[above]), tag=_BLOCK_TAG + k)
                 job.heal(k, lower, upper)
                 mine[below][0][rows] = lower[0]
-                sent.append(self.comm.isend(upper[0], dest=int(packer[above]), tag=_BLOCK_TAG + k))
-        self._agreed(heal_mine)
+            except SceneError as err:        # the layers still go back: every message is matched
+                failure = failure or err
+            finally:
+                if remote:
+                    sent.append(self.comm.isend(upper[0], dest=int(packer[above]), tag=_BLOCK_TAG + k))
         for k, below, above in faces:        # and back, healed
             if packer[above] == self.rank and packer[below] != self.rank:
                 mine[above][0][layer_rows[k]] = self.comm.recv(source=int(packer[below]), tag=_BLOCK_TAG + k)
         MPI.Request.Waitall(sent)
+        self._raise_from_any(failure)
         x, radius, ids = job.joined(mine, 0.0, job.box[2])
         owner = self.owner(x[:, 2])
         pieces = self.comm.alltoall([(x[owner == r], radius[owner == r], ids[owner == r]) for r in range(self.size)])
@@ -298,18 +307,12 @@ class SlabDomain:
         order = np.argsort(ids, kind="stable")
         return np.concatenate([p[0] for p in pieces])[order], np.concatenate([p[1] for p in pieces])[order], ids[order]
 
-    def _agreed(self, step):
-        """step()'s result, or the SceneError it raised on any rank raised on every rank
-        (a packing that fails on one rank would leave the others waiting for its face)."""
-        result, failure = None, None
-        try:
-            result = step()
-        except SceneError as err:
-            failure = (err.key, err.value, err.allowed)
-        failures = [f for f in self.comm.allgather(failure) if f is not None]
+    def _raise_from_any(self, failure):
+        """The SceneError `failure` of any rank (None: none here) raised on every rank."""
+        failures = [f for f in self.comm.allgather(None if failure is None else (failure.key, failure.value,
+                                                                                 failure.allowed)) if f is not None]
         if failures:
             raise SceneError(*failures[0])
-        return result
 
     def repeated_ids(self, ids):
         """The ids (sorted) held by more than one particle over all ranks, on every rank:

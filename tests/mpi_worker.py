@@ -508,7 +508,8 @@ def case_blocks_shared_among_ranks(boundary):
     on one process, bit for bit: four blocks on three ranks (one packs two and heals
     the face between them itself), two blocks on three (one rank packs none, the two
     others share both faces, one each way). A block that fails on one rank raises its
-    scene error on every rank, and the ranks go on together."""
+    scene error on every rank, and so does a face that fails (its layer still goes back,
+    so no message is left unmatched), and the ranks go on together."""
     from pdem.errors import SceneError
     from pdem.packing import PackingBlocks, blocked_packing
     comm, size, rank = world()
@@ -548,7 +549,21 @@ def case_blocks_shared_among_ranks(boundary):
     else:
         raise AssertionError(f"rank {rank}: a block that failed elsewhere went unnoticed")
     assert comm.allreduce(1) == size                 # the ranks go on together
-    return ", ".join(told) + " on 3 ranks as on one, a failure on one rank raised on all"
+    job.pack, heal = pack, job.heal
+
+    def face_fails(k, lower, upper):                 # face 1: rank 0 heals it on rank 2's layer
+        if k == 1:
+            raise SceneError("particles.volume_fraction", 0.58, "face 1 could not be joined")
+        heal(k, lower, upper)
+    job.heal = face_fails
+    try:
+        domain.packed_in_blocks(job)
+    except SceneError as err:
+        assert "face 1 could not be joined" in str(err), err
+    else:
+        raise AssertionError(f"rank {rank}: a face that failed elsewhere went unnoticed")
+    assert comm.allreduce(1) == size
+    return ", ".join(told) + " on 3 ranks as on one, a failed block or face raised on all"
 
 
 if __name__ == "__main__":
