@@ -301,8 +301,9 @@ class SlabDomain:
         MPI.Request.Waitall(sent)
         self._raise_from_any(failure)
         x, radius, ids = job.joined(mine, 0.0, job.box[2])
-        by_owner = np.argsort(self.owner(x[:, 2]), kind="stable")     # one pass, not a mask per rank
-        cuts = np.searchsorted(self.owner(x[by_owner, 2]), np.arange(self.size + 1))
+        owner = self.owner(x[:, 2])
+        by_owner = np.argsort(owner, kind="stable")                   # one pass, not a mask per rank
+        cuts = np.searchsorted(owner[by_owner], np.arange(self.size + 1))
         pieces = self.comm.alltoall([(x[rows], radius[rows], ids[rows])
                                      for rows in (by_owner[a:b] for a, b in zip(cuts[:-1], cuts[1:]))])
         ids = np.concatenate([p[2] for p in pieces])

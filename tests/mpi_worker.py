@@ -537,18 +537,21 @@ def case_blocks_shared_among_ranks(boundary):
         assert comm.allreduce(len(ids)) == len(sim_scene.diameters)
         told.append(f"{job.count} blocks")
 
+    def raised_everywhere(what):
+        try:
+            domain.packed_in_blocks(job)
+        except SceneError as err:
+            assert what in str(err), err
+        else:
+            raise AssertionError(f"rank {rank}: '{what}' elsewhere went unnoticed")
+        assert comm.allreduce(1) == size                 # the ranks go on together
+
     def fails(b):
         if b == 1:
             raise SceneError("particles.volume_fraction", 0.58, "block 1 did not converge")
         return pack(b)
     job.pack = fails
-    try:
-        domain.packed_in_blocks(job)
-    except SceneError as err:
-        assert "block 1 did not converge" in str(err), err
-    else:
-        raise AssertionError(f"rank {rank}: a block that failed elsewhere went unnoticed")
-    assert comm.allreduce(1) == size                 # the ranks go on together
+    raised_everywhere("block 1 did not converge")
     job.pack, heal = pack, job.heal
 
     def face_fails(k, lower, upper):                 # face 1: rank 0 heals it on rank 2's layer
@@ -556,13 +559,7 @@ def case_blocks_shared_among_ranks(boundary):
             raise SceneError("particles.volume_fraction", 0.58, "face 1 could not be joined")
         heal(k, lower, upper)
     job.heal = face_fails
-    try:
-        domain.packed_in_blocks(job)
-    except SceneError as err:
-        assert "face 1 could not be joined" in str(err), err
-    else:
-        raise AssertionError(f"rank {rank}: a face that failed elsewhere went unnoticed")
-    assert comm.allreduce(1) == size
+    raised_everywhere("face 1 could not be joined")
     return ", ".join(told) + " on 3 ranks as on one, a failed block or face raised on all"
 
 
